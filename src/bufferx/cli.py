@@ -1,0 +1,151 @@
+"""The ``bufferx`` command line. Heavy imports are deferred so ``--help`` is instant.
+
+Exit codes: 0 ok; 1 registration judged unsuccessful (only with ``--strict``);
+2 bad input or usage (one line on stderr, no traceback).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .errors import BufferXError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Zero-shot point cloud registration (BUFFER-X). T_target_source maps source points into the target frame.",
+    pretty_exceptions_enable=False,
+)
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _load_config(preset: str, config_file: Optional[Path]):
+    from .config import BufferXConfig, get_preset
+
+    return BufferXConfig.from_file(config_file) if config_file else get_preset(preset)
+
+
+@app.command()
+def register(
+    source: str = typer.Argument(..., help="source cloud (ply, pcd, xyz/txt/csv, npy/npz, KITTI .bin, las/laz, e57)"),
+    target: str = typer.Argument(..., help="target cloud; the result maps source points into this cloud's frame"),
+    json_output: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="write the 4x4 T_target_source as text (atomic)"),
+    preset: str = typer.Option("default", "--preset", help="default or lite"),
+    config_file: Optional[Path] = typer.Option(None, "--config", help="JSON/YAML config file (overrides --preset)"),
+    seed: int = typer.Option(0, "--seed", help="random seed; the same seed gives the same transform"),
+    weights: Optional[str] = typer.Option(None, "--weights", help="weights file (own format or reference layout)"),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda"),
+    strict: bool = typer.Option(False, "--strict", help="exit 1 when the registration is judged unsuccessful"),
+) -> None:
+    """Register SOURCE to TARGET and print T_target_source."""
+    from .pipeline import register as register_api
+
+    cfg = _load_config(preset, config_file)
+    result = register_api(source, target, config=cfg, seed=seed, weights=weights, device=device)
+    if output is not None:
+        from .io import write_transform
+
+        write_transform(output, result.T_target_source)
+    if json_output:
+        sys.stdout.write(json.dumps(result.to_dict()) + "\n")
+    else:
+        _print_result(result)
+    if strict and not result.success:
+        raise typer.Exit(1)
+
+
+def _print_result(result) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    table = Table(title="bufferx: T_target_source (maps source into target)", show_header=False)
+    for row in result.T_target_source:
+        table.add_row(*[f"{v: .6f}" for v in row])
+    console.print(table)
+    status = "[green]success[/green]" if result.success else f"[red]not successful[/red] ({result.failure_reason})"
+    console.print(
+        f"{status}  inliers {result.num_inliers}/{result.num_correspondences}  voxel {result.voxel_size:.4f}  "
+        f"mode {result.mode}  scales {','.join(result.scales_used)}  solver {result.solver}  "
+        f"{result.timings.get('total', 0.0):.2f} s"
+    )
+    err = _stderr_console()
+    for warning in result.warnings:
+        err.print(f"[yellow]warning:[/yellow] {warning}")
+
+
+@app.command()
+def inspect(
+    source: str = typer.Argument(..., help="a cloud file"),
+    target: Optional[str] = typer.Argument(None, help="optional second cloud (the pair decides the mode)"),
+    json_output: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+    seed: int = typer.Option(0, "--seed"),
+    preset: str = typer.Option("default", "--preset"),
+) -> None:
+    """Print the geometric bootstrap estimates: points, sphericity, voxel size, radii, mode."""
+    from .inspection import inspect_pair
+
+    report = inspect_pair(source, target, config=_load_config(preset, None), seed=seed)
+    if json_output:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="bufferx inspect")
+    table.add_column("")
+    for role in report["clouds"]:
+        table.add_column(role)
+    clouds = report["clouds"].values()
+    table.add_row("file", *[c["file"] for c in clouds])
+    table.add_row("points", *[f"{c['points']:,}" for c in clouds])
+    table.add_row("downsampled", *[f"{c['points_downsampled']:,}" for c in clouds])
+    table.add_row("sphericity", *[f"{c['sphericity']:.4f}" for c in clouds])
+    table.add_row("|v3 . z|", *[f"{c['abs_cos_v3_z']:.3f}" for c in clouds])
+    table.add_row("extent along v3", *[f"{c['extent_v3']:.3f}" for c in clouds])
+    Console().print(table)
+    radii = ", ".join(f"{k} {v:.3f}" for k, v in report["radii"].items())
+    Console().print(f"voxel {report['voxel_size']:.4f}  radii {radii}  mode {report['mode']}  (reference cloud: {report['reference']})")
+    for warning in report["warnings"]:
+        _stderr_console().print(f"[yellow]warning:[/yellow] {warning}")
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    """Console entry point: user errors become one line on stderr and exit code 2."""
+    try:
+        app(args=argv, standalone_mode=False)
+    except BufferXError as exc:
+        sys.stderr.write(f"bufferx: error: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("bufferx: interrupted\n")
+        return 130
+    except typer.Exit as exc:  # raised by commands for --strict
+        return exc.exit_code
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    except Exception as exc:  # click usage errors and the like
+        import click
+
+        if isinstance(exc, click.exceptions.ClickException):
+            exc.show()
+            return 2
+        if isinstance(exc, click.exceptions.Abort):
+            sys.stderr.write("bufferx: aborted\n")
+            return 1
+        raise
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

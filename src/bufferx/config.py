@@ -1,0 +1,246 @@
+"""One typed, frozen configuration tree.
+
+``None`` means "estimate from the data" (voxel size, radii, mode, thresholds).
+Estimated values never go back into the config: they are reported in the result.
+Items that differ from the reference implementation ("[ours]" in ALGORITHM.md)
+are switches here, with the reference behaviour as one of the choices, so the
+benchmark can compare them. Two presets: ``default`` and ``lite``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+from .errors import ConfigError
+
+SCALE_NAMES = ("global", "middle", "local")
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    min_points: int = 30  # refuse clouds with fewer finite points than this
+    subtract_offset: bool = True  # [ours] subtract the target centroid first (far-from-origin precision)
+    max_points: int = 2_000_000  # random cap before anything else; a warning says when it applied
+
+
+@dataclass(frozen=True)
+class BootstrapConfig:
+    voxel_size: float | None = None  # None: from sphericity (ALGORITHM 1.1)
+    sample_ratio: float = 0.10  # share of the reference cloud used for the PCA
+    sphericity_threshold: float = 0.05
+    voxel_coef_disc: float = 0.010  # v = coef * sqrt(extent along v3)
+    voxel_coef_spheric: float = 0.015
+    voxel_floor: float = 0.001
+    radii: tuple[float, float, float] | None = None  # None: from density, one per scale (global, middle, local)
+    scale_shares_percent: tuple[float, float, float] = (5.0, 2.0, 0.5)
+    radius_queries: int = 2000
+    # reference: absolute 5.0 in cloud units; [ours] "voxel": cap = radius_cap_voxels * v
+    radius_cap_rule: Literal["absolute", "voxel", "none"] = "voxel"
+    radius_cap: float = 5.0
+    radius_cap_voxels: float = 200.0
+    # None: automatic per pair ([ours]); True/False pins gravity-aligned (mode B) / LRF (mode A)
+    gravity_aligned: bool | None = None
+    # [ours] "both": gravity only if both clouds are disc-like and level; "reference_cloud": look at the larger cloud only
+    gravity_rule: Literal["both", "reference_cloud"] = "both"
+    gravity_min_abs_cos: float = 0.98
+
+
+@dataclass(frozen=True)
+class KeypointConfig:
+    num_keypoints: int = 1500
+    per_scale: bool = False  # reference: the same keypoints for all scales; paper: one FPS per scale
+
+
+@dataclass(frozen=True)
+class PatchConfig:
+    points_per_patch: int = 512  # 511 random neighbours + the keypoint in the last slot
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    weights: str | None = None  # None: the weights shipped in the package
+    device: str = "auto"  # "auto" uses CUDA when present
+    batch_size: int = 512
+    # "costnet": the learned yaw head; "correlation" [ours]: argmax of circular cross-correlation
+    yaw_method: Literal["costnet", "correlation"] = "costnet"
+    # "linear": the reference expectation sum p_w w; "circular" [ours]: circular mean (no 19/0 wrap error)
+    yaw_expectation: Literal["linear", "circular"] = "circular"
+    num_threads: int | None = None  # None: torch's default
+
+
+@dataclass(frozen=True)
+class ConsensusConfig:
+    # "range" (reference): eps_m = |p_m| * pi / W * range_lambda; "voxel" [ours]: eps = voxel_factor * v
+    threshold_rule: Literal["range", "voxel"] = "voxel"
+    range_lambda: float = 1.0 / 3.0
+    voxel_factor: float = 5.0
+    chunk_size: int = 256  # hypotheses per block of the N x N check
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    name: Literal["ransac", "kiss"] = "ransac"
+    ransac_iterations: int = 50_000
+    ransac_confidence: float = 0.999
+    ransac_distance: float | None = None  # None: ransac_distance_voxels * v ([ours]; reference 0.10 / 0.30 m)
+    ransac_distance_voxels: float = 4.0
+    ransac_edge_ratio: float = 0.9
+    kiss_noise_bound_voxels: float = 1.5  # beta = 1.5 v
+    refine: Literal["none", "kabsch"] = "none"
+    refine_iterations: int = 20
+
+
+@dataclass(frozen=True)
+class EarlyExitConfig:
+    enabled: bool = False
+    first_scale: Literal["global", "middle", "local"] = "middle"
+    min_inliers: int = 50  # tau_N
+
+
+@dataclass(frozen=True)
+class SuccessConfig:
+    min_inliers: int = 10
+    min_inlier_ratio: float = 0.0
+
+
+@dataclass(frozen=True)
+class BufferXConfig:
+    input: InputConfig = field(default_factory=InputConfig)
+    bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
+    keypoints: KeypointConfig = field(default_factory=KeypointConfig)
+    patches: PatchConfig = field(default_factory=PatchConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    early_exit: EarlyExitConfig = field(default_factory=EarlyExitConfig)
+    success: SuccessConfig = field(default_factory=SuccessConfig)
+    scales: tuple[str, ...] = SCALE_NAMES  # order in which scales are processed
+
+    def __post_init__(self) -> None:
+        for name in self.scales:
+            if name not in SCALE_NAMES:
+                raise ConfigError(f"unknown scale {name!r} in config.scales; choose from {SCALE_NAMES}")
+        if not self.scales:
+            raise ConfigError("config.scales is empty; give at least one of " + ", ".join(SCALE_NAMES))
+
+    # --- (de)serialisation -------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "BufferXConfig":
+        return _build(cls, data, "config")
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "BufferXConfig":
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from exc
+        if path.suffix in (".yaml", ".yml"):
+            try:
+                import yaml  # type: ignore
+            except ImportError as exc:
+                raise ConfigError(f"{path}: YAML configs need PyYAML (pip install pyyaml); or use JSON") from exc
+            data = yaml.safe_load(text)
+        else:
+            try:
+                data = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise ConfigError(f"{path}: not valid JSON ({exc})") from exc
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping at the top level")
+        return cls.from_dict(data)
+
+    def replace(self, **sections: Any) -> "BufferXConfig":
+        """Copy with some values changed: ``cfg.replace(solver={"name": "kiss"})``."""
+        merged = _deep_merge(self.to_dict(), sections)
+        return BufferXConfig.from_dict(merged)
+
+
+def _deep_merge(base: dict, update: dict) -> dict:
+    out = dict(base)
+    for key, value in update.items():
+        if dataclasses.is_dataclass(value):
+            value = dataclasses.asdict(value)
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _build(cls: type, data: Any, where: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    hints = get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    kwargs = {}
+    for key, value in data.items():
+        kwargs[key] = _coerce(hints[key], value, f"{where}.{key}")
+    return cls(**kwargs)
+
+
+def _coerce(hint: Any, value: Any, where: str):
+    if is_dataclass(hint):
+        return _build(hint, value, where)
+    origin = get_origin(hint)
+    args = get_args(hint)
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: {value!r} is not one of {list(args)}")
+        return value
+    if origin in (tuple,):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        inner = args[0] if args else Any
+        if len(args) > 1 and args[1] is not Ellipsis and len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(inner, v, where) for v in value)
+    if args and type(None) in args:  # Optional[...] / X | None
+        if value is None:
+            return None
+        inner = [a for a in args if a is not type(None)][0]
+        return _coerce(inner, value, where)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if hint in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if hint is int and float(value) != int(value):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return hint(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+PRESETS: dict[str, BufferXConfig] = {
+    "default": BufferXConfig(),
+    # BUFFER-X-Lite (ALGORITHM 8): one scale first, KISS solver, early exit on tau_N inliers
+    "lite": BufferXConfig(
+        solver=SolverConfig(name="kiss"),
+        early_exit=EarlyExitConfig(enabled=True, first_scale="middle", min_inliers=50),
+    ),
+}
+
+
+def get_preset(name: str) -> BufferXConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}") from None

@@ -1,0 +1,133 @@
+"""SE(3) and small linear-algebra helpers shared by every stage (float64, numpy).
+
+Frame convention: ``T_target_source`` (4, 4) maps source points into the target frame,
+``x_target = R @ x_source + t``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation and (3,) translation -> (4, 4) homogeneous transform."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply (4, 4) ``T`` to (N, 3) points -> (N, 3)."""
+    points = np.asarray(points)
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def invert_transform(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4, 4) transform."""
+    R = T[:3, :3]
+    return make_transform(R.T, -R.T @ T[:3, 3])
+
+
+def rotation_z(theta: float | np.ndarray) -> np.ndarray:
+    """Rotation(s) about +z by ``theta`` radians: scalar -> (3, 3), (B,) -> (B, 3, 3)."""
+    theta = np.asarray(theta, dtype=np.float64)
+    c, s = np.cos(theta), np.sin(theta)
+    zero, one = np.zeros_like(theta), np.ones_like(theta)
+    R = np.stack([np.stack([c, -s, zero], -1), np.stack([s, c, zero], -1), np.stack([zero, zero, one], -1)], -2)
+    return R
+
+
+def rotation_taking_to_z(z: np.ndarray) -> np.ndarray:
+    """Minimal rotation(s) A with A @ z = +Z (Rodrigues), for (3,) or (B, 3) unit vectors.
+
+    z = +Z gives the identity; z = -Z gives a rotation by pi about +x (any axis in
+    the xy plane is minimal; x is chosen so the result is deterministic).
+    Returns (3, 3) or (B, 3, 3).
+    """
+    z = np.asarray(z, dtype=np.float64)
+    single = z.ndim == 1
+    z = np.atleast_2d(z)
+    z = z / np.linalg.norm(z, axis=1, keepdims=True)
+    cos = z[:, 2]
+    # axis = z x e_z = (z_y, -z_x, 0); |axis| = sin(angle)
+    axis = np.stack([z[:, 1], -z[:, 0], np.zeros_like(cos)], axis=1)
+    sin = np.linalg.norm(axis, axis=1)
+    A = np.repeat(np.eye(3)[None], len(z), axis=0)
+    general = sin > 1e-12
+    if np.any(general):
+        k = axis[general] / sin[general, None]
+        K = np.zeros((len(k), 3, 3))
+        K[:, 0, 2], K[:, 1, 2] = k[:, 1], -k[:, 0]
+        K[:, 2, 0], K[:, 2, 1] = -k[:, 1], k[:, 0]
+        K[:, 0, 1], K[:, 1, 0] = -k[:, 2], k[:, 2]
+        s = sin[general, None, None]
+        c = cos[general, None, None]
+        A[general] = np.eye(3) + s * K + (1 - c) * (K @ K)
+    flipped = (~general) & (cos < 0)
+    A[flipped] = np.diag([1.0, -1.0, -1.0])
+    return A[0] if single else A
+
+
+def pca(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean-centred PCA of (N, 3) points.
+
+    Returns (eigenvalues (3,), eigenvectors (3, 3) as columns), sorted descending,
+    so ``eigenvalues[0] >= eigenvalues[1] >= eigenvalues[2]`` and column 2 is v3.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    centred = points - points.mean(axis=0)
+    cov = centred.T @ centred / max(len(points), 1)
+    values, vectors = np.linalg.eigh(cov)
+    order = np.argsort(values)[::-1]
+    return values[order], vectors[:, order]
+
+
+def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
+    """RRE = arccos((tr(R_est^T R_gt) - 1) / 2) in degrees."""
+    cos = (np.trace(R_est.T @ R_gt) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> float:
+    """RTE = |t_est - t_gt| in cloud units."""
+    return float(np.linalg.norm(np.asarray(t_est) - np.asarray(t_gt)))
+
+
+def transform_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(RTE, RRE in degrees) between two (4, 4) transforms."""
+    return translation_error(T_est[:3, 3], T_gt[:3, 3]), rotation_error_deg(T_est[:3, :3], T_gt[:3, :3])
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Uniformly random rotation (3, 3) from a seeded generator."""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def project_to_rotation(M: np.ndarray) -> np.ndarray:
+    """Nearest rotation (3, 3) to a (3, 3) matrix (SVD with det correction)."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def kabsch(p: np.ndarray, q: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Weighted least-squares rigid transform (4, 4) with q ~ R p + t; p, q (N, 3)."""
+    p = np.asarray(p, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / max(w.sum(), 1e-300)
+    mp, mq = w @ p, w @ q
+    H = (p - mp).T @ ((q - mq) * w[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return make_transform(R, mq - R @ mp)

@@ -1,0 +1,439 @@
+"""The orchestrator: ``BufferX(config).register(source, target)``.
+
+The body of ``register`` reads like ALGORITHM.md: input hygiene, geometric
+bootstrapping, keypoints, patches + local frames, descriptors, mutual matching,
+per-match yaw, cross-scale consensus, solver. Each step is a pure function in
+its own module; this file only wires them and times them.
+"""
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, Iterator, Protocol
+
+import numpy as np
+import torch
+
+from . import bootstrap as bootstrap_stage
+from . import consensus, matching, patches, sampling
+from .config import BufferXConfig, get_preset
+from .errors import ConfigError
+from .geometry import make_transform
+from .io import as_points
+from .result import RegistrationResult
+from .solvers import make_solver
+from .solvers.refine import kabsch_refine
+
+
+# --------------------------------------------------------------------------- #
+# Encoders: what turns a batch of patches into descriptors and equivariant maps
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class PatchBatch:
+    """Everything known about one cloud's keypoint patches at one scale.
+
+    binned: (M, 3, 420, 10) float32 spherical-grid input of Mini-SpinNet.
+    keypoints: (M, 3) keypoints in the working frame.
+    frames: (M, 3, 3) rotations A taking each local z to +Z (identity in gravity mode).
+    role: "source" or "target".
+    """
+
+    binned: torch.Tensor
+    keypoints: np.ndarray
+    frames: np.ndarray
+    role: str
+
+
+class PatchEncoder(Protocol):
+    def encode(self, batch: PatchBatch) -> tuple[np.ndarray, torch.Tensor]:
+        """-> descriptors (M, D) float32 numpy, equivariant maps (M, 32, 7, 20) torch."""
+
+
+class YawEstimator(Protocol):
+    def yaw_index(self, eqv_source: torch.Tensor, eqv_target: torch.Tensor) -> np.ndarray:
+        """(L, 32, 7, 20) x 2 -> yaw index d (L,) in [0, 20); theta = 2 pi d / 20."""
+
+
+class NetworkEncoder:
+    """Mini-SpinNet, batched under ``torch.inference_mode``."""
+
+    def __init__(self, spinnet: torch.nn.Module, device: torch.device, batch_size: int):
+        self.spinnet, self.device, self.batch_size = spinnet, device, batch_size
+
+    def encode(self, batch: PatchBatch) -> tuple[np.ndarray, torch.Tensor]:
+        descriptors, maps = [], []
+        with torch.inference_mode():
+            for start in range(0, len(batch.binned), self.batch_size):
+                chunk = batch.binned[start : start + self.batch_size].to(self.device)
+                desc, eqv = self.spinnet(chunk)
+                descriptors.append(desc.float().cpu())
+                maps.append(eqv.float().cpu())
+        if not descriptors:
+            return np.zeros((0, 32), np.float32), torch.zeros((0, 32, 7, 20))
+        return torch.cat(descriptors).numpy(), torch.cat(maps)
+
+
+class CostNetYaw:
+    """The learned yaw head: CostNet scores -> expected index (linear or circular)."""
+
+    def __init__(self, costnet: torch.nn.Module, device: torch.device, batch_size: int, expectation: str):
+        self.costnet, self.device, self.batch_size, self.expectation = costnet, device, batch_size, expectation
+
+    def yaw_index(self, eqv_source: torch.Tensor, eqv_target: torch.Tensor) -> np.ndarray:
+        from .nn.yaw import expected_yaw_index
+
+        out = []
+        with torch.inference_mode():
+            for start in range(0, len(eqv_source), self.batch_size):
+                s = eqv_source[start : start + self.batch_size].to(self.device)
+                t = eqv_target[start : start + self.batch_size].to(self.device)
+                out.append(expected_yaw_index(self.costnet(s, t).float(), self.expectation).cpu())
+        return torch.cat(out).numpy().astype(np.float64) if out else np.zeros(0)
+
+
+class CorrelationYaw:
+    """[ours] argmax of the circular cross-correlation of the two maps, sub-bin refined."""
+
+    def yaw_index(self, eqv_source: torch.Tensor, eqv_target: torch.Tensor) -> np.ndarray:
+        from .nn.yaw import correlation_yaw_index
+
+        with torch.inference_mode():
+            return correlation_yaw_index(eqv_source, eqv_target).cpu().numpy().astype(np.float64)
+
+
+# --------------------------------------------------------------------------- #
+# Per-cloud, per-scale features
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class ScaleFeatures:
+    """Keypoint features of one cloud at one scale. M keypoints."""
+
+    keypoints: np.ndarray  # (M, 3) working frame
+    frames: np.ndarray  # (M, 3, 3)
+    descriptors: np.ndarray  # (M, D)
+    equivariant: torch.Tensor  # (M, 32, 7, 20)
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
+
+
+def _patch_batch(
+    points_down: np.ndarray,
+    keypoints: np.ndarray,
+    radius: float,
+    mode: str,
+    sensor_origin: np.ndarray,
+    points_per_patch: int,
+    role: str,
+    rng: np.random.Generator,
+) -> PatchBatch:
+    """Gather, frame and bin the patches of M keypoints -> PatchBatch."""
+    offsets = patches.gather_patches(points_down, keypoints, radius, points_per_patch, rng)
+    if mode == "lrf":
+        frames = patches.lrf_rotations(offsets, keypoints - sensor_origin)
+        offsets = patches.rotate_patches(offsets, frames)
+    else:
+        frames = np.repeat(np.eye(3)[None], len(keypoints), axis=0)
+    return PatchBatch(patches.spherical_binning(offsets), keypoints, frames, role)
+
+
+# --------------------------------------------------------------------------- #
+# The orchestrator
+# --------------------------------------------------------------------------- #
+class BufferX:
+    """BUFFER-X registration with one verb.
+
+    >>> result = BufferX().register(source_xyz, target_xyz)   # doctest: +SKIP
+    >>> result.T_target_source                                 # maps source into target
+
+    ``encoder`` / ``yaw`` replace the networks (tests inject ground-truth oracles;
+    research code can plug other descriptors); by default the shipped weights.
+    """
+
+    def __init__(
+        self,
+        config: BufferXConfig | None = None,
+        *,
+        encoder: PatchEncoder | None = None,
+        yaw: YawEstimator | None = None,
+    ) -> None:
+        self.config = config if config is not None else BufferXConfig()
+        if not isinstance(self.config, BufferXConfig):
+            raise ConfigError(f"config must be a BufferXConfig, got {type(self.config).__name__}")
+        self._encoder = encoder
+        self._yaw = yaw
+        self._network_warnings: tuple[str, ...] = ()
+        self._device_name = "cpu"
+
+    # ---- networks, loaded once and reused across calls ---------------------
+    def _models(self) -> tuple[PatchEncoder, YawEstimator]:
+        net_cfg = self.config.network
+        if self._encoder is None or (self._yaw is None and net_cfg.yaw_method == "costnet"):
+            from .nn.weights import load_networks
+
+            if net_cfg.num_threads:
+                torch.set_num_threads(net_cfg.num_threads)
+            networks = load_networks(net_cfg.weights, device=net_cfg.device)
+            self._device_name = str(networks.device)
+            if not networks.trained:
+                self._network_warnings = (
+                    f"no trained weights found ({networks.source}); the networks are randomly initialised "
+                    "and registration will not be meaningful — pass weights=PATH",
+                )
+            if self._encoder is None:
+                self._encoder = NetworkEncoder(networks.spinnet, networks.device, net_cfg.batch_size)
+            if self._yaw is None:
+                self._yaw = CostNetYaw(networks.costnet, networks.device, net_cfg.batch_size, net_cfg.yaw_expectation)
+        if self._yaw is None:
+            self._yaw = CorrelationYaw()
+        return self._encoder, self._yaw
+
+    # ---- the verb ---------------------------------------------------------
+    def register(self, source: Any, target: Any, *, seed: int = 0) -> RegistrationResult:
+        """Estimate ``T_target_source`` (4, 4) mapping ``source`` into ``target``'s frame.
+
+        source, target: (N, >=3) arrays, torch tensors, open3d PointClouds or file paths.
+        """
+        cfg = self.config
+        rng = np.random.default_rng(seed)
+        timer = _Timer()
+        warnings: list[str] = []
+        t_start = time.perf_counter()
+
+        # 0. input hygiene: finite rows, caps, a common offset for far-from-origin frames
+        with timer("input"):
+            src_in = as_points(source, name="source", min_points=cfg.input.min_points)
+            tgt_in = as_points(target, name="target", min_points=cfg.input.min_points)
+            warnings += [*src_in.warnings, *tgt_in.warnings]
+            src = _cap_points(src_in.points, cfg.input.max_points, "source", rng, warnings)
+            tgt = _cap_points(tgt_in.points, cfg.input.max_points, "target", rng, warnings)
+            offset = tgt.mean(axis=0) if cfg.input.subtract_offset else np.zeros(3)
+            src, tgt = src - offset, tgt - offset
+            sensor_origin = -offset  # both sensors sit at their frame's origin
+
+        encoder, yaw_estimator = self._models()
+        warnings += self._network_warnings
+
+        # 1. geometric bootstrapping: voxel size, radii, mode
+        with timer("bootstrap"):
+            boot = bootstrap_stage.run_bootstrap(src, tgt, cfg.bootstrap, rng)
+            warnings += list(boot.warnings)
+        voxel = boot.voxel_size
+
+        # 2. keypoints (shared across scales unless per_scale)
+        with timer("keypoints"):
+            kp_src = self._keypoints(boot.source_down, rng)
+            kp_tgt = self._keypoints(boot.target_down, rng)
+
+        scale_order = _scale_order(cfg)
+        pooled: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # p, q, R, t per scale
+        scales_used: list[str] = []
+        outcome = None
+        for index, scale in enumerate(scale_order):
+            if cfg.keypoints.per_scale and index > 0:
+                with timer("keypoints"):
+                    kp_src = self._keypoints(boot.source_down, rng)
+                    kp_tgt = self._keypoints(boot.target_down, rng)
+            radius = boot.radii[scale]
+            feats = []
+            for role, down, kp in (("source", boot.source_down, kp_src), ("target", boot.target_down, kp_tgt)):
+                with timer("patches"):
+                    batch = _patch_batch(
+                        down, kp, radius, boot.mode, sensor_origin, cfg.patches.points_per_patch, role, rng
+                    )
+                with timer("descriptor"):
+                    desc, eqv = encoder.encode(batch)
+                feats.append(ScaleFeatures(kp, batch.frames, desc, eqv))
+            f_src, f_tgt = feats
+            with timer("matching"):
+                pairs = matching.mutual_nearest_neighbours(f_src.descriptors, f_tgt.descriptors)
+            with timer("yaw"):
+                i, j = pairs[:, 0], pairs[:, 1]
+                d = yaw_estimator.yaw_index(f_src.equivariant[i], f_tgt.equivariant[j]) if len(pairs) else np.zeros(0)
+                theta = 2.0 * np.pi * d / 20.0
+                R, t = consensus.hypotheses_from_matches(
+                    f_src.keypoints[i], f_tgt.keypoints[j], f_src.frames[i], f_tgt.frames[j], theta
+                )
+            pooled.append((f_src.keypoints[i], f_tgt.keypoints[j], R, t))
+            scales_used.append(scale)
+
+            last = index == len(scale_order) - 1
+            early = cfg.early_exit.enabled and index == 0 and not last
+            if early or last:
+                outcome = self._consensus_and_solve(pooled, voxel, sensor_origin, rng, timer)
+                if early and outcome.num_inliers >= cfg.early_exit.min_inliers:
+                    break
+                if early:
+                    # early exit failed: the remaining scales are pooled and solved once at the end
+                    continue
+
+        assert outcome is not None
+        T_work = outcome.T
+        # undo the common offset: x_t - o = R (x_s - o) + t  =>  x_t = R x_s + (t + o - R o)
+        R_final = T_work[:3, :3]
+        T_target_source = make_transform(R_final, T_work[:3, 3] + offset - R_final @ offset)
+
+        num_corr = outcome.num_correspondences
+        inliers = outcome.num_inliers
+        ratio = inliers / num_corr if num_corr else 0.0
+        success, confidence, reason = _judge(outcome, cfg)
+        timer.seconds["total"] = time.perf_counter() - t_start
+        return RegistrationResult(
+            T_target_source=T_target_source,
+            success=success,
+            num_inliers=inliers,
+            inlier_ratio=ratio,
+            num_correspondences=num_corr,
+            voxel_size=float(voxel),
+            radii={k: float(v) for k, v in boot.radii.items()},
+            mode=boot.mode,
+            scales_used=tuple(scales_used),
+            solver=outcome.solver,
+            timings=dict(timer.seconds),
+            warnings=tuple(warnings),
+            confidence=confidence,
+            failure_reason=reason,
+            sphericity={k: float(s.sphericity) for k, s in boot.shapes.items()},
+            num_points={
+                "source": len(src_in.points),
+                "target": len(tgt_in.points),
+                "source_downsampled": len(boot.source_down),
+                "target_downsampled": len(boot.target_down),
+            },
+            config=cfg.to_dict(),
+        )
+
+    # ---- steps --------------------------------------------------------------
+    def _keypoints(self, points_down: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        idx = sampling.farthest_point_sampling(points_down, self.config.keypoints.num_keypoints, rng)
+        return points_down[idx]
+
+    def _consensus_and_solve(self, pooled, voxel: float, sensor_origin: np.ndarray, rng, timer) -> "_Outcome":
+        cfg = self.config
+        p = np.concatenate([x[0] for x in pooled])
+        q = np.concatenate([x[1] for x in pooled])
+        R = np.concatenate([x[2] for x in pooled])
+        t = np.concatenate([x[3] for x in pooled])
+        solver = make_solver(cfg.solver, voxel)
+        if len(p) == 0:
+            return _Outcome(np.eye(4), 0, 0, 0, solver.name, False, 0.0, "no mutual matches between the clouds")
+        with timer("consensus"):
+            eps = consensus.inlier_thresholds(
+                p,
+                cfg.consensus.threshold_rule,
+                voxel_size=voxel,
+                range_lambda=cfg.consensus.range_lambda,
+                voxel_factor=cfg.consensus.voxel_factor,
+                origin=sensor_origin,
+            )
+            best, mask, counts = consensus.best_hypothesis(R, t, p, q, eps, cfg.consensus.chunk_size)
+            margin = consensus.consensus_margin(counts)
+        with timer("solver"):
+            out = solver.solve(p[mask], q[mask], rng)
+            T = out.T_target_source
+            if not out.valid:
+                # the winning hypothesis itself is the best answer the evidence gives
+                T = make_transform(R[best], t[best])
+            if cfg.solver.refine == "kabsch":
+                T, _ = kabsch_refine(T, p, q, tau=cfg.solver.kiss_noise_bound_voxels * voxel,
+                                     iterations=cfg.solver.refine_iterations)
+        reason = None if out.valid else f"the {solver.name} solver found no valid solution on {int(mask.sum())} consensus inliers"
+        return _Outcome(T, out.num_inliers if out.valid else 0, len(p), int(mask.sum()), solver.name, out.valid, margin, reason)
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    T: np.ndarray
+    num_inliers: int
+    num_correspondences: int
+    num_consensus: int
+    solver: str
+    valid: bool
+    margin: float
+    reason: str | None
+
+
+def _judge(outcome: _Outcome, cfg: BufferXConfig) -> tuple[bool, float, str | None]:
+    """Success decision and a confidence in [0, 1] from the final inlier evidence.
+
+    Uncalibrated rule (inlier count threshold); a calibrated model replaces it
+    once it is fitted on simulated pairs.
+    """
+    need = cfg.success.min_inliers
+    ratio = outcome.num_inliers / outcome.num_correspondences if outcome.num_correspondences else 0.0
+    confidence = float(1.0 - np.exp(-outcome.num_inliers / max(need, 1))) if outcome.valid else 0.0
+    if outcome.reason:
+        return False, confidence, outcome.reason
+    if outcome.num_inliers < need:
+        return False, confidence, f"only {outcome.num_inliers} inliers (< {need})"
+    if ratio < cfg.success.min_inlier_ratio:
+        return False, confidence, f"inlier ratio {ratio:.3f} below {cfg.success.min_inlier_ratio}"
+    return True, confidence, None
+
+
+def _scale_order(cfg: BufferXConfig) -> list[str]:
+    order = list(cfg.scales)
+    if cfg.early_exit.enabled:
+        first = cfg.early_exit.first_scale
+        if first not in order:
+            raise ConfigError(f"early_exit.first_scale {first!r} is not among config.scales {order}")
+        order.remove(first)
+        order.insert(0, first)
+    return order
+
+
+def _cap_points(points: np.ndarray, cap: int, name: str, rng: np.random.Generator, warnings: list[str]) -> np.ndarray:
+    if len(points) <= cap:
+        return points
+    keep = np.sort(rng.choice(len(points), size=cap, replace=False))
+    warnings.append(f"{name}: randomly kept {cap:,} of {len(points):,} points (input.max_points cap)")
+    return points[keep]
+
+
+def register(
+    source: Any,
+    target: Any,
+    *,
+    preset: str = "default",
+    config: BufferXConfig | None = None,
+    seed: int = 0,
+    weights: str | None = None,
+    device: str = "auto",
+) -> RegistrationResult:
+    """One call: ``T_target_source`` between two clouds (arrays, tensors, open3d clouds or paths).
+
+    ``config`` overrides ``preset``; ``weights`` and ``device`` override the config's network section.
+    """
+    cfg = config if config is not None else get_preset(preset)
+    overrides: dict[str, Any] = {}
+    if weights is not None:
+        overrides["weights"] = str(weights)
+    if device != "auto":
+        overrides["device"] = device
+    if overrides:
+        cfg = cfg.replace(network=overrides)
+    return _cached_pipeline(cfg).register(source, target, seed=seed)
+
+
+_PIPELINES: dict[str, BufferX] = {}
+
+
+def _cached_pipeline(cfg: BufferXConfig) -> BufferX:
+    """Reuse one loaded model per configuration across calls of ``register``."""
+    key = cfg.to_json()
+    if key not in _PIPELINES:
+        if len(_PIPELINES) > 4:
+            _PIPELINES.clear()
+        _PIPELINES[key] = BufferX(cfg)
+    return _PIPELINES[key]
