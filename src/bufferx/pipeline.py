@@ -338,7 +338,7 @@ class BufferX:
                 origin=sensor_origin,
             )
             best, mask, counts = consensus.best_hypothesis(R, t, p, q, eps, cfg.consensus.chunk_size)
-            margin = consensus.consensus_margin(counts)
+            margin = consensus.consensus_margin(counts, mask)
         with timer("solver"):
             out = solver.solve(p[mask], q[mask], rng)
             T = out.T_target_source
@@ -346,8 +346,7 @@ class BufferX:
                 # the winning hypothesis itself is the best answer the evidence gives
                 T = make_transform(R[best], t[best])
             if cfg.solver.refine == "kabsch":
-                T, _ = kabsch_refine(T, p, q, tau=cfg.solver.kiss_noise_bound_voxels * voxel,
-                                     iterations=cfg.solver.refine_iterations)
+                T, _ = kabsch_refine(T, p, q, tau=_solver_threshold(cfg, voxel), iterations=cfg.solver.refine_iterations)
         reason = None if out.valid else f"the {solver.name} solver found no valid solution on {int(mask.sum())} consensus inliers"
         return _Outcome(T, out.num_inliers if out.valid else 0, len(p), int(mask.sum()), solver.name, out.valid, margin, reason)
 
@@ -380,6 +379,13 @@ def _judge(outcome: _Outcome, cfg: BufferXConfig) -> tuple[bool, float, str | No
     if ratio < cfg.success.min_inlier_ratio:
         return False, confidence, f"inlier ratio {ratio:.3f} below {cfg.success.min_inlier_ratio}"
     return True, confidence, None
+
+
+def _solver_threshold(cfg: BufferXConfig, voxel: float) -> float:
+    """The residual scale the chosen solver calls an inlier (also the refinement's tau)."""
+    if cfg.solver.name == "ransac":
+        return cfg.solver.ransac_distance or cfg.solver.ransac_distance_voxels * voxel
+    return cfg.solver.kiss_noise_bound_voxels * voxel
 
 
 def _scale_order(cfg: BufferXConfig) -> list[str]:

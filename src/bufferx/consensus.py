@@ -1,0 +1,201 @@
+"""Per-match pose hypotheses and cross-scale consensus maximisation (ALGORITHM 5, 6).
+
+Every mutual match m gives one rigid hypothesis (R_m, t_m) from its two local
+frames and its yaw. Match m is an inlier of hypothesis n when
+``|R_n p_m + t_n - q_m| < eps_m``; the hypothesis with the most inliers wins.
+
+The H x L check is done in blocks of hypotheses, so memory is O(chunk * L). The
+squared residual of a block is one matrix product: with centred coordinates
+|R p + t - q|^2 = |p|^2 + |q|^2 + |t|^2 + 2 (R^T t).p - 2 t.q - 2 <R, q p^T>,
+evaluated in float64 (float32 loses too much to cancellation at 100 m ranges).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .errors import ConfigError, PointCloudError
+from .geometry import rotation_z
+
+NUM_AZIMUTH_BINS = 20
+
+
+def hypotheses_from_matches(
+    p: np.ndarray, q: np.ndarray, A_p: np.ndarray, A_q: np.ndarray, theta: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """One rigid hypothesis per match: R = A_q^T Rz(theta) A_p, t = q - R p.
+
+    p, q (L, 3) matched keypoints (source, target); A_p, A_q (L, 3, 3) the local
+    frame rotations taking each patch's z axis to +Z (identity in gravity mode);
+    theta (L,) yaw in radians. Returns R (L, 3, 3), t (L, 3), float64.
+    """
+    p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 3)
+    A_p = np.asarray(A_p, dtype=np.float64).reshape(-1, 3, 3)
+    A_q = np.asarray(A_q, dtype=np.float64).reshape(-1, 3, 3)
+    theta = np.asarray(theta, dtype=np.float64).reshape(-1)
+    sizes = {len(p), len(q), len(A_p), len(A_q), len(theta)}
+    if len(sizes) != 1:
+        raise PointCloudError(
+            f"hypotheses_from_matches: p, q, A_p, A_q, theta must have the same length, got "
+            f"{len(p)}, {len(q)}, {len(A_p)}, {len(A_q)}, {len(theta)}"
+        )
+    Rz = rotation_z(theta).reshape(-1, 3, 3)
+    R = np.einsum("lji,ljk,lkm->lim", A_q, Rz, A_p)  # A_q^T @ Rz @ A_p
+    t = q - np.einsum("lij,lj->li", R, p)
+    return R, t
+
+
+def inlier_thresholds(
+    p: np.ndarray,
+    rule: str,
+    *,
+    voxel_size: float | None = None,
+    range_lambda: float | None = None,
+    voxel_factor: float | None = None,
+    origin: np.ndarray | None = None,
+    num_azimuth_bins: int = NUM_AZIMUTH_BINS,
+) -> np.ndarray:
+    """Per-match inlier threshold eps (L,) for source keypoints p (L, 3).
+
+    "range" (reference): eps_m = |p_m - origin| * (pi / W) * range_lambda, the
+    displacement a half-bin yaw error causes at the point's range; ``origin`` is
+    the sensor origin expressed in the working (offset-subtracted) frame.
+    "voxel" [ours]: eps_m = voxel_factor * voxel_size for every match.
+    """
+    p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+    if rule == "range":
+        if range_lambda is None or not range_lambda > 0:
+            raise ConfigError(f"consensus.range_lambda must be a positive number for the 'range' rule, got {range_lambda!r}")
+        o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
+        return np.linalg.norm(p - o, axis=1) * (np.pi / num_azimuth_bins) * range_lambda
+    if rule == "voxel":
+        if voxel_factor is None or not voxel_factor > 0:
+            raise ConfigError(f"consensus.voxel_factor must be a positive number for the 'voxel' rule, got {voxel_factor!r}")
+        if voxel_size is None or not voxel_size > 0:
+            raise ConfigError(f"the 'voxel' consensus rule needs a positive voxel size, got {voxel_size!r}")
+        return np.full(len(p), float(voxel_factor) * float(voxel_size))
+    raise ConfigError(f"consensus.threshold_rule {rule!r} is not one of ['range', 'voxel']")
+
+
+def count_inliers(
+    R: np.ndarray,
+    t: np.ndarray,
+    p: np.ndarray,
+    q: np.ndarray,
+    eps: np.ndarray,
+    chunk_size: int = 256,
+    device: str | torch.device = "cpu",
+) -> np.ndarray:
+    """Inlier count of every hypothesis: counts (H,) int64.
+
+    R (H, 3, 3), t (H, 3) hypotheses; p, q (L, 3) matches; eps (L,) thresholds.
+    Match m counts for hypothesis n when |R_n p_m + t_n - q_m| < eps_m.
+    """
+    counts = np.zeros(len(np.asarray(t).reshape(-1, 3)), dtype=np.int64)
+    for start, mask in _inlier_blocks(R, t, p, q, eps, chunk_size, device):
+        counts[start : start + len(mask)] = mask.sum(dim=1).cpu().numpy()
+    return counts
+
+
+def best_hypothesis(
+    R: np.ndarray,
+    t: np.ndarray,
+    p: np.ndarray,
+    q: np.ndarray,
+    eps: np.ndarray,
+    chunk_size: int = 256,
+    device: str | torch.device = "cpu",
+) -> tuple[int, np.ndarray, np.ndarray]:
+    """The hypothesis with the most inliers (ties: lowest index).
+
+    Returns (best_index, inlier_mask (L,) bool of the winner, counts (H,) int64).
+    With no hypotheses: (-1, all-False mask, empty counts).
+    """
+    counts = count_inliers(R, t, p, q, eps, chunk_size, device)
+    num_matches = len(np.asarray(p).reshape(-1, 3))
+    if len(counts) == 0:
+        return -1, np.zeros(num_matches, dtype=bool), counts
+    best = int(np.argmax(counts))  # argmax returns the first maximum
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+    # same kernel as the counts, so the mask always agrees with counts[best]
+    _, mask = next(_inlier_blocks(R[best : best + 1], t[best : best + 1], p, q, eps, 1, device))
+    return best, mask[0].cpu().numpy(), counts
+
+
+def consensus_margin(counts: np.ndarray, inlier_mask: np.ndarray | None = None) -> float:
+    """How clearly the winner stands out: rival count / best count, in [0, 1].
+
+    Lower is clearer. Without ``inlier_mask`` the rival is simply the second
+    highest count; but the hypotheses of the winner's own inliers are near
+    copies of the winner, so that ratio is close to 1 on every success. With
+    ``inlier_mask`` (the winner's inliers, one hypothesis per match, H == L)
+    those copies are left out and the rival is the best hypothesis whose own
+    match disagrees with the winner. 1.0 when the best count is 0; 0.0 when
+    there is no rival.
+    """
+    counts = np.asarray(counts, dtype=np.int64).reshape(-1)
+    if len(counts) == 0:
+        return 1.0
+    best = int(counts.max())
+    if best == 0:
+        return 1.0
+    if inlier_mask is None:
+        if len(counts) < 2:
+            return 0.0
+        rival = int(np.partition(counts, -2)[-2])
+    else:
+        inlier_mask = np.asarray(inlier_mask, dtype=bool).reshape(-1)
+        if len(inlier_mask) != len(counts):
+            raise PointCloudError(
+                f"consensus_margin: inlier_mask has {len(inlier_mask)} entries but there are {len(counts)} "
+                "hypotheses; it needs one hypothesis per match"
+            )
+        others = counts[~inlier_mask]
+        rival = int(others.max()) if len(others) else 0
+    return rival / best
+
+
+def _inlier_blocks(R, t, p, q, eps, chunk_size: int, device):
+    """Yield (start, mask (c, L) bool tensor) for consecutive blocks of hypotheses."""
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+    p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 3)
+    eps = np.asarray(eps, dtype=np.float64).reshape(-1)
+    if len(R) != len(t):
+        raise PointCloudError(f"count_inliers: {len(R)} rotations but {len(t)} translations")
+    if not (len(p) == len(q) == len(eps)):
+        raise PointCloudError(f"count_inliers: p, q, eps must have the same length, got {len(p)}, {len(q)}, {len(eps)}")
+    if int(chunk_size) < 1:
+        raise ConfigError(f"consensus.chunk_size must be at least 1, got {chunk_size!r}")
+    if len(p) == 0:
+        for start in range(0, len(R), int(chunk_size)):
+            yield start, torch.zeros((min(int(chunk_size), len(R) - start), 0), dtype=torch.bool)
+        return
+
+    # centre both sides: the residual is unchanged (t absorbs the shift) and the
+    # expanded squared norm below keeps its precision
+    centre_p, centre_q = p.mean(axis=0), q.mean(axis=0)
+    pc, qc = p - centre_p, q - centre_q
+    tc = t + R @ centre_p - centre_q
+    match_features = np.concatenate([pc, qc, (qc[:, :, None] * pc[:, None, :]).reshape(-1, 9)], axis=1)  # (L, 15)
+    hyp_features = np.concatenate(
+        [2.0 * np.einsum("hji,hj->hi", R, tc), -2.0 * tc, -2.0 * R.reshape(-1, 9)], axis=1
+    )  # (H, 15)
+    match_offset = np.einsum("lk,lk->l", pc, pc) + np.einsum("lk,lk->l", qc, qc) - eps**2  # (L,)
+    hyp_offset = np.einsum("hk,hk->h", tc, tc)  # (H,)
+
+    f64 = torch.float64
+    F = torch.as_tensor(match_features, dtype=f64, device=device)
+    G = torch.as_tensor(hyp_features, dtype=f64, device=device)
+    b_match = torch.as_tensor(match_offset, dtype=f64, device=device)
+    b_hyp = torch.as_tensor(hyp_offset, dtype=f64, device=device)
+    positive_eps = torch.as_tensor(eps > 0, device=device)  # e < eps is impossible when eps <= 0
+    step = int(chunk_size)
+    for start in range(0, len(R), step):
+        stop = min(start + step, len(R))
+        # |R p + t - q|^2 - eps^2 for the block (c, L)
+        excess = G[start:stop] @ F.T + b_hyp[start:stop, None] + b_match[None, :]
+        yield start, (excess < 0) & positive_eps[None, :]

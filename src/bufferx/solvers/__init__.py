@@ -1,0 +1,32 @@
+"""Solvers: correspondences -> T_target_source (ALGORITHM 7)."""
+from __future__ import annotations
+
+from ..config import SolverConfig
+from ..errors import ConfigError
+from .base import Solver, SolverOutput
+from .kiss import KissSolver
+from .ransac import RansacSolver
+from .refine import kabsch_refine
+
+__all__ = ["Solver", "SolverOutput", "RansacSolver", "KissSolver", "kabsch_refine", "make_solver"]
+
+
+def make_solver(cfg: SolverConfig, voxel_size: float) -> Solver:
+    """The solver ``cfg.name`` with its distances in cloud units from the voxel size v.
+
+    "ransac": inlier distance = cfg.ransac_distance, or ransac_distance_voxels * v when None.
+    "kiss": noise bound beta = kiss_noise_bound_voxels * v.
+    """
+    if not voxel_size > 0:
+        raise ConfigError(f"the solver needs a positive voxel size, got {voxel_size!r}")
+    if cfg.name == "ransac":
+        distance = cfg.ransac_distance if cfg.ransac_distance is not None else cfg.ransac_distance_voxels * voxel_size
+        return RansacSolver(
+            distance=float(distance),
+            max_iterations=int(cfg.ransac_iterations),
+            confidence=float(cfg.ransac_confidence),
+            edge_ratio=float(cfg.ransac_edge_ratio),
+        )
+    if cfg.name == "kiss":
+        return KissSolver(noise_bound=float(cfg.kiss_noise_bound_voxels * voxel_size))
+    raise ConfigError(f"solver.name {cfg.name!r} is not one of ['ransac', 'kiss']")

@@ -1,0 +1,100 @@
+"""KISS-Matcher solver (BUFFER-X-Lite, ALGORITHM 7) through the ``kiss_matcher`` binding.
+
+``KISSMatcher.prune_and_solve`` builds the pairwise-compatibility graph, keeps
+its maximum k-core (ROBIN), then runs GNC-TLS for the rotation and a
+component-wise TLS for the translation. (``solve`` skips the pruning and breaks
+down below about 10 % inliers, so it is not used.)
+
+How the binding's parameters map to the noise bound beta (read from the
+KISS-Matcher 1.0 sources and checked by experiment):
+
+- ``robin_noise_bound = voxel_size * robin_noise_bound_gain``; ROBIN links
+  correspondences i, j when | |q_i - q_j| - |p_i - p_j| | <= robin_noise_bound.
+  ALGORITHM 7 asks for an edge at <= 2 beta, so the gain is 2 with voxel_size = beta.
+- ``solver_noise_bound = voxel_size * solver_noise_bound_gain``; GNC-TLS
+  truncates the residuals of the chained translation-invariant differences at
+  2 * solver_noise_bound, and the translation TLS accepts a component when
+  |residual| <= solver_noise_bound. Gain 1 makes the TLS noise bound beta.
+- ``enable_noise_bound_clamping`` would silently cap both bounds at 1.0 (cloud
+  units): disabled. ``voxel_size`` itself only sizes FPFH / voxel sampling,
+  which prune_and_solve does not use, but the binding refuses values below
+  5e-3, so for tiny beta the coordinates are scaled up (every step is scale
+  invariant; checked: identical results at scales 0.2, 1 and 20).
+
+``get_final_correspondences`` stays empty after prune_and_solve (it belongs to
+the FPFH ``match`` path). The inlier mask applies KISS's own translation-TLS
+test, every component of R p + t - q within beta, to all input correspondences
+(KISS counts it on the pruned set only: ``info["kiss_final_inliers"]``).
+Results are deterministic (same input -> same output).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError, require
+from ..geometry import make_transform
+from .base import SolverOutput, as_correspondences, invalid_output
+
+_MIN_SCALED_BOUND = 0.01  # the binding refuses voxel_size < 5e-3; stay clear of it
+_ROBIN_GAIN = 2.0  # compatibility edge at 2 beta
+_SOLVER_GAIN = 1.0  # TLS noise bound beta
+
+
+@dataclass(frozen=True)
+class KissSolver:
+    """Max k-core pruning + GNC-TLS with noise bound beta (cloud units)."""
+
+    noise_bound: float
+    name: str = "kiss"
+
+    def __post_init__(self) -> None:
+        if not (self.noise_bound > 0 and math.isfinite(self.noise_bound)):
+            raise ConfigError(f"KISS noise bound must be a positive finite number, got {self.noise_bound!r}")
+
+    def solve(self, p: np.ndarray, q: np.ndarray, rng: np.random.Generator | None = None) -> SolverOutput:
+        """p, q (N, 3) correspondences with q ~ R p + t -> SolverOutput. ``rng`` is unused (deterministic)."""
+        start_time = time.perf_counter()
+        p, q = as_correspondences(p, q)
+        n = len(p)
+        if n < 3:
+            return invalid_output(n, reason=f"{n} correspondences, KISS-Matcher needs at least 3")
+        kiss_matcher = require("kiss_matcher", "core", "the KISS-Matcher solver")
+
+        # centred (and, for tiny bounds, scaled) float32 coordinates
+        centre_p, centre_q = p.mean(axis=0), q.mean(axis=0)
+        scale = max(1.0, _MIN_SCALED_BOUND / self.noise_bound)
+        src = list(((p - centre_p) * scale).astype(np.float32))
+        tgt = list(((q - centre_q) * scale).astype(np.float32))
+        config = kiss_matcher.KISSMatcherConfig(
+            voxel_size=self.noise_bound * scale,
+            robin_noise_bound_gain=_ROBIN_GAIN,
+            solver_noise_bound_gain=_SOLVER_GAIN,
+            enable_noise_bound_clamping=False,
+        )
+        matcher = kiss_matcher.KISSMatcher(config)
+        solution = matcher.prune_and_solve(src, tgt)
+        kiss_inliers = int(matcher.get_num_final_inliers())
+        info = {
+            "kiss_valid": bool(solution.valid),
+            "kiss_final_inliers": kiss_inliers,
+            "kiss_rotation_inliers": int(matcher.get_num_rotation_inliers()),
+            "coordinate_scale": scale,
+        }
+        if not solution.valid:
+            return invalid_output(n, **info, time_s=time.perf_counter() - start_time)
+
+        R = np.asarray(solution.rotation, dtype=np.float64)
+        # undo centring and scaling: q - c_q = R (p - c_p) + t_s / s
+        t = np.asarray(solution.translation, dtype=np.float64).reshape(3) / scale + centre_q - R @ centre_p
+        T = make_transform(R, t)
+        residual = p @ R.T + t - q
+        mask = np.all(np.abs(residual) <= self.noise_bound, axis=1)
+        num_inliers = int(mask.sum())
+        info["time_s"] = time.perf_counter() - start_time
+        if min(num_inliers, kiss_inliers) < 3:
+            return invalid_output(n, **info, reason="fewer than 3 inliers under the KISS solution")
+        return SolverOutput(T, mask, num_inliers, True, info)
