@@ -743,6 +743,8 @@ def as_points(obj: Any, *, name: str = "cloud", min_points: int = 30) -> CloudIn
     cloud, fewer than ``min_points`` finite points, or all-identical / collinear points.
     """
     array, label = _to_array(obj, name)
+    if isinstance(obj, (str, os.PathLike)):
+        name = f"{name} {label}"  # messages about a file's content name the file
     points = _xyz_float64(array, name)
     points, warnings = _drop_non_finite(points, name, min_points)
     _check_not_degenerate(points, name)

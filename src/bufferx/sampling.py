@@ -1,0 +1,120 @@
+"""Voxel downsampling and farthest point sampling (ALGORITHM 1.1 step 5 and 2).
+
+Both are deterministic: the voxel centroids come out sorted by voxel key, and FPS
+draws its start from an explicit ``numpy.random.Generator``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import PointCloudError
+
+# floor(p / v) must fit in int64 with room for the key arithmetic below.
+_MAX_VOXEL_INDEX = 2.0**61
+
+
+def _as_points(points: np.ndarray, name: str) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise PointCloudError(f"{name}: expected an (N, 3) array, got shape {points.shape}")
+    return points
+
+
+def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Integer voxel coordinates floor(p / v): (N, 3) float -> (N, 3) int64."""
+    scaled = np.floor(points / voxel_size)
+    if scaled.size and not np.all(np.abs(scaled) < _MAX_VOXEL_INDEX):
+        raise PointCloudError(
+            f"voxel_downsample: voxel size {voxel_size:g} is too small for coordinates up to "
+            f"{np.abs(points).max():g} (voxel indices overflow int64)"
+        )
+    return scaled.astype(np.int64)
+
+
+def _voxel_groups(keys: np.ndarray) -> tuple[int, np.ndarray]:
+    """Group (N, 3) int64 keys -> (number of voxels, (N,) group index), groups sorted by key.
+
+    One packed int64 key per point when the key ranges allow it (fast 1-D unique);
+    otherwise a row-wise unique. Both orders are lexicographic in (x, y, z).
+    """
+    low = keys.min(axis=0)
+    shifted = keys - low
+    extent = shifted.max(axis=0).astype(np.float64) + 1.0
+    if extent[0] * extent[1] * extent[2] < 2.0**62:
+        ny, nz = int(extent[1]), int(extent[2])
+        packed = (shifted[:, 0] * ny + shifted[:, 1]) * nz + shifted[:, 2]
+        unique, inverse = np.unique(packed, return_inverse=True)
+    else:
+        unique, inverse = np.unique(shifted, axis=0, return_inverse=True)
+    return len(unique), inverse.reshape(-1)
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Centroid of the points in each occupied voxel of edge ``voxel_size``.
+
+    points (N, 3) float -> (K, 3) float64, K = occupied voxels, ordered by voxel key
+    (x, then y, then z of floor(p / v)). Memory is O(N): no dense grid.
+    """
+    points = _as_points(points, "voxel_downsample points")
+    if not (math.isfinite(voxel_size) and voxel_size > 0):
+        raise PointCloudError(f"voxel_downsample: voxel size must be a positive finite number, got {voxel_size!r}")
+    if len(points) == 0:
+        return np.empty((0, 3))
+    if not np.all(np.isfinite(points)):
+        raise PointCloudError("voxel_downsample: points contain NaN or infinite coordinates")
+    count, group = _voxel_groups(voxel_keys(points, voxel_size))
+    occupancy = np.bincount(group, minlength=count).astype(np.float64)
+    sums = np.stack([np.bincount(group, weights=points[:, axis], minlength=count) for axis in range(3)], axis=1)
+    return sums / occupancy[:, None]
+
+
+def _squared_distances_to(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(N, 3), (3,) -> (N,) squared distances; one fixed formula so every FPS path agrees bit for bit."""
+    return (points[:, 0] - centre[0]) ** 2 + (points[:, 1] - centre[1]) ** 2 + (points[:, 2] - centre[2]) ** 2
+
+
+def farthest_point_sampling(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Classic iterative FPS from a random start -> (min(k, N),) int64 indices, no repeats.
+
+    Each step adds the point farthest from the points chosen so far (ties: lowest index;
+    exact duplicates of chosen points come last, so indices never repeat).
+    If N <= k all indices are returned in order (np.arange(N)) and ``rng`` is not used.
+
+    Speed-up with identical results: after a step, only points closer to the new
+    centre than the current maximum distance d_max can change their distance, so once
+    that ball is small its members come from a KD-tree instead of a full pass.
+    """
+    points = _as_points(points, "farthest_point_sampling points")
+    if k < 0:
+        raise PointCloudError(f"farthest_point_sampling: k must be >= 0, got {k}")
+    n = len(points)
+    if n <= k:
+        return np.arange(n, dtype=np.int64)
+    if k == 0:
+        return np.empty(0, dtype=np.int64)
+    tree = cKDTree(points)
+    nearest_sq = np.full(n, np.inf)
+    chosen = np.empty(k, dtype=np.int64)
+    current = int(rng.integers(n))
+    use_full_pass = True
+    for step in range(k):
+        chosen[step] = current
+        centre = points[current]
+        if use_full_pass:
+            np.minimum(nearest_sq, _squared_distances_to(points, centre), out=nearest_sq)
+        else:
+            # inflate the ball a little so rounding inside the tree never drops a point that changes
+            ball = np.asarray(tree.query_ball_point(centre, math.sqrt(max_sq) * (1 + 1e-9)), dtype=np.int64)
+            nearest_sq[ball] = np.minimum(nearest_sq[ball], _squared_distances_to(points[ball], centre))
+        # chosen points get -1 (not 0) so duplicates of them can never bring an index back
+        nearest_sq[current] = -1.0
+        current = int(np.argmax(nearest_sq))
+        max_sq = float(nearest_sq[current])
+        if use_full_pass and step % 8 == 7:
+            # switch to ball updates once the next ball holds fewer than N/16 points
+            ball_size = tree.query_ball_point(points[current], math.sqrt(max_sq) * (1 + 1e-9), return_length=True)
+            use_full_pass = ball_size > n // 16
+    return chosen

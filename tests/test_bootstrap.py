@@ -1,0 +1,249 @@
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bufferx import bootstrap
+from bufferx.bootstrap import (
+    CloudShape,
+    analyse_shape,
+    choose_mode,
+    estimate_radii,
+    radius_cap,
+    run_bootstrap,
+    voxel_size_from_shape,
+)
+from bufferx.config import BootstrapConfig
+from bufferx.errors import ConfigError, PointCloudError
+from bufferx.geometry import random_rotation
+from bufferx.sampling import farthest_point_sampling
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+def grid(nx: int, ny: int, zs, spacing: float = 0.1) -> np.ndarray:
+    x, y, z = np.meshgrid(np.arange(nx) * spacing, np.arange(ny) * spacing, np.asarray(zs), indexing="ij")
+    return np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+
+
+def make_shape(num_points: int, sphericity: float, abs_cos: float) -> CloudShape:
+    v3 = np.array([math.sqrt(1 - abs_cos**2), 0.0, abs_cos])
+    return CloudShape(num_points, np.array([1.0, 0.5, sphericity]), v3, sphericity, 1.0, abs_cos, 10.0)
+
+
+# --- shape and voxel size ---------------------------------------------------------------
+def test_flat_grid_is_disc_like_with_known_extent():
+    points = grid(41, 41, [0.0, 0.02])  # 4 m x 4 m, 2 cm thick
+    shape = analyse_shape(points, 1.0, np.random.default_rng(0))
+    # var_z = 0.01^2, var_x = var_y = (41^2 - 1) / 12 * 0.1^2 = 1.4
+    assert shape.sphericity == pytest.approx(1e-4 / 1.4, rel=1e-9)
+    assert shape.extent_v3 == pytest.approx(0.02, abs=1e-12)
+    assert shape.abs_cos_v3_z == pytest.approx(1.0, abs=1e-12)
+    assert shape.num_points == len(points)
+    assert shape.bounding_box_diagonal == pytest.approx(math.sqrt(4**2 + 4**2 + 0.02**2))
+    assert voxel_size_from_shape(shape, BootstrapConfig()) == pytest.approx(0.010 * math.sqrt(0.02), rel=1e-9)
+
+
+def test_box_grid_is_spheric():
+    points = grid(41, 21, np.arange(11) * 0.1)  # 4 x 2 x 1 m lattice
+    shape = analyse_shape(points, 1.0, np.random.default_rng(0))
+    # var_z = (11^2 - 1) / 12 * 0.01 = 0.1, var_x = 1.4 -> sphericity 1/14 > 0.05
+    assert shape.sphericity == pytest.approx(0.1 / 1.4, rel=1e-9)
+    assert shape.extent_v3 == pytest.approx(1.0, abs=1e-12)
+    assert voxel_size_from_shape(shape, BootstrapConfig()) == pytest.approx(0.015, rel=1e-9)
+
+
+def test_voxel_floor_and_tilted_disc():
+    points = grid(41, 41, [0.0, 0.001])
+    R = random_rotation(np.random.default_rng(4))
+    shape = analyse_shape(points @ R.T, 1.0, np.random.default_rng(0))
+    assert shape.extent_v3 == pytest.approx(0.001, abs=1e-9)
+    assert shape.abs_cos_v3_z == pytest.approx(abs(R[2, 2]), abs=1e-9)  # the normal is R e_z
+    assert voxel_size_from_shape(shape, BootstrapConfig()) == 0.001  # 0.01 * sqrt(0.001) < floor
+
+
+def test_extent_uses_all_points_not_the_sample():
+    points = np.vstack([grid(60, 60, [0.0, 0.02]), [[3.0, 3.0, 5.0]]])
+    rng = np.random.default_rng(0)
+    shape = analyse_shape(points, 0.1, rng)
+    assert shape.sphericity < 0.05 and shape.abs_cos_v3_z > 0.999
+    assert shape.extent_v3 == pytest.approx(5.0, abs=0.02)
+
+
+def test_shape_of_degenerate_clouds_is_refused():
+    with pytest.raises(PointCloudError, match="at least 3"):
+        analyse_shape(np.zeros((2, 3)), 0.1, np.random.default_rng(0))
+    with pytest.raises(PointCloudError, match="coincide"):
+        analyse_shape(np.ones((50, 3)), 0.1, np.random.default_rng(0))
+    with pytest.raises(ConfigError, match="sample_ratio"):
+        analyse_shape(np.random.default_rng(0).normal(size=(50, 3)), 0.0, np.random.default_rng(0))
+    small = analyse_shape(np.eye(3), 0.1, np.random.default_rng(0))  # 3 points: the sample is all of them
+    assert small.num_points == 3
+
+
+# --- radii -------------------------------------------------------------------------------------
+def brute_force_radii(points, shares, num_queries, seed, min_neighbours=0):
+    queries = points[farthest_point_sampling(points, num_queries, np.random.default_rng(seed))]
+    dist = np.linalg.norm(queries[:, None] - points[None], axis=2)  # (Q, N) dense, fine when small
+    pooled = np.sort(dist.ravel())
+    n, q = len(points), len(queries)
+    radii = []
+    for tau in shares:
+        needed = max(tau / 100.0 * n, 1.0 + min_neighbours)
+        # smallest pooled distance r with mean count (d <= r) >= needed
+        counts = np.searchsorted(pooled, pooled, side="right") / q
+        radii.append(pooled[np.argmax(counts >= needed - 1e-9)])
+    return radii, dist
+
+
+@pytest.mark.parametrize("budget", [None, 700])
+def test_radii_equal_brute_force(monkeypatch, budget):
+    if budget is not None:  # tiny pair budget: forces bisection and many chunks
+        monkeypatch.setattr(bootstrap, "_PAIR_BUDGET", budget)
+    points = np.random.default_rng(1).uniform(size=(600, 3)) * [1.0, 2.0, 0.3]
+    shares = (5.0, 2.0, 0.5, 37.3, 100.0)
+    got = estimate_radii(points, shares, 50, np.random.default_rng(3))
+    expected, dist = brute_force_radii(points, shares, 50, 3)
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=0)
+    for tau, r in zip(shares, got):  # the defining property: smallest r reaching the share
+        assert (dist <= r * (1 + 1e-12)).sum(axis=1).mean() >= tau / 100 * 600 - 1e-9
+        assert (dist < r * (1 - 1e-12)).sum(axis=1).mean() < tau / 100 * 600
+
+
+def test_radii_cap_and_neighbour_floor():
+    points = np.random.default_rng(2).uniform(size=(600, 3))
+    free = estimate_radii(points, (5.0, 0.5), 50, np.random.default_rng(0))
+    capped = estimate_radii(points, (5.0, 0.5), 50, np.random.default_rng(0), cap=free[1] * 1.5)
+    assert capped == (free[1] * 1.5, free[1])
+    tiny = points[:30]
+    # 0.5 % of 30 points is below the query itself: r would be 0 without the floor
+    assert estimate_radii(tiny, (0.5,), 10, np.random.default_rng(0)) == (0.0,)
+    floored = estimate_radii(tiny, (0.5,), 10, np.random.default_rng(0), min_neighbours=1)
+    expected, _ = brute_force_radii(tiny, (0.5,), 10, 0, min_neighbours=1)
+    assert floored[0] == pytest.approx(expected[0], rel=1e-12)
+
+
+def test_radii_reject_bad_shares():
+    points = np.random.default_rng(0).uniform(size=(100, 3))
+    with pytest.raises(ConfigError, match="share"):
+        estimate_radii(points, (0.0,), 10, np.random.default_rng(0))
+    with pytest.raises(ConfigError, match="radius_queries"):
+        estimate_radii(points, (5.0,), 0, np.random.default_rng(0))
+
+
+def test_radius_cap_rules():
+    cfg = BootstrapConfig()
+    assert radius_cap(replace(cfg, radius_cap_rule="absolute"), 0.02) == 5.0
+    assert radius_cap(replace(cfg, radius_cap_rule="voxel", radius_cap_voxels=200.0), 0.02) == pytest.approx(4.0)
+    assert radius_cap(replace(cfg, radius_cap_rule="none"), 0.02) is None
+
+
+# --- mode ---------------------------------------------------------------------------------------
+def test_mode_rule_both():
+    cfg = BootstrapConfig()
+    level_disc = make_shape(1000, 0.01, 0.99)
+    tilted_disc = make_shape(2000, 0.01, 0.75)
+    spheric = make_shape(1000, 0.10, 0.99)
+    assert choose_mode(level_disc, level_disc, cfg) == "gravity"
+    assert choose_mode(level_disc, tilted_disc, cfg) == "lrf"
+    assert choose_mode(spheric, level_disc, cfg) == "lrf"
+    assert choose_mode(make_shape(10, 0.05, 0.99), level_disc, cfg) == "lrf"  # strict <
+    assert choose_mode(make_shape(10, 0.01, 0.98), level_disc, cfg) == "lrf"  # strict >
+
+
+def test_mode_rule_reference_cloud_and_pins():
+    cfg = BootstrapConfig(gravity_rule="reference_cloud")
+    level_big = make_shape(5000, 0.01, 0.99)
+    tilted_small = make_shape(1000, 0.01, 0.70)
+    assert choose_mode(tilted_small, level_big, cfg) == "gravity"  # looks at the bigger target only
+    assert choose_mode(level_big, tilted_small, cfg) == "gravity"  # bigger source
+    assert choose_mode(make_shape(1000, 0.01, 0.99), make_shape(1000, 0.01, 0.7), cfg) == "lrf"  # tie: target
+    assert choose_mode(make_shape(1000, 0.01, 0.7), make_shape(1000, 0.01, 0.99), cfg) == "gravity"
+    assert choose_mode(level_big, level_big, BootstrapConfig(gravity_aligned=False)) == "lrf"
+    spheric = make_shape(10, 0.3, 0.1)
+    assert choose_mode(spheric, spheric, BootstrapConfig(gravity_aligned=True)) == "gravity"
+
+
+# --- run_bootstrap ------------------------------------------------------------------------------
+def lidar_like(seed: int, n: int) -> np.ndarray:
+    """Ground plane plus a few vertical walls: disc-like and level."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-5, 5, size=(n, 2)), rng.normal(0, 0.02, n)]
+    walls = np.c_[rng.uniform(-5, 5, n // 10), np.full(n // 10, 4.0), rng.uniform(0, 1.0, n // 10)]
+    return np.vstack([ground, walls])
+
+
+def test_run_bootstrap_estimates_everything():
+    source, target = lidar_like(0, 6000), lidar_like(1, 5000)
+    cfg = BootstrapConfig(radius_queries=200)
+    est = run_bootstrap(source, target, cfg, np.random.default_rng(0))
+    assert est.reference == "source" and est.mode == "gravity"
+    assert est.voxel_size == pytest.approx(voxel_size_from_shape(est.shapes["source"], cfg))
+    assert list(est.radii) == ["global", "middle", "local"]
+    assert est.radii["global"] > est.radii["middle"] > est.radii["local"] > 0
+    assert est.estimated == {"voxel_size": True, "radii": True, "mode": True}
+    dense = est.source_down if est.density_reference == "source" else est.target_down
+    assert len(dense) == max(len(est.source_down), len(est.target_down))
+    expected = estimate_radii(dense, cfg.scale_shares_percent, 200, _rng_after_shapes(source, target, cfg))
+    assert tuple(est.radii.values()) == pytest.approx(expected, rel=1e-12)
+    assert est.radius_cap == pytest.approx(200 * est.voxel_size)
+    assert est.warnings == ()
+
+
+def _rng_after_shapes(source, target, cfg):
+    rng = np.random.default_rng(0)
+    analyse_shape(source, cfg.sample_ratio, rng)
+    analyse_shape(target, cfg.sample_ratio, rng)
+    return rng
+
+
+def test_run_bootstrap_pins_and_reference_ties():
+    cloud = lidar_like(2, 3000)
+    cfg = BootstrapConfig(voxel_size=0.5, radii=(3.0, 2.0, 1.0), gravity_aligned=False)
+    est = run_bootstrap(cloud, cloud[::-1].copy(), cfg, np.random.default_rng(0))
+    assert est.reference == "target"  # tie
+    assert est.voxel_size == 0.5 and est.radii == {"global": 3.0, "middle": 2.0, "local": 1.0}
+    assert est.mode == "lrf"
+    assert est.estimated == {"voxel_size": False, "radii": False, "mode": False}
+    np.testing.assert_allclose(est.source_down, est.target_down, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"voxel_size": -1.0}, "bootstrap.voxel_size"),
+        ({"voxel_size": float("nan")}, "bootstrap.voxel_size"),
+        ({"radii": (1.0, 0.0, 1.0)}, r"bootstrap.radii\[1\]"),
+        ({"radii": (1.0, float("inf"), 1.0)}, r"bootstrap.radii\[1\]"),
+    ],
+)
+def test_run_bootstrap_rejects_bad_pins(changes, message):
+    cloud = lidar_like(0, 500)
+    with pytest.raises(ConfigError, match=message):
+        run_bootstrap(cloud, cloud, replace(BootstrapConfig(), **changes), np.random.default_rng(0))
+
+
+def test_run_bootstrap_warnings_units_and_cap():
+    cloud = lidar_like(3, 2000)
+    cfg = BootstrapConfig(radius_queries=100, radius_cap_rule="absolute", radius_cap=1.0)
+    huge = run_bootstrap(cloud * 1500.0, cloud * 1500.0, cfg, np.random.default_rng(0))  # spans ~20 km
+    assert any("spans" in w and "metres" in w for w in huge.warnings)
+    assert all(r == 1.0 for r in huge.radii.values())
+    assert sum("capped at 1" in w for w in huge.warnings) == 3
+    tiny = run_bootstrap(cloud * 1e-5, cloud * 1e-5, BootstrapConfig(radius_queries=100), np.random.default_rng(0))
+    assert any("spans" in w for w in tiny.warnings)
+
+
+def test_run_bootstrap_on_bunny_scans():
+    ply = DATA / "clouds" / "stanford_bunny_scans"
+    if not (ply / "bun000.ply").exists():
+        pytest.skip("shared data not present")
+    o3d = pytest.importorskip("open3d")
+    source = np.asarray(o3d.io.read_point_cloud(str(ply / "bun000.ply")).points, dtype=np.float64)
+    target = np.asarray(o3d.io.read_point_cloud(str(ply / "bun045.ply")).points, dtype=np.float64)
+    est = run_bootstrap(source, target, BootstrapConfig(radius_queries=500), np.random.default_rng(0))
+    assert 0.004 <= est.voxel_size <= 0.005  # ALGORITHM 1.1 measured range
+    assert est.mode == "lrf"
+    assert all(0.05 < s.sphericity for s in est.shapes.values())
