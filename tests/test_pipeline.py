@@ -1,0 +1,129 @@
+"""End-to-end pipeline tests that do not depend on trained weights.
+
+A ground-truth oracle replaces the two networks: its descriptors are keypoint
+positions mapped by the true pose (so mutual matching finds true correspondences)
+and its equivariant maps are phase-shifted patterns whose circular correlation
+gives the true yaw between the two local frames. Everything else — input
+hygiene, bootstrap, keypoints, patches and local frames, hypotheses, consensus,
+solver, offset bookkeeping, result — is the real pipeline.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bufferx import BufferXConfig
+from bufferx.geometry import invert_transform, transform_errors, transform_points
+from bufferx.pipeline import BufferX, CorrelationYaw, PatchBatch
+
+
+class GroundTruthOracle:
+    """PatchEncoder that knows T_target_source in the pipeline's working frame."""
+
+    def __init__(self, T_target_source: np.ndarray, offset: np.ndarray):
+        # working frame = original frame minus the target centroid (InputConfig.subtract_offset)
+        R = T_target_source[:3, :3]
+        self.R = R
+        self.t_work = T_target_source[:3, 3] + R @ offset - offset
+        self.calls = 0
+
+    def encode(self, batch: PatchBatch):
+        self.calls += 1
+        if batch.role == "source":
+            positions = batch.keypoints @ self.R.T + self.t_work
+            heading_vector = batch.frames @ (self.R.T @ np.array([1.0, 0.0, 0.0]))
+        else:
+            positions = batch.keypoints
+            heading_vector = batch.frames @ np.array([1.0, 0.0, 0.0])
+        heading_bins = np.arctan2(heading_vector[:, 1], heading_vector[:, 0]) / (2 * np.pi / 20)
+        j = np.arange(20)
+        channel_phase = np.linspace(0, np.pi, 32, endpoint=False)
+        # f_c(j - heading): tgt[j] = src[j - n] exactly when n = heading_t - heading_s
+        pattern = np.cos(2 * np.pi * (j[None, None, :] - heading_bins[:, None, None]) / 20 + channel_phase[None, :, None])
+        eqv = np.repeat(pattern[:, :, None, :], 7, axis=2)
+        eqv /= np.linalg.norm(eqv, axis=1, keepdims=True)
+        return positions.astype(np.float32), torch.from_numpy(eqv).float()
+
+
+def _oracle_pipeline(pair, config: BufferXConfig) -> BufferX:
+    offset = pair.target.mean(axis=0)
+    return BufferX(config, encoder=GroundTruthOracle(pair.T_target_source, offset), yaw=CorrelationYaw())
+
+
+@pytest.fixture(scope="module")
+def small_config():
+    return BufferXConfig().replace(keypoints={"num_keypoints": 300})
+
+
+@pytest.mark.parametrize("kind, expected_mode", [("object", "lrf"), ("outdoor_lidar", "gravity")])
+def test_stages_fit_together_with_ground_truth_oracle(kind, expected_mode, small_config):
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind=kind)
+    pipeline = _oracle_pipeline(pair, small_config)
+    result = pipeline.register(pair.source, pair.target, seed=0)
+    rte, rre = transform_errors(result.T_target_source, pair.T_target_source)
+    scale = np.linalg.norm(np.ptp(pair.target, axis=0))
+    assert result.mode == expected_mode
+    assert result.scales_used == ("global", "middle", "local")
+    assert pipeline._encoder.calls == 6  # two clouds x three scales
+    assert rre < 2.0, (rre, result)
+    assert rte < 0.02 * scale, (rte, scale)
+    assert result.success and result.num_inliers >= 10
+    assert result.num_correspondences > result.num_inliers > 0
+    for stage in ("input", "bootstrap", "keypoints", "patches", "descriptor", "matching", "yaw", "consensus", "solver", "total"):
+        assert stage in result.timings
+
+
+def test_far_from_origin_offset_is_undone(small_config):
+    """A UTM-like offset on both clouds gives the same relative motion (offset bookkeeping)."""
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind="object")
+    shift = np.array([4.5e6, 5.3e6, 120.0])
+    source, target = pair.source + shift, pair.target + shift
+    # the pose between the shifted frames: x_t + s = R (x_s + s) + t' => t' = t + s - R s
+    T = pair.T_target_source.copy()
+    T[:3, 3] = T[:3, 3] + shift - T[:3, :3] @ shift
+    shifted = type(pair)(source, target, T, pair.domain, pair.overlap, pair.meta)
+    result = _oracle_pipeline(shifted, small_config).register(source, target, seed=0)
+    centred = _oracle_pipeline(pair, small_config).register(pair.source, pair.target, seed=0)
+    # translations are ~1e6 here, so compare what the transforms do to the source points
+    moved_shifted = transform_points(result.T_target_source, source) - shift
+    moved_centred = transform_points(centred.T_target_source, pair.source)
+    assert np.abs(moved_shifted - moved_centred).max() < 0.05
+    _, rre = transform_errors(result.T_target_source, centred.T_target_source)
+    assert rre < 1.0
+
+
+def test_lite_early_exit_stops_after_one_scale(small_config):
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind="object")
+    config = small_config.replace(solver={"name": "kiss"}, early_exit={"enabled": True, "first_scale": "middle", "min_inliers": 10})
+    result = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
+    assert result.scales_used == ("middle",)
+    assert result.solver == "kiss"
+    rte, rre = transform_errors(result.T_target_source, pair.T_target_source)
+    assert rre < 2.0
+
+
+def test_same_seed_same_transform(small_config):
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind="object")
+    a = _oracle_pipeline(pair, small_config).register(pair.source, pair.target, seed=7)
+    b = _oracle_pipeline(pair, small_config).register(pair.source, pair.target, seed=7)
+    np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
+
+
+def test_nan_rows_dropped_with_warning(small_config):
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind="object")
+    source = pair.source.copy()
+    source[:5] = np.nan
+    result = _oracle_pipeline(pair, small_config).register(source, pair.target, seed=0)
+    assert any("dropped 5 of" in w for w in result.warnings)
+    assert np.all(np.isfinite(result.T_target_source))
