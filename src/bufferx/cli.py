@@ -120,6 +120,47 @@ def inspect(
         _stderr_console().print(f"[yellow]warning:[/yellow] {warning}")
 
 
+@app.command()
+def demo(
+    plot: Path = typer.Option(Path("bufferx_demo.png"), "--plot", help="before/after picture to write"),
+    preset: str = typer.Option("default", "--preset", help="default or lite"),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """Register the simulated pair shipped with the package, print the result, write a before/after PNG."""
+    from .demo import run_demo
+
+    run_demo(plot, preset=preset, seed=seed)
+
+
+@app.command()
+def synth(
+    out: Path = typer.Option(..., "--out", help="folder for clouds/ and pairs.csv (the ../shared/data format)"),
+    n: int = typer.Option(12, "--n", help="number of pairs"),
+    seed: int = typer.Option(0, "--seed"),
+    kinds: Optional[str] = typer.Option(None, "--kinds", help="comma-separated pair kinds (default: all)"),
+) -> None:
+    """Write simulated scan pairs with exact ground truth (T_target_source) as pairs.csv + clouds."""
+    from .synth.pairs import write_pairs
+
+    csv_path = write_pairs(out, n, seed=seed, kinds=kinds.split(",") if kinds else None, progress=True)
+    _stderr_console().print(f"wrote {csv_path}")
+
+
+def _register_layered_commands() -> None:
+    """Training and benchmark sit on top of the library; their heavy imports stay inside the commands."""
+    from .training.command import train_command
+
+    app.command("train")(train_command)
+    try:
+        from .bench.command import benchmark_command
+    except ImportError:  # pragma: no cover - the harness is part of the package; this guards partial installs
+        return
+    app.command("benchmark")(benchmark_command)
+
+
+_register_layered_commands()
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     """Console entry point: user errors become one line on stderr and exit code 2."""
     try:

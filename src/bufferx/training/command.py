@@ -1,0 +1,100 @@
+"""``bufferx train``: simulate pairs, cache binned patches, train both stages, export weights."""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def _build_part(part: int, parts: int, cache: str, seed: int, num_pairs: int, threads: int) -> int:
+    """One cache-building process: pairs part, part + parts, ... into cache/part_<k>."""
+    import torch
+
+    torch.set_num_threads(threads)
+    from .data import build_cache, synthetic_pair
+
+    shards = build_cache(
+        Path(cache) / f"part_{part}",
+        functools.partial(synthetic_pair, seed),
+        range(part, num_pairs, parts),
+        seed=seed,
+    )
+    return len(shards)
+
+
+def build_synthetic_cache(cache: Path, seed: int, num_pairs: int, workers: int, log=print) -> list[Path]:
+    """Cache the samples of ``num_pairs`` simulated pairs with ``workers`` processes (resumable)."""
+    started = time.monotonic()
+    if workers <= 1:
+        _build_part(0, 1, str(cache), seed, num_pairs, 1)
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(_build_part, range(workers), [workers] * workers, [str(cache)] * workers,
+                          [seed] * workers, [num_pairs] * workers, [1] * workers))
+    shards = sorted(Path(cache).glob("part_*/shard_*.pt"))
+    log(f"cache: {len(shards)} shards in {cache} ({time.monotonic() - started:.0f} s this run)")
+    return shards
+
+
+def train_command(
+    out: Path = typer.Option(Path("weights.pt"), "--out", help="where to write the trained weights"),
+    data: str = typer.Option("synthetic", "--data", help="synthetic (default), or a cache folder of shards"),
+    workdir: Path = typer.Option(Path("runs/train"), "--workdir", help="cache, checkpoints and logs"),
+    pairs: int = typer.Option(400, "--pairs", help="simulated pairs to cut samples from"),
+    steps_descriptor: int = typer.Option(4000, "--steps-descriptor"),
+    steps_yaw: int = typer.Option(1500, "--steps-yaw"),
+    batch_size: int = typer.Option(64, "--batch-size"),
+    lr_halve_every: int = typer.Option(2500, "--lr-halve-every", help="steps between learning-rate halvings"),
+    workers: int = typer.Option(2, "--workers", help="processes that simulate pairs"),
+    seed: int = typer.Option(0, "--seed"),
+    device: str = typer.Option("auto", "--device", help="auto uses CUDA when present"),
+    bf16: bool = typer.Option(False, "--bf16/--no-bf16", help="bf16 autocast on CPU"),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop (with a checkpoint) after this long"),
+    resume: bool = typer.Option(True, "--resume/--restart", help="continue from the checkpoint in --workdir"),
+) -> None:
+    """Train Mini-SpinNet and CostNet on simulated scans (no real data) and write weights."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .trainer import TrainConfig, Trainer
+
+    console = Console(stderr=True)
+    workdir.mkdir(parents=True, exist_ok=True)
+    if data == "synthetic":
+        shards = build_synthetic_cache(workdir / "cache", seed, pairs, workers, log=console.print)
+    else:
+        shards = sorted(Path(data).glob("**/shard_*.pt"))
+    if not shards:
+        from ..errors import BufferXError
+
+        raise BufferXError(f"no training shards found for --data {data}")
+    config = TrainConfig(steps_descriptor=steps_descriptor, steps_yaw=steps_yaw, batch_size=batch_size, lr_halve_every=lr_halve_every,
+                         device=device, bf16=bf16, seed=seed)
+    trainer = Trainer(shards, workdir, config, log=console.print)
+    console.print(f"training on {len(trainer.train_idx)} samples (validation {len(trainer.val_idx)}) on {trainer.device}")
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TextColumn("{task.fields[figures]}"), TimeElapsedColumn(), console=console) as bar:
+        tasks = {
+            "descriptor": bar.add_task("descriptor", total=steps_descriptor, figures=""),
+            "yaw": bar.add_task("yaw", total=steps_yaw, figures=""),
+        }
+
+        def report(stage: str, step: int, total: int, figures: dict) -> None:
+            keys = ("loss", "match_acc", "eqv_acc", "yaw_within_1bin", "val_match_acc", "val_yaw_within_1bin")
+            text = " ".join(f"{k} {figures[k]:.3f}" for k in keys if k in figures)
+            bar.update(tasks[stage], completed=step, figures=text)
+
+        state = trainer.run(resume=resume, progress=report, max_minutes=max_minutes)
+    (workdir / "history.json").write_text(json.dumps(state.history, indent=1))
+    finished = state.stage == "yaw" and state.step >= steps_yaw
+    if finished:
+        trainer.export(out, {"data": data, "pairs": pairs, "seed": seed, "samples": len(trainer.train_idx)})
+        console.print(f"wrote {out}")
+    else:
+        console.print(f"not finished (stage {state.stage}, step {state.step}); rerun the same command to resume")

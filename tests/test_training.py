@@ -1,0 +1,87 @@
+"""Training: labels, losses, cached samples, and a smoke run of `bufferx train` with resume."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bufferx.geometry import random_rotation, rotation_taking_to_z, rotation_z
+from bufferx.training.data import ScanPair, extract_samples, yaw_label
+from bufferx.training.losses import batch_hard_contrastive, circular_bin_error, equivariance_cross_entropy, yaw_huber
+
+
+def test_yaw_label_recovers_the_in_plane_rotation():
+    rng = np.random.default_rng(0)
+    A_p = np.stack([random_rotation(rng) for _ in range(5)])
+    theta = np.radians([0.0, 18.0, 90.0, 200.0, 359.0])
+    # choose R so that A_q R A_p^T = Rz(theta) with an arbitrary A_q
+    A_q = np.stack([random_rotation(rng) for _ in range(5)])
+    for k in range(5):
+        R = A_q[k].T @ rotation_z(theta[k]) @ A_p[k]
+        label = yaw_label(A_p[k : k + 1], A_q[k : k + 1], R)
+        assert label[0] == pytest.approx(np.degrees(theta[k]) / 18.0, abs=1e-9)
+
+
+def test_contrastive_loss_is_zero_for_separated_perfect_matches():
+    desc = torch.eye(8)  # distinct unit vectors: positives at 0, negatives at sqrt(2) > 1.4
+    keypoints = torch.arange(8.0)[:, None].repeat(1, 3) * 10
+    loss, accuracy = batch_hard_contrastive(desc, desc, keypoints, torch.full((8,), 1.0))
+    assert float(loss) == pytest.approx(0.0, abs=1e-6)
+    assert float(accuracy) == 1.0
+    # swapping two targets makes those two rows wrong
+    swapped = desc[[1, 0, 2, 3, 4, 5, 6, 7]]
+    loss, accuracy = batch_hard_contrastive(desc, swapped, keypoints, torch.full((8,), 1.0))
+    assert float(loss) > 0.5 and float(accuracy) == pytest.approx(6 / 8)
+
+
+def test_equivariance_loss_prefers_the_labelled_shift():
+    eqv = torch.nn.functional.normalize(torch.randn(6, 32, 7, 20), dim=1)
+    shifts = torch.tensor([0, 3, 7, 10, 15, 19])
+    rolled = torch.stack([torch.roll(m, int(k), dims=-1) for m, k in zip(eqv, shifts)])
+    right, acc_right = equivariance_cross_entropy(eqv, rolled, shifts.float())
+    wrong, acc_wrong = equivariance_cross_entropy(eqv, rolled, (shifts.float() + 5) % 20)
+    assert float(acc_right) == 1.0 and float(acc_wrong) == 0.0
+    assert float(right) < float(wrong)
+
+
+def test_circular_error_and_huber_wrap_around():
+    assert float(circular_bin_error(torch.tensor(19.5), torch.tensor(0.5))) == pytest.approx(-1.0)
+    scores = torch.full((1, 20), -30.0)
+    scores[0, 0] = 30.0
+    loss, err = yaw_huber(scores, torch.tensor([19.9]))
+    assert float(err) == pytest.approx(0.1, abs=1e-3) and float(loss) < 0.01
+
+
+@pytest.mark.parametrize("kind", ["object", "outdoor_lidar"])
+def test_samples_from_a_simulated_pair(kind):
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(1, kind=kind)
+    sample = extract_samples(ScanPair(pair.source, pair.target, pair.T_target_source), np.random.default_rng(0))
+    assert sample is not None
+    k = len(sample["yaw"])
+    assert 8 <= k <= 96
+    assert sample["source"].shape == (k, 3, 420, 10) and sample["source"].dtype == torch.float16
+    assert torch.all((sample["yaw"] >= 0) & (sample["yaw"] < 20))
+    assert bool(sample["gravity"][0]) == (kind == "outdoor_lidar")
+    # binned values are normalised coordinates inside the unit ball
+    assert float(sample["source"].float().norm(dim=1).max()) <= 1.0 + 1e-3
+
+
+def test_train_command_smoke_run_writes_loadable_weights_and_resumes(tmp_path):
+    from bufferx.cli import main
+    from bufferx.nn.weights import load_networks
+
+    out = tmp_path / "w.pt"
+    args = ["train", "--out", str(out), "--workdir", str(tmp_path / "run"), "--pairs", "2", "--steps-descriptor", "3",
+            "--steps-yaw", "2", "--batch-size", "8", "--workers", "1", "--device", "cpu"]
+    assert main(args) == 0
+    networks = load_networks(out, device="cpu")
+    assert networks.trained
+    first = out.read_bytes()
+    # a second run resumes from the finished checkpoint: no more steps, same weights
+    assert main(args) == 0
+    reloaded = load_networks(out, device="cpu")
+    for a, b in zip(networks.spinnet.state_dict().values(), reloaded.spinnet.state_dict().values()):
+        assert torch.equal(a, b)
+    assert len(first) > 1_000_000
