@@ -177,6 +177,11 @@ class BufferX:
         self._device_name = "cpu"
 
     # ---- networks, loaded once and reused across calls ---------------------
+    def load(self) -> "BufferX":
+        """Load the networks now (otherwise the first ``register`` does); returns self."""
+        self._models()
+        return self
+
     def _models(self) -> tuple[PatchEncoder, YawEstimator]:
         net_cfg = self.config.network
         if self._encoder is None or (self._yaw is None and net_cfg.yaw_method == "costnet"):

@@ -1,0 +1,562 @@
+"""The benchmark loop: every (pair, method) task runs through ``run_task`` with one timer.
+
+``run_task`` loads both clouds, then times only the method call with
+``time.perf_counter``, and scores the estimate against the ground truth. Tasks run
+in spawned worker processes (``--workers N``; one single-process
+``ProcessPoolExecutor`` per worker so that a task past ``--timeout`` can be
+abandoned by killing its process), on a Ray cluster (``--ray ADDRESS``), or in
+this process (``workers=0``: no timeout, for debugging).
+
+The results folder holds ``config.json`` (the resolved run configuration),
+``results.csv`` (one row per task, appended and flushed as tasks finish, rewritten
+atomically at the end), ``details.jsonl`` (per task: the estimate, voxel size,
+RMSE-recall error, the method's extras), ``summary.json``, ``summary.md`` and
+PNG plots. A rerun with the same folder skips the (case_id, method) rows already
+in the CSV.
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import importlib
+import io
+import json
+import math
+import os
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+from ..errors import BufferXError, ConfigError, require
+from .datasets import Pair, load_cloud
+from .methods import PEER_VOXEL_BY_DOMAIN, Method, get_method, method_names, resolve_peer_voxel
+
+__all__ = [
+    "CSV_COLUMNS",
+    "BenchmarkOutcome",
+    "Task",
+    "TaskResult",
+    "read_results_csv",
+    "run_benchmark",
+    "run_task",
+]
+
+CSV_COLUMNS = ("case_id", "domain", "method", "success", "rte", "rre", "seconds", "num_inliers", "error")
+THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+# Settings that make two runs' rows incomparable: a resumed run must match them.
+RESUME_KEYS = ("dataset", "seed", "peer_voxel")
+# Meta fields of a pair copied into its details record (the RMSE recall needs scene, i, j).
+DETAIL_META_KEYS = ("scene", "i", "j", "sequence", "source_frame", "target_frame", "gt_kind")
+WORKER_STARTUP_TIMEOUT = 300.0
+MAX_ERROR_CHARS = 500  # one CSV cell; Ray errors carry whole tracebacks
+
+
+@dataclass(frozen=True)
+class Task:
+    """One method on one pair, with the run's seed and peer voxel override."""
+
+    pair: Pair
+    method: str
+    seed: int
+    peer_voxel: float | None = None
+    plugins: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    """A CSV row (strings, ``CSV_COLUMNS``) and the task's details record."""
+
+    row: dict[str, str]
+    detail: dict[str, Any]
+
+
+@dataclass
+class BenchmarkOutcome:
+    out_dir: Path
+    rows: list[dict[str, str]]
+    summary: dict[str, Any]
+    skipped: dict[str, str]
+    ran: int
+    files: dict[str, Path] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- #
+# the task body (runs in a worker)
+# --------------------------------------------------------------------------- #
+_WORKER_METHODS: dict[str, Method] = {}
+
+
+def _import_plugins(plugins: Iterable[str]) -> None:
+    """Modules that register extra datasets / methods (imported in every worker too)."""
+    for module in plugins:
+        importlib.import_module(module)
+
+
+def _prepared_method(name: str) -> Method:
+    if name not in _WORKER_METHODS:
+        method = get_method(name)
+        method.prepare()
+        _WORKER_METHODS[name] = method
+    return _WORKER_METHODS[name]
+
+
+def _base_detail(task: Task) -> dict[str, Any]:
+    pair = task.pair
+    detail = {"case_id": pair.case_id, "domain": pair.domain, "method": task.method, "seed": task.seed,
+              "thresholds": list(pair.thresholds), "has_gt": pair.T_target_source_gt is not None}
+    detail.update({k: pair.meta[k] for k in DETAIL_META_KEYS if k in pair.meta})
+    if pair.meta.get("info") is not None:
+        detail["rmse_p"] = None  # a pair of the RMSE recall; stays None unless an estimate is scored
+    return detail
+
+
+def failed_result(task: Task, error: str) -> TaskResult:
+    """The record of a task that crashed, timed out or lost its worker: a failure when GT exists."""
+    pair = task.pair
+    row = {"case_id": pair.case_id, "domain": pair.domain, "method": task.method,
+           "success": "0" if pair.T_target_source_gt is not None else "", "rte": "", "rre": "",
+           "seconds": "", "num_inliers": "", "error": " ".join(str(error).split())[:MAX_ERROR_CHARS]}
+    return TaskResult(row, {**_base_detail(task), "error": row["error"]})
+
+
+def _checked_transform(T: Any) -> "np.ndarray":
+    import numpy as np
+
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"the method returned no finite 4x4 transform (shape {T.shape})")
+    return T
+
+
+def scored_result(task: Task, output, seconds: float, voxel: float | None, voxel_from: str | None) -> TaskResult:
+    """Score a method's output against the pair's ground truth -> CSV row + details."""
+    from .metrics import is_success, registration_errors, rmse_error
+
+    pair = task.pair
+    T = _checked_transform(output.T_target_source)
+    detail = {**_base_detail(task), "T_target_source": T.tolist(), "seconds": seconds,
+              "voxel_size": voxel, "voxel_from": voxel_from, "extra": _jsonable(output.extra)}
+    row = {"case_id": pair.case_id, "domain": pair.domain, "method": task.method, "success": "",
+           "rte": "", "rre": "", "seconds": f"{seconds:.6f}",
+           "num_inliers": "" if output.num_inliers is None else str(int(output.num_inliers)), "error": ""}
+    if pair.T_target_source_gt is not None:
+        rte, rre = registration_errors(T, pair.T_target_source_gt)
+        row.update(success="1" if is_success(rte, rre, pair.thresholds) else "0", rte=f"{rte:.6g}", rre=f"{rre:.6g}")
+        if pair.meta.get("info") is not None:
+            detail["rmse_p"] = rmse_error(T, pair.T_target_source_gt, pair.meta["info"])
+    return TaskResult(row, detail)
+
+
+def run_task(task: Task) -> TaskResult:
+    """Load the clouds, time the method call alone, score it. Never raises for a method's failure."""
+    _import_plugins(task.plugins)
+    try:
+        method = _prepared_method(task.method)
+        source, target = load_cloud(task.pair.source), load_cloud(task.pair.target)
+        voxel, voxel_from = (resolve_peer_voxel(task.pair.domain, target, task.peer_voxel)
+                             if method.uses_voxel else (None, None))
+        start = time.perf_counter()
+        output = method.run(source, target, voxel_size=voxel, seed=task.seed)
+        seconds = time.perf_counter() - start
+        return scored_result(task, output, seconds, voxel, voxel_from)
+    except (Exception, SystemExit) as exc:  # a crash is a result, never the end of the run
+        return failed_result(task, f"{type(exc).__name__}: {exc}")
+
+
+def _jsonable(value: Any) -> Any:
+    """Extras of a method as plain JSON values (numpy scalars/arrays become numbers/lists)."""
+    try:
+        return json.loads(json.dumps(value, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    except (TypeError, ValueError):
+        return str(value)
+
+
+# --------------------------------------------------------------------------- #
+# worker processes
+# --------------------------------------------------------------------------- #
+def _init_worker(threads: int, plugins: tuple[str, ...]) -> None:
+    """Worker initializer: thread limits before torch is imported, then the plug-ins."""
+    for var in THREAD_ENV_VARS:
+        os.environ[var] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+    _import_plugins(plugins)
+
+
+def _worker_ready() -> int:
+    return os.getpid()
+
+
+@contextlib.contextmanager
+def _thread_env(threads: int):
+    """Spawned children copy the parent's environment: set the thread limits while they start."""
+    saved = {var: os.environ.get(var) for var in THREAD_ENV_VARS}
+    os.environ.update({var: str(threads) for var in THREAD_ENV_VARS})
+    try:
+        yield
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+
+
+class _Slot:
+    """One worker: a single-process pool, so that a stuck task can be abandoned by killing that process."""
+
+    def __init__(self, threads: int, plugins: tuple[str, ...]) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=_init_worker, initargs=(threads, plugins))
+        self.ready = self.pool.submit(_worker_ready)
+        self.pid: int | None = None
+        self.future = None
+        self.task: Task | None = None
+        self.started = 0.0
+
+    def wait_ready(self) -> None:
+        try:
+            self.pid = self.ready.result(timeout=WORKER_STARTUP_TIMEOUT)
+        except Exception as exc:
+            self.close(kill=True)
+            raise BufferXError(f"a benchmark worker process failed to start: {type(exc).__name__}: {exc}") from None
+
+    def submit(self, task: Task) -> None:
+        self.task, self.started = task, time.monotonic()
+        self.future = self.pool.submit(run_task, task)
+
+    def close(self, kill: bool = False) -> None:
+        if kill and self.pid is not None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(self.pid, getattr(signal, "SIGKILL", signal.SIGTERM))
+        self.pool.shutdown(wait=not kill, cancel_futures=True)
+
+
+def _start_slots(count: int, threads: int, plugins: tuple[str, ...]) -> list[_Slot]:
+    slots = [_Slot(threads, plugins) for _ in range(count)]  # all start in parallel
+    for slot in slots:
+        slot.wait_ready()
+    return slots
+
+
+def _run_local(tasks: Sequence[Task], workers: int, threads: int, timeout: float,
+               plugins: tuple[str, ...], on_result: Callable[[TaskResult], None]) -> None:
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    pending = deque(tasks)
+    with _thread_env(threads):
+        # None marks a worker killed after a timeout or a crash; it is restarted when work is left
+        slots: list[_Slot | None] = list(_start_slots(min(workers, len(pending)), threads, plugins))
+        try:
+            while pending or any(s is not None and s.future is not None for s in slots):
+                for k, slot in enumerate(slots):
+                    if pending and slot is None:
+                        slot = slots[k] = _start_slots(1, threads, plugins)[0]
+                    if slot is not None and slot.future is None and pending:
+                        slot.submit(pending.popleft())
+                busy = [s for s in slots if s is not None and s.future is not None]
+                next_deadline = min(s.started + timeout for s in busy) - time.monotonic()
+                wait([s.future for s in busy], timeout=min(max(next_deadline, 0.0), 1.0),
+                     return_when=FIRST_COMPLETED)
+                for k, slot in enumerate(slots):
+                    if slot is None or slot.future is None:
+                        continue
+                    if slot.future.done():
+                        try:
+                            result = slot.future.result()
+                            slot.future = None
+                        except Exception as exc:  # the worker process died (segfault, out of memory)
+                            result = failed_result(slot.task, f"worker process died: {type(exc).__name__}: {exc}")
+                            slot.close(kill=True)
+                            slots[k] = None
+                        on_result(result)
+                    elif time.monotonic() - slot.started > timeout:
+                        slot.close(kill=True)
+                        slots[k] = None
+                        on_result(failed_result(slot.task, f"timeout: no result after {timeout:g} s"))
+        finally:
+            for slot in slots:
+                if slot is not None:
+                    slot.close(kill=slot.future is not None)
+
+
+def _ray_task(task: Task, threads: int) -> TaskResult:
+    """Body of the Ray remote function: limit threads once per Ray worker, then the common task."""
+    if not os.environ.get("BUFFERX_BENCH_WORKER"):
+        _init_worker(threads, task.plugins)
+        os.environ["BUFFERX_BENCH_WORKER"] = "1"
+    return run_task(task)
+
+
+def _run_ray(tasks: Sequence[Task], address: str, threads: int, timeout: float,
+             on_result: Callable[[TaskResult], None]) -> None:
+    ray = require("ray", "ray", "running the benchmark with --ray")
+    started_here = not ray.is_initialized()
+    if started_here:
+        try:
+            ray.init(address=None if address == "local" else address)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise ConfigError(f"--ray {address}: cannot start or reach a Ray cluster: {exc}") from None
+    try:
+        remote = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
+        capacity = max(1, int(ray.cluster_resources().get("CPU", 1) // threads))
+        pending = deque(tasks)
+        running: dict[Any, tuple[Task, float]] = {}
+        while pending or running:
+            while pending and len(running) < capacity:
+                task = pending.popleft()
+                running[remote.remote(task, threads)] = (task, time.monotonic())
+            next_deadline = min(start + timeout for _, start in running.values()) - time.monotonic()
+            ready, _ = ray.wait(list(running), num_returns=1, timeout=min(max(next_deadline, 0.0), 1.0))
+            for ref in ready:
+                task, _ = running.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except Exception as exc:  # worker died or the task was cancelled
+                    result = failed_result(task, f"ray task failed: {type(exc).__name__}: {exc}")
+                on_result(result)
+            for ref, (task, start) in list(running.items()):
+                if time.monotonic() - start > timeout:
+                    ray.cancel(ref, force=True)
+                    running.pop(ref)
+                    on_result(failed_result(task, f"timeout: no result after {timeout:g} s"))
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def _run_inline(tasks: Sequence[Task], on_result: Callable[[TaskResult], None]) -> None:
+    for task in tasks:
+        on_result(run_task(task))
+
+
+# --------------------------------------------------------------------------- #
+# results folder
+# --------------------------------------------------------------------------- #
+def read_results_csv(path: Path) -> list[dict[str, str]]:
+    """Complete rows of a results CSV (a line cut by an interrupted run is dropped)."""
+    if not path.is_file() or path.stat().st_size == 0:
+        return []
+    with path.open(newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None:
+            return []
+        if tuple(header) != CSV_COLUMNS:
+            raise ConfigError(f"{path}: not a results CSV of this harness (columns {header}, "
+                              f"expected {list(CSV_COLUMNS)}); choose another --out")
+        rows = [dict(zip(CSV_COLUMNS, r)) for r in reader if len(r) == len(CSV_COLUMNS)]
+    return [r for r in rows if r["case_id"] and r["method"]]
+
+
+def _read_details(path: Path) -> dict[tuple[str, str], dict[str, Any]]:
+    details: dict[tuple[str, str], dict[str, Any]] = {}
+    if not path.is_file():
+        return details
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+            details[(rec["case_id"], rec["method"])] = rec
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut by an interrupted run
+    return details
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with tmp.open("w", newline="") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _csv_text(rows: Iterable[dict[str, str]], header: bool) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    if header:
+        writer.writerow(CSV_COLUMNS)
+    for row in rows:
+        writer.writerow([row.get(c, "") for c in CSV_COLUMNS])
+    return buffer.getvalue()
+
+
+class _ResultsWriter:
+    """Appends each finished task to results.csv and details.jsonl, flushed and fsynced one line at a time."""
+
+    def __init__(self, csv_path: Path, details_path: Path) -> None:
+        self._csv = csv_path.open("a", newline="")
+        self._details = details_path.open("a")
+
+    def write(self, result: TaskResult) -> None:
+        for fh, text in ((self._csv, _csv_text([result.row], header=False)),
+                         (self._details, json.dumps(result.detail) + "\n")):
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    def close(self) -> None:
+        self._csv.close()
+        self._details.close()
+
+
+def _check_resumable(config_path: Path, config: dict[str, Any]) -> None:
+    if not config_path.is_file():
+        return
+    try:
+        previous = json.loads(config_path.read_text())
+    except ValueError:
+        return
+    differing = [k for k in RESUME_KEYS if k in previous and previous[k] != config[k]]
+    if differing:
+        raise ConfigError(f"{config_path.parent}: holds results of a run with other {', '.join(differing)} "
+                          f"({', '.join(f'{k}={previous[k]!r}' for k in differing)}); choose another --out")
+
+
+def _versions() -> dict[str, str | None]:
+    from importlib import metadata
+
+    out: dict[str, str | None] = {"python": sys.version.split()[0]}
+    for package in ("bufferx", "numpy", "torch", "open3d", "kiss-matcher", "ray"):
+        try:
+            out[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            out[package] = None
+    return out
+
+
+def _dataset_description(dataset: Any) -> dict[str, Any]:
+    describe = getattr(dataset, "describe", None)
+    return describe() if callable(describe) else {"name": type(dataset).__name__, "pairs": len(dataset)}
+
+
+# --------------------------------------------------------------------------- #
+# the entry point
+# --------------------------------------------------------------------------- #
+def run_benchmark(
+    dataset: Any,
+    methods: Sequence[str],
+    out_dir: str | os.PathLike,
+    *,
+    workers: int = 1,
+    ray: str | None = None,
+    timeout: float = 600.0,
+    limit: int | None = None,
+    peer_voxel: float | None = None,
+    seed: int = 0,
+    threads_per_worker: int | None = None,
+    plugins: Sequence[str] = (),
+    console: Any = None,
+) -> BenchmarkOutcome:
+    """Run ``methods`` on the first ``limit`` pairs of ``dataset`` and write the results folder.
+
+    workers: local worker processes (0 = in this process, no timeout); ray: a Ray
+    address ("auto", "ray://host:port", or "local" for a fresh local cluster) to
+    run the tasks there instead; timeout: seconds a task may take (loading its
+    clouds included) before it is recorded as a timeout; peer_voxel: voxel size for
+    every peer instead of the per-domain table; plugins: modules to import (in the
+    workers too) that register extra datasets or methods.
+    """
+    from . import report
+
+    _import_plugins(plugins)
+    plugins = tuple(plugins)
+    methods = list(dict.fromkeys(m.strip() for m in methods if m.strip()))
+    if not methods:
+        raise ConfigError("no method given; choose from " + ", ".join(method_names()))
+    if workers < 0:
+        raise ConfigError(f"--workers must be >= 0, got {workers}")
+    if not timeout > 0:
+        raise ConfigError(f"--timeout must be positive, got {timeout}")
+    if limit is not None and limit < 0:
+        raise ConfigError(f"--limit must be >= 0, got {limit}")
+    skipped = {}
+    for name in methods:
+        reason = get_method(name).unavailable_reason()  # unknown names raise ConfigError here
+        if reason:
+            skipped[name] = reason
+    runnable = [m for m in methods if m not in skipped]
+    threads = threads_per_worker or (1 if ray else max(1, (os.cpu_count() or 1) // max(workers, 1)))
+
+    count = len(dataset) if limit is None else min(limit, len(dataset))
+    pairs = [dataset[k] for k in range(count)]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"config": out / "config.json", "csv": out / "results.csv", "details": out / "details.jsonl",
+             "summary_json": out / "summary.json", "summary_md": out / "summary.md",
+             "plot_success": out / "success_by_domain.png", "plot_time": out / "time_vs_success.png"}
+
+    config = {
+        "dataset": _dataset_description(dataset),
+        "methods": methods,
+        "skipped_methods": skipped,
+        "limit": limit,
+        "pairs": count,
+        "seed": seed,
+        "peer_voxel": peer_voxel,
+        "peer_voxel_by_domain": PEER_VOXEL_BY_DOMAIN,
+        "workers": workers,
+        "threads_per_worker": threads,
+        "ray": ray,
+        "timeout_s": timeout,
+        "timeout_enforced": bool(ray) or workers > 0,
+        "timer": "time.perf_counter around the method call only; clouds loaded before",
+        "plugins": list(plugins),
+        "versions": _versions(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    config["dataset"].pop("pairs", None)  # the count depends on limit; kept in "pairs"
+    _check_resumable(paths["config"], config)
+    _atomic_write_text(paths["config"], json.dumps(config, indent=2, default=str) + "\n")
+
+    # resume: keep complete rows, clean any cut line, skip what is done
+    previous_rows = read_results_csv(paths["csv"])
+    details = _read_details(paths["details"])
+    _atomic_write_text(paths["csv"], _csv_text(previous_rows, header=True))
+    _atomic_write_text(paths["details"], "".join(json.dumps(d) + "\n" for d in details.values()))
+    done = {(r["case_id"], r["method"]) for r in previous_rows}
+    tasks = [Task(pair=p, method=m, seed=seed, peer_voxel=peer_voxel, plugins=plugins)
+             for p in pairs for m in runnable if (p.case_id, m) not in done]
+
+    rows = {(r["case_id"], r["method"]): r for r in previous_rows}
+    progress = report.Progress(len(tasks), console)
+    writer = _ResultsWriter(paths["csv"], paths["details"])
+
+    def on_result(result: TaskResult) -> None:
+        writer.write(result)
+        key = (result.row["case_id"], result.row["method"])
+        rows[key], details[key] = result.row, result.detail
+        progress.update(result.row)
+
+    try:
+        if not tasks:
+            pass
+        elif ray:
+            _run_ray(tasks, ray, threads, timeout, on_result)
+        elif workers == 0:
+            _run_inline(tasks, on_result)
+        else:
+            _run_local(tasks, workers, threads, timeout, plugins, on_result)
+    finally:
+        writer.close()
+
+    order = {p.case_id: k for k, p in enumerate(pairs)}
+    final_rows = sorted(rows.values(), key=lambda r: (order.get(r["case_id"], math.inf), r["case_id"],
+                                                       methods.index(r["method"]) if r["method"] in methods else math.inf,
+                                                       r["method"]))
+    _atomic_write_text(paths["csv"], _csv_text(final_rows, header=True))
+    final_details = [details[(r["case_id"], r["method"])] for r in final_rows if (r["case_id"], r["method"]) in details]
+    _atomic_write_text(paths["details"], "".join(json.dumps(d) + "\n" for d in final_details))
+
+    summary = report.summarize(final_rows, final_details, skipped=skipped, peer_voxel=peer_voxel)
+    report.write_outputs(summary, paths)
+    return BenchmarkOutcome(out_dir=out, rows=final_rows, summary=summary, skipped=skipped,
+                            ran=len(tasks), files=paths)
