@@ -579,6 +579,9 @@ def test_bufferx_methods_through_the_loop(tmp_path, monkeypatch):
         def __init__(self, config):
             self.config = config
 
+        def load(self):
+            return self
+
         def register(self, source, target, seed=0):
             seen.append((self.config.to_dict() == bufferx.get_preset("lite").to_dict(), seed, len(source)))
             return RegistrationResult(T_target_source=np.eye(4), success=False, num_inliers=3, inlier_ratio=0.1,
