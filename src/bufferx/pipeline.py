@@ -22,7 +22,7 @@ from .errors import ConfigError
 from .geometry import make_transform
 from .io import as_points
 from .result import RegistrationResult
-from .solvers import make_solver
+from .solvers import make_solver, solver_threshold
 from .solvers.refine import kabsch_refine
 
 
@@ -139,13 +139,8 @@ def _patch_batch(
     rng: np.random.Generator,
 ) -> PatchBatch:
     """Gather, frame and bin the patches of M keypoints -> PatchBatch."""
-    offsets = patches.gather_patches(points_down, keypoints, radius, points_per_patch, rng)
-    if mode == "lrf":
-        frames = patches.lrf_rotations(offsets, keypoints - sensor_origin)
-        offsets = patches.rotate_patches(offsets, frames)
-    else:
-        frames = np.repeat(np.eye(3)[None], len(keypoints), axis=0)
-    return PatchBatch(patches.spherical_binning(offsets), keypoints, frames, role)
+    built = patches.build_patch_tensor(points_down, keypoints, radius, points_per_patch, mode, sensor_origin, rng)
+    return PatchBatch(built.binned, keypoints, built.rotations, role)
 
 
 # --------------------------------------------------------------------------- #
@@ -351,7 +346,7 @@ class BufferX:
                 # the winning hypothesis itself is the best answer the evidence gives
                 T = make_transform(R[best], t[best])
             if cfg.solver.refine == "kabsch":
-                T, _ = kabsch_refine(T, p, q, tau=_solver_threshold(cfg, voxel), iterations=cfg.solver.refine_iterations)
+                T, _ = kabsch_refine(T, p, q, tau=solver_threshold(cfg.solver, voxel), iterations=cfg.solver.refine_iterations)
         reason = None if out.valid else f"the {solver.name} solver found no valid solution on {int(mask.sum())} consensus inliers"
         return _Outcome(T, out.num_inliers if out.valid else 0, len(p), int(mask.sum()), solver.name, out.valid, margin, reason)
 
@@ -384,13 +379,6 @@ def _judge(outcome: _Outcome, cfg: BufferXConfig) -> tuple[bool, float, str | No
     if ratio < cfg.success.min_inlier_ratio:
         return False, confidence, f"inlier ratio {ratio:.3f} below {cfg.success.min_inlier_ratio}"
     return True, confidence, None
-
-
-def _solver_threshold(cfg: BufferXConfig, voxel: float) -> float:
-    """The residual scale the chosen solver calls an inlier (also the refinement's tau)."""
-    if cfg.solver.name == "ransac":
-        return cfg.solver.ransac_distance or cfg.solver.ransac_distance_voxels * voxel
-    return cfg.solver.kiss_noise_bound_voxels * voxel
 
 
 def _scale_order(cfg: BufferXConfig) -> list[str]:

@@ -8,7 +8,14 @@ from .kiss import KissSolver
 from .ransac import RansacSolver
 from .refine import kabsch_refine
 
-__all__ = ["Solver", "SolverOutput", "RansacSolver", "KissSolver", "kabsch_refine", "make_solver"]
+__all__ = ["Solver", "SolverOutput", "RansacSolver", "KissSolver", "kabsch_refine", "make_solver", "solver_threshold"]
+
+
+def solver_threshold(cfg: SolverConfig, voxel_size: float) -> float:
+    """The residual the chosen solver calls an inlier, in cloud units (also the refinement's tau)."""
+    if cfg.name == "ransac":
+        return float(cfg.ransac_distance if cfg.ransac_distance is not None else cfg.ransac_distance_voxels * voxel_size)
+    return float(cfg.kiss_noise_bound_voxels * voxel_size)
 
 
 def make_solver(cfg: SolverConfig, voxel_size: float) -> Solver:
@@ -20,13 +27,12 @@ def make_solver(cfg: SolverConfig, voxel_size: float) -> Solver:
     if not voxel_size > 0:
         raise ConfigError(f"the solver needs a positive voxel size, got {voxel_size!r}")
     if cfg.name == "ransac":
-        distance = cfg.ransac_distance if cfg.ransac_distance is not None else cfg.ransac_distance_voxels * voxel_size
         return RansacSolver(
-            distance=float(distance),
+            distance=solver_threshold(cfg, voxel_size),
             max_iterations=int(cfg.ransac_iterations),
             confidence=float(cfg.ransac_confidence),
             edge_ratio=float(cfg.ransac_edge_ratio),
         )
     if cfg.name == "kiss":
-        return KissSolver(noise_bound=float(cfg.kiss_noise_bound_voxels * voxel_size))
+        return KissSolver(noise_bound=solver_threshold(cfg, voxel_size))
     raise ConfigError(f"solver.name {cfg.name!r} is not one of ['ransac', 'kiss']")

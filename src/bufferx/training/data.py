@@ -116,24 +116,20 @@ def extract_samples(
     scale_of_sample = rng.integers(0, len(SCALES), len(chosen))
     jitter = rng.uniform(*sample_cfg.radius_jitter, len(SCALES))
     P = sample_cfg.points_per_patch
-    src_off, tgt_off = np.zeros((len(chosen), P, 3)), np.zeros((len(chosen), P, 3))
+    binned_src = torch.zeros((len(chosen), 3, 420, 10))
+    binned_tgt = torch.zeros((len(chosen), 3, 420, 10))
     A_p, A_q = np.zeros((len(chosen), 3, 3)), np.zeros((len(chosen), 3, 3))
     for s, scale in enumerate(SCALES):
         sel = np.flatnonzero(scale_of_sample == s)
         if len(sel) == 0:
             continue
         radius = float(boot.radii[scale] * jitter[s])
-        for kp, down, off_out, frame_out in ((kp_src[sel], src_down, src_off, A_p), (kp_tgt[sel], tgt_down, tgt_off, A_q)):
-            offsets = patches.gather_patches(down, kp, radius, P, rng)
-            if mode == "lrf":
-                A = patches.lrf_rotations(offsets, kp - origin)
-                offsets = patches.rotate_patches(offsets, A)
-            else:
-                A = np.repeat(np.eye(3)[None], len(kp), axis=0)
-            off_out[sel], frame_out[sel] = offsets, A
+        for kp, down, binned, frames in ((kp_src[sel], src_down, binned_src, A_p), (kp_tgt[sel], tgt_down, binned_tgt, A_q)):
+            built = patches.build_patch_tensor(down, kp, radius, P, mode, origin, rng)
+            binned[torch.from_numpy(sel)], frames[sel] = built.binned, built.rotations
     return {
-        "source": patches.spherical_binning(src_off).half(),
-        "target": patches.spherical_binning(tgt_off).half(),
+        "source": binned_src.half(),
+        "target": binned_tgt.half(),
         "yaw": torch.from_numpy(yaw_label(A_p, A_q, R)).float(),
         "target_keypoints": torch.from_numpy(kp_tgt).float(),
         "voxel": torch.full((len(chosen),), float(boot.voxel_size)),
