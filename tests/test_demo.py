@@ -1,0 +1,30 @@
+"""`bufferx demo` and `bufferx synth` through the real entry point."""
+from __future__ import annotations
+
+import csv
+
+from bufferx.cli import main
+from bufferx.demo import demo_pair
+
+
+def test_demo_pair_is_shipped_and_simulated():
+    source, target, T, meta = demo_pair()
+    assert source.shape[1] == 3 and len(source) > 10_000 and len(target) > 10_000
+    assert T.shape == (4, 4) and meta["domain"].startswith("synthetic_")
+
+
+def test_demo_writes_a_png(tmp_path, capsys):
+    png = tmp_path / "demo.png"
+    assert main(["demo", "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out = capsys.readouterr().out
+    assert "RTE" in out and "inliers" in out
+
+
+def test_synth_command_writes_the_shared_csv_format(tmp_path):
+    assert main(["synth", "--out", str(tmp_path), "--n", "2", "--seed", "3", "--kinds", "object"]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "pairs.csv")))
+    assert len(rows) == 2
+    for row in rows:
+        assert len(row["T_target_source"].split()) == 16
+        assert (tmp_path / row["source"]).exists() and (tmp_path / row["target"]).exists()
