@@ -64,8 +64,9 @@ class NetworkConfig:
     weights: str | None = None  # None: the weights shipped in the package
     device: str = "auto"  # "auto" uses CUDA when present
     batch_size: int = 128  # smaller batches are faster on CPU (measured: 2.4 s vs 4.2 s at 512 for 1,500 patches)
-    # "costnet": the learned yaw head; "correlation" [ours]: argmax of circular cross-correlation
-    yaw_method: Literal["costnet", "correlation"] = "costnet"
+    # "costnet" (reference): the learned yaw head; "correlation" [ours]: argmax of the circular
+    # cross-correlation of the equivariant maps (within 1 bin on 63 % of validation pairs vs 33 % for CostNet)
+    yaw_method: Literal["costnet", "correlation"] = "correlation"  # measured better: docs/TRAINING.md
     # "linear": the reference expectation sum p_w w; "circular" [ours]: circular mean (no 19/0 wrap error)
     yaw_expectation: Literal["linear", "circular"] = "circular"
     num_threads: int | None = None  # None: torch's default
