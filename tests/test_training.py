@@ -85,3 +85,17 @@ def test_train_command_smoke_run_writes_loadable_weights_and_resumes(tmp_path):
     for a, b in zip(networks.spinnet.state_dict().values(), reloaded.spinnet.state_dict().values()):
         assert torch.equal(a, b)
     assert len(first) > 1_000_000
+
+
+def test_train_on_a_dataset_in_a_public_layout(tmp_path):
+    """--data NAME:ROOT trains on any benchmark loader's pairs (here a pairs CSV of simulated scans)."""
+    from bufferx.cli import main
+    from bufferx.synth.pairs import write_pairs
+
+    csv_path = write_pairs(tmp_path / "sim", 2, seed=5, kinds=["object"], progress=False)
+    out = tmp_path / "w.pt"
+    args = ["train", "--data", f"pairs:{csv_path}", "--out", str(out), "--workdir", str(tmp_path / "run"),
+            "--steps-descriptor", "2", "--steps-yaw", "1", "--batch-size", "8", "--device", "cpu"]
+    assert main(args) == 0
+    assert out.exists()
+    assert list((tmp_path / "run" / "cache" / "pairs").glob("shard_*.pt"))

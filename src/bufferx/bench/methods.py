@@ -114,6 +114,13 @@ PEER_VOXEL_BY_DOMAIN: dict[str, float] = {
     "modelnet40": 0.02,
     "object_scan": 0.003,
     "object_cad": 0.003,
+    # Simulated pairs (bufferx.synth) get the value of the real domain they imitate.
+    "synthetic_rgbd": 0.05,
+    "synthetic_indoor_lidar": 0.1,
+    "synthetic_outdoor_lidar": 0.3,
+    "synthetic_solid_state_lidar": 0.3,
+    "synthetic_hetero_lidar": 0.3,
+    "synthetic_object": 0.003,
 }
 # Unknown domains: this share of the target's bounding-box diagonal.
 FALLBACK_VOXEL_SHARE = 0.02
@@ -238,6 +245,9 @@ class FpfhFgr(_Open3DPeer):
 # --------------------------------------------------------------------------- #
 # KISS-Matcher and TEASER++
 # --------------------------------------------------------------------------- #
+KISS_MIN_VOXEL = 0.01  # smallest voxel handed to the kiss-matcher binding (it refuses < ~5 mm)
+
+
 @register_method("kiss-matcher")
 class KissMatcherPeer(Method):
     """KISS-Matcher's full pipeline: ``KISSMatcher(KISSMatcherConfig(voxel)).estimate(src, tgt)``."""
@@ -251,12 +261,15 @@ class KissMatcherPeer(Method):
         self._km = require("kiss_matcher", "core", "the kiss-matcher peer")
 
     def run(self, source, target, *, voxel_size, seed) -> MethodOutput:
-        matcher = self._km.KISSMatcher(self._km.KISSMatcherConfig(float(voxel_size)))
-        solution = matcher.estimate(np.ascontiguousarray(source, dtype=np.float32),
-                                    np.ascontiguousarray(target, dtype=np.float32))
+        # the binding refuses voxels under ~5 mm ("Too small voxel size"); scaling the clouds up
+        # with the voxel is the same problem in other units, and the translation is scaled back
+        scale = max(1.0, KISS_MIN_VOXEL / float(voxel_size))
+        matcher = self._km.KISSMatcher(self._km.KISSMatcherConfig(float(voxel_size) * scale))
+        solution = matcher.estimate(np.ascontiguousarray(np.asarray(source) * scale, dtype=np.float32),
+                                    np.ascontiguousarray(np.asarray(target) * scale, dtype=np.float32))
         T = np.eye(4)
         T[:3, :3] = np.asarray(solution.rotation, dtype=np.float64)
-        T[:3, 3] = np.asarray(solution.translation, dtype=np.float64).reshape(3)
+        T[:3, 3] = np.asarray(solution.translation, dtype=np.float64).reshape(3) / scale
         return MethodOutput(T, int(matcher.get_num_final_inliers()), {"valid": bool(solution.valid)})
 
 

@@ -28,6 +28,38 @@ def _build_part(part: int, parts: int, cache: str, seed: int, num_pairs: int, th
     return len(shards)
 
 
+def _dataset_pair(name: str, root: str, index: int):
+    """The ``index``-th pair of a benchmark-registry dataset as a training ScanPair (needs its GT)."""
+    from ..bench.datasets import load_cloud
+    from .data import ScanPair
+
+    pair = _dataset(name, root)[index]
+    if pair.T_target_source_gt is None:
+        from ..errors import BufferXError
+
+        raise BufferXError(f"{name} pair {pair.case_id} has no ground-truth pose; training needs one")
+    return ScanPair(load_cloud(pair.source), load_cloud(pair.target), pair.T_target_source_gt, pair.case_id)
+
+
+@functools.lru_cache(maxsize=4)
+def _dataset(name: str, root: str):
+    from ..bench.datasets import get_dataset
+
+    return get_dataset(name, root=root)
+
+
+def build_dataset_cache(cache: Path, name: str, root: str, seed: int, log=print) -> list[Path]:
+    """Cache samples of a dataset in a public layout (3dmatch, kitti, pairs CSV, ...; see ``bufferx.bench``)."""
+    from .data import build_cache
+
+    started = time.monotonic()
+    count = len(_dataset(name, root))
+    build_cache(Path(cache) / f"{name}", functools.partial(_dataset_pair, name, root), range(count), seed=seed)
+    shards = sorted(Path(cache).glob(f"{name}/shard_*.pt"))
+    log(f"cache: {len(shards)} shards of {count} {name} pairs in {cache} ({time.monotonic() - started:.0f} s this run)")
+    return shards
+
+
 def build_synthetic_cache(cache: Path, seed: int, num_pairs: int, workers: int, log=print) -> list[Path]:
     """Cache the samples of ``num_pairs`` simulated pairs with ``workers`` processes (resumable)."""
     started = time.monotonic()
@@ -44,7 +76,11 @@ def build_synthetic_cache(cache: Path, seed: int, num_pairs: int, workers: int, 
 
 def train_command(
     out: Path = typer.Option(Path("weights.pt"), "--out", help="where to write the trained weights"),
-    data: str = typer.Option("synthetic", "--data", help="synthetic (default), or a cache folder of shards"),
+    data: str = typer.Option(
+        "synthetic", "--data",
+        help="synthetic (default, simulated scans only); NAME:ROOT for a dataset in a public layout "
+             "(3dmatch:/data/3DMatch, kitti:/data/kitti, pairs:pairs.csv, any `bufferx benchmark` loader); "
+             "or a folder of cached shards"),
     workdir: Path = typer.Option(Path("runs/train"), "--workdir", help="cache, checkpoints and logs"),
     pairs: int = typer.Option(400, "--pairs", help="simulated pairs to cut samples from"),
     steps_descriptor: int = typer.Option(4000, "--steps-descriptor"),
@@ -68,6 +104,9 @@ def train_command(
     workdir.mkdir(parents=True, exist_ok=True)
     if data == "synthetic":
         shards = build_synthetic_cache(workdir / "cache", seed, pairs, workers, log=console.print)
+    elif ":" in data and not Path(data).exists():
+        name, root = data.split(":", 1)
+        shards = build_dataset_cache(workdir / "cache", name, root, seed, log=console.print)
     else:
         shards = sorted(Path(data).glob("**/shard_*.pt"))
     if not shards:
