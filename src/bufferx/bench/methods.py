@@ -52,6 +52,10 @@ class Method:
     def prepare(self) -> None:
         """One-time setup in the worker (imports, model loading); not timed."""
 
+    def describe(self) -> dict[str, Any]:
+        """The method's resolved settings, recorded in the results folder's config.json."""
+        return {}
+
     def run(self, source: np.ndarray, target: np.ndarray, *, voxel_size: float | None, seed: int) -> MethodOutput:
         raise NotImplementedError
 
@@ -150,6 +154,11 @@ class BufferXMethod(Method):
     """
 
     preset = "default"
+
+    def describe(self) -> dict[str, Any]:
+        from ..config import get_preset
+
+        return {"preset": self.preset, "config": get_preset(self.preset).to_dict()}
 
     def prepare(self) -> None:
         from ..config import get_preset

@@ -498,6 +498,7 @@ def run_benchmark(
         "dataset": _dataset_description(dataset),
         "methods": methods,
         "skipped_methods": skipped,
+        "method_settings": {name: get_method(name).describe() for name in runnable},
         "limit": limit,
         "pairs": count,
         "seed": seed,
