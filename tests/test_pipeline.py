@@ -127,3 +127,12 @@ def test_nan_rows_dropped_with_warning(small_config):
     result = _oracle_pipeline(pair, small_config).register(source, pair.target, seed=0)
     assert any("dropped 5 of" in w for w in result.warnings)
     assert np.all(np.isfinite(result.T_target_source))
+
+
+def test_yaw_method_in_the_config_picks_the_estimator():
+    from bufferx.pipeline import CostNetYaw
+
+    correlation = BufferX(BufferXConfig().replace(network={"yaw_method": "correlation"})).load()
+    costnet = BufferX(BufferXConfig().replace(network={"yaw_method": "costnet"})).load()
+    assert isinstance(correlation._yaw, CorrelationYaw)
+    assert isinstance(costnet._yaw, CostNetYaw)

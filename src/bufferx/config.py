@@ -65,8 +65,10 @@ class NetworkConfig:
     device: str = "auto"  # "auto" uses CUDA when present
     batch_size: int = 128  # smaller batches are faster on CPU (measured: 2.4 s vs 4.2 s at 512 for 1,500 patches)
     # "costnet" (reference): the learned yaw head; "correlation" [ours]: argmax of the circular
-    # cross-correlation of the equivariant maps (within 1 bin on 63 % of validation pairs vs 33 % for CostNet)
-    yaw_method: Literal["costnet", "correlation"] = "correlation"  # measured better: docs/TRAINING.md
+    # cross-correlation of the equivariant maps. Measured (docs/TRAINING.md, BENCHMARKS.md): correlation
+    # is closer on simulated validation patches (63 % vs 33 % within one bin) but CostNet registers one
+    # more real pair (16/17 vs 15/17), so the default stays with the reference.
+    yaw_method: Literal["costnet", "correlation"] = "costnet"
     # "linear": the reference expectation sum p_w w; "circular" [ours]: circular mean (no 19/0 wrap error)
     yaw_expectation: Literal["linear", "circular"] = "circular"
     num_threads: int | None = None  # None: torch's default

@@ -193,7 +193,7 @@ class BufferX:
                 )
             if self._encoder is None:
                 self._encoder = NetworkEncoder(networks.spinnet, networks.device, net_cfg.batch_size)
-            if self._yaw is None:
+            if self._yaw is None and net_cfg.yaw_method == "costnet":
                 self._yaw = CostNetYaw(networks.costnet, networks.device, net_cfg.batch_size, net_cfg.yaw_expectation)
         if self._yaw is None:
             self._yaw = CorrelationYaw()
