@@ -18,6 +18,7 @@ from bufferx.bench.methods import FALLBACK_VOXEL_SHARE, PEER_VOXEL_BY_DOMAIN, Me
 from bufferx.bench.metrics import is_success, registration_errors, rmse_error, rmse_recall
 from bufferx.bench.runner import CSV_COLUMNS, read_results_csv
 from bufferx.errors import ConfigError, InputFileError
+from scenes import ListDataset, box_scene  # noqa: E402
 from bufferx.geometry import invert_transform, make_transform, random_rotation, rotation_z, transform_points
 from bufferx.io import write_points
 
@@ -27,17 +28,6 @@ SHARED_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 # --------------------------------------------------------------------------- #
 # helpers
 # --------------------------------------------------------------------------- #
-def box_scene(rng: np.random.Generator, n: int = 2000) -> np.ndarray:
-    """Points on the faces of a floor, a wall and two boxes: (n, 3), a few metres across."""
-    boxes = [((0, 0, 0), (4, 3, 0.2)), ((0.5, 0.5, 0.2), (1.0, 0.8, 1.2)),
-             ((2.5, 1.5, 0.2), (0.6, 1.2, 0.7)), ((0, 0, 0.2), (0.2, 3, 2.0))]
-    per = n // len(boxes)
-    parts = []
-    for origin, size in boxes:
-        u = rng.uniform(0, 1, (per, 3))
-        u[np.arange(per), rng.integers(0, 3, per)] = rng.integers(0, 2, per)
-        parts.append(np.asarray(origin) + u * np.asarray(size))
-    return np.concatenate(parts)
 
 
 def synthetic_pair(case_id: str = "box0", seed: int = 0) -> Pair:
@@ -47,15 +37,6 @@ def synthetic_pair(case_id: str = "box0", seed: int = 0) -> Pair:
     return Pair(case_id, "synthetic", source, transform_points(T, source), T, (0.3, 15.0), {})
 
 
-class ListDataset:
-    def __init__(self, pairs):
-        self.pairs = list(pairs)
-
-    def __len__(self):
-        return len(self.pairs)
-
-    def __getitem__(self, k):
-        return self.pairs[k]
 
 
 def tiny_cloud(seed: int = 0, n: int = 40) -> np.ndarray:

@@ -13,25 +13,14 @@ ray = pytest.importorskip("ray")
 
 from bufferx.bench import Pair, run_benchmark  # noqa: E402
 from bufferx.bench.runner import CSV_COLUMNS, read_results_csv  # noqa: E402
+from scenes import ListDataset, box_scene  # noqa: E402
 from bufferx.geometry import make_transform, rotation_z, transform_points  # noqa: E402
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 
 
-class ListDataset(list):
-    pass
 
 
-def box_scene(rng: np.random.Generator, n: int = 2000) -> np.ndarray:
-    boxes = [((0, 0, 0), (4, 3, 0.2)), ((0.5, 0.5, 0.2), (1.0, 0.8, 1.2)),
-             ((2.5, 1.5, 0.2), (0.6, 1.2, 0.7)), ((0, 0, 0.2), (0.2, 3, 2.0))]
-    per = n // len(boxes)
-    parts = []
-    for origin, size in boxes:
-        u = rng.uniform(0, 1, (per, 3))
-        u[np.arange(per), rng.integers(0, 3, per)] = rng.integers(0, 2, per)
-        parts.append(np.asarray(origin) + u * np.asarray(size))
-    return np.concatenate(parts)
 
 
 @pytest.fixture
