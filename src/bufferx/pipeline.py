@@ -272,11 +272,9 @@ class BufferX:
             early = cfg.early_exit.enabled and index == 0 and not last
             if early or last:
                 outcome = self._consensus_and_solve(pooled, voxel, sensor_origin, rng, timer)
+                # a failed early exit goes on: the remaining scales are pooled and solved once at the end
                 if early and outcome.num_inliers >= cfg.early_exit.min_inliers:
                     break
-                if early:
-                    # early exit failed: the remaining scales are pooled and solved once at the end
-                    continue
 
         assert outcome is not None
         T_work = outcome.T
