@@ -136,3 +136,18 @@ def test_yaw_method_in_the_config_picks_the_estimator():
     costnet = BufferX(BufferXConfig().replace(network={"yaw_method": "costnet"})).load()
     assert isinstance(correlation._yaw, CorrelationYaw)
     assert isinstance(costnet._yaw, CostNetYaw)
+
+
+def test_bf16_encoder_matches_float32_within_tolerance():
+    """network.precision="bfloat16" keeps descriptors and maps close to the float32 path."""
+    from bufferx.nn.weights import load_networks
+    from bufferx.pipeline import NetworkEncoder
+
+    networks = load_networks(None, device="cpu")
+    binned = torch.from_numpy(np.random.default_rng(0).uniform(-0.5, 0.5, (64, 3, 420, 10))).float()
+    batch = PatchBatch(binned, np.zeros((64, 3)), np.repeat(np.eye(3)[None], 64, 0), "source")
+    desc32, eqv32 = NetworkEncoder(networks.spinnet, networks.device, 32).encode(batch)
+    desc16, eqv16 = NetworkEncoder(networks.spinnet, networks.device, 32, "bfloat16").encode(batch)
+    cosine = np.sum(desc32 * desc16, axis=1)
+    assert cosine.min() > 0.98, cosine.min()
+    assert float((eqv32 * eqv16).sum(dim=1).mean()) > 0.97

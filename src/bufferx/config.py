@@ -72,6 +72,8 @@ class NetworkConfig:
     # "linear": the reference expectation sum p_w w; "circular" [ours]: circular mean (no 19/0 wrap error)
     yaw_expectation: Literal["linear", "circular"] = "circular"
     num_threads: int | None = None  # None: torch's default
+    # "bfloat16": autocast the networks (fast on CPUs with avx512_bf16 and on GPUs); measured in BENCHMARKS.md
+    precision: Literal["float32", "bfloat16"] = "float32"
 
 
 @dataclass(frozen=True)

@@ -55,15 +55,20 @@ class YawEstimator(Protocol):
         """(L, 32, 7, 20) x 2 -> yaw index d (L,) in [0, 20); theta = 2 pi d / 20."""
 
 
-class NetworkEncoder:
-    """Mini-SpinNet, batched under ``torch.inference_mode``."""
+def _autocast(device: torch.device, precision: str):
+    """bf16 autocast when asked for; a no-op context for float32."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
 
-    def __init__(self, spinnet: torch.nn.Module, device: torch.device, batch_size: int):
-        self.spinnet, self.device, self.batch_size = spinnet, device, batch_size
+
+class NetworkEncoder:
+    """Mini-SpinNet, batched under ``torch.inference_mode`` (optionally bf16 autocast)."""
+
+    def __init__(self, spinnet: torch.nn.Module, device: torch.device, batch_size: int, precision: str = "float32"):
+        self.spinnet, self.device, self.batch_size, self.precision = spinnet, device, batch_size, precision
 
     def encode(self, batch: PatchBatch) -> tuple[np.ndarray, torch.Tensor]:
         descriptors, maps = [], []
-        with torch.inference_mode():
+        with torch.inference_mode(), _autocast(self.device, self.precision):
             for start in range(0, len(batch.binned), self.batch_size):
                 chunk = batch.binned[start : start + self.batch_size].to(self.device)
                 desc, eqv = self.spinnet(chunk)
@@ -77,8 +82,10 @@ class NetworkEncoder:
 class CostNetYaw:
     """The learned yaw head: CostNet scores -> expected index (linear or circular)."""
 
-    def __init__(self, costnet: torch.nn.Module, device: torch.device, batch_size: int, expectation: str):
+    def __init__(self, costnet: torch.nn.Module, device: torch.device, batch_size: int, expectation: str,
+                 precision: str = "float32"):
         self.costnet, self.device, self.batch_size, self.expectation = costnet, device, batch_size, expectation
+        self.precision = precision
 
     def yaw_index(self, eqv_source: torch.Tensor, eqv_target: torch.Tensor) -> np.ndarray:
         from .nn.yaw import expected_yaw_index
@@ -88,7 +95,9 @@ class CostNetYaw:
             for start in range(0, len(eqv_source), self.batch_size):
                 s = eqv_source[start : start + self.batch_size].to(self.device)
                 t = eqv_target[start : start + self.batch_size].to(self.device)
-                out.append(expected_yaw_index(self.costnet(s, t).float(), self.expectation).cpu())
+                with _autocast(self.device, self.precision):
+                    scores = self.costnet(s, t)
+                out.append(expected_yaw_index(scores.float(), self.expectation).cpu())
         return torch.cat(out).numpy().astype(np.float64) if out else np.zeros(0)
 
 
@@ -192,9 +201,10 @@ class BufferX:
                     "and registration will not be meaningful — pass weights=PATH",
                 )
             if self._encoder is None:
-                self._encoder = NetworkEncoder(networks.spinnet, networks.device, net_cfg.batch_size)
+                self._encoder = NetworkEncoder(networks.spinnet, networks.device, net_cfg.batch_size, net_cfg.precision)
             if self._yaw is None and net_cfg.yaw_method == "costnet":
-                self._yaw = CostNetYaw(networks.costnet, networks.device, net_cfg.batch_size, net_cfg.yaw_expectation)
+                self._yaw = CostNetYaw(networks.costnet, networks.device, net_cfg.batch_size, net_cfg.yaw_expectation,
+                                       net_cfg.precision)
         if self._yaw is None:
             self._yaw = CorrelationYaw()
         return self._encoder, self._yaw
