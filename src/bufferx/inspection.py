@@ -7,7 +7,7 @@ import numpy as np
 
 from .bootstrap import run_bootstrap
 from .config import BufferXConfig
-from .io import as_points
+from .pipeline import prepare_pair
 
 
 def inspect_pair(source: Any, target: Any | None = None, *, config: BufferXConfig | None = None, seed: int = 0) -> dict:
@@ -17,21 +17,19 @@ def inspect_pair(source: Any, target: Any | None = None, *, config: BufferXConfi
     when paired with a cloud of the same kind.
     """
     cfg = config or BufferXConfig()
-    rng = np.random.default_rng(seed)
-    src = as_points(source, name="source", min_points=cfg.input.min_points)
-    tgt = as_points(target, name="target", min_points=cfg.input.min_points) if target is not None else src
-    offset = tgt.points.mean(axis=0)
-    boot = run_bootstrap(src.points - offset, tgt.points - offset, cfg.bootstrap, rng)
-    roles = {"source": (src, boot.source_down)} if target is None else {
-        "source": (src, boot.source_down),
-        "target": (tgt, boot.target_down),
+    rng = np.random.default_rng(seed)  # one stream, drawn in the pipeline's order: same estimates as register
+    prepared = prepare_pair(source, target, cfg.input, rng, target_is_source=target is None)
+    boot = run_bootstrap(prepared.source, prepared.target, cfg.bootstrap, rng)
+    roles = {"source": (0, boot.source_down)} if target is None else {
+        "source": (0, boot.source_down),
+        "target": (1, boot.target_down),
     }
     clouds = {}
-    for role, (cloud, down) in roles.items():
+    for role, (side, down) in roles.items():
         shape = boot.shapes[role]
         clouds[role] = {
             "file": _label(source if role == "source" else target),
-            "points": int(len(cloud.points)),
+            "points": int(prepared.num_points[side]),
             "points_downsampled": int(len(down)),
             "sphericity": float(shape.sphericity),
             "abs_cos_v3_z": float(shape.abs_cos_v3_z),
@@ -43,7 +41,7 @@ def inspect_pair(source: Any, target: Any | None = None, *, config: BufferXConfi
         "radii": {k: float(v) for k, v in boot.radii.items()},
         "mode": boot.mode,
         "reference": boot.reference,
-        "warnings": list(src.warnings) + ([] if target is None else list(tgt.warnings)) + list(boot.warnings),
+        "warnings": list(prepared.warnings) + list(boot.warnings),
     }
 
 

@@ -17,10 +17,11 @@ import torch
 
 from . import bootstrap as bootstrap_stage
 from . import consensus, matching, patches, sampling
-from .config import BufferXConfig, get_preset
+from .config import BufferXConfig, InputConfig, get_preset
 from .errors import ConfigError
 from .geometry import make_transform
 from .io import as_points
+from .nn.weights import bf16_autocast
 from .result import RegistrationResult
 from .solvers import make_solver, solver_threshold
 from .solvers.refine import kabsch_refine
@@ -55,11 +56,6 @@ class YawEstimator(Protocol):
         """(L, 32, 7, 20) x 2 -> yaw index d (L,) in [0, 20); theta = 2 pi d / 20."""
 
 
-def _autocast(device: torch.device, precision: str):
-    """bf16 autocast when asked for; a no-op context for float32."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
-
-
 class NetworkEncoder:
     """Mini-SpinNet, batched under ``torch.inference_mode`` (optionally bf16 autocast)."""
 
@@ -68,7 +64,7 @@ class NetworkEncoder:
 
     def encode(self, batch: PatchBatch) -> tuple[np.ndarray, torch.Tensor]:
         descriptors, maps = [], []
-        with torch.inference_mode(), _autocast(self.device, self.precision):
+        with torch.inference_mode(), bf16_autocast(self.device, self.precision == "bfloat16"):
             for start in range(0, len(batch.binned), self.batch_size):
                 chunk = batch.binned[start : start + self.batch_size].to(self.device)
                 desc, eqv = self.spinnet(chunk)
@@ -95,7 +91,7 @@ class CostNetYaw:
             for start in range(0, len(eqv_source), self.batch_size):
                 s = eqv_source[start : start + self.batch_size].to(self.device)
                 t = eqv_target[start : start + self.batch_size].to(self.device)
-                with _autocast(self.device, self.precision):
+                with bf16_autocast(self.device, self.precision == "bfloat16"):
                     scores = self.costnet(s, t)
                 out.append(expected_yaw_index(scores.float(), self.expectation).cpu())
         return torch.cat(out).numpy().astype(np.float64) if out else np.zeros(0)
@@ -122,6 +118,42 @@ class ScaleFeatures:
     frames: np.ndarray  # (M, 3, 3)
     descriptors: np.ndarray  # (M, D)
     equivariant: torch.Tensor  # (M, 32, 7, 20)
+
+
+@dataclass(frozen=True)
+class PreparedPair:
+    """Validated clouds in the working frame: the original frame minus ``offset`` (3,).
+
+    source (N, 3), target (M, 3); num_points: finite points of each before any cap.
+    """
+
+    source: np.ndarray
+    target: np.ndarray
+    offset: np.ndarray
+    num_points: tuple[int, int]
+    warnings: tuple[str, ...]
+
+    @property
+    def sensor_origin(self) -> np.ndarray:
+        """Both sensors sit at their own frame's origin, i.e. at -offset in the working frame."""
+        return -self.offset
+
+
+def prepare_pair(
+    source: Any, target: Any, cfg: InputConfig, rng: np.random.Generator, *, target_is_source: bool = False
+) -> PreparedPair:
+    """ALGORITHM 0: finite rows, point caps, a common offset for far-from-origin frames.
+
+    ``target_is_source``: the source stands in for both sides (``bufferx inspect`` of one
+    cloud); ``target`` is then ignored and the file is read once.
+    """
+    src_in = as_points(source, name="source", min_points=cfg.min_points)
+    tgt_in = src_in if target_is_source else as_points(target, name="target", min_points=cfg.min_points)
+    warnings = [*src_in.warnings, *([] if target_is_source else tgt_in.warnings)]
+    src = _cap_points(src_in.points, cfg.max_points, "source", rng, warnings)
+    tgt = src if target_is_source else _cap_points(tgt_in.points, cfg.max_points, "target", rng, warnings)
+    offset = tgt.mean(axis=0) if cfg.subtract_offset else np.zeros(3)
+    return PreparedPair(src - offset, tgt - offset, offset, (len(src_in.points), len(tgt_in.points)), tuple(warnings))
 
 
 class _Timer:
@@ -223,14 +255,9 @@ class BufferX:
 
         # 0. input hygiene: finite rows, caps, a common offset for far-from-origin frames
         with timer("input"):
-            src_in = as_points(source, name="source", min_points=cfg.input.min_points)
-            tgt_in = as_points(target, name="target", min_points=cfg.input.min_points)
-            warnings += [*src_in.warnings, *tgt_in.warnings]
-            src = _cap_points(src_in.points, cfg.input.max_points, "source", rng, warnings)
-            tgt = _cap_points(tgt_in.points, cfg.input.max_points, "target", rng, warnings)
-            offset = tgt.mean(axis=0) if cfg.input.subtract_offset else np.zeros(3)
-            src, tgt = src - offset, tgt - offset
-            sensor_origin = -offset  # both sensors sit at their frame's origin
+            prepared = prepare_pair(source, target, cfg.input, rng)
+            warnings += list(prepared.warnings)
+            src, tgt, offset, sensor_origin = prepared.source, prepared.target, prepared.offset, prepared.sensor_origin
 
         encoder, yaw_estimator = self._models()
         warnings += self._network_warnings
@@ -314,8 +341,8 @@ class BufferX:
             failure_reason=reason,
             sphericity={k: float(s.sphericity) for k, s in boot.shapes.items()},
             num_points={
-                "source": len(src_in.points),
-                "target": len(tgt_in.points),
+                "source": prepared.num_points[0],
+                "target": prepared.num_points[1],
                 "source_downsampled": len(boot.source_down),
                 "target_downsampled": len(boot.target_down),
             },

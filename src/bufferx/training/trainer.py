@@ -18,7 +18,7 @@ import torch
 
 from ..nn.costnet import CostNet
 from ..nn.spinnet import MiniSpinNet
-from ..nn.weights import resolve_device, save_networks
+from ..nn.weights import bf16_autocast, resolve_device, save_networks
 from .data import PatchPairDataset
 from .losses import batch_hard_contrastive, equivariance_cross_entropy, yaw_huber
 
@@ -119,8 +119,7 @@ class Trainer:
 
     # ---- one step of each stage ------------------------------------------------
     def _autocast(self):
-        enabled = self.cfg.bf16 and self.device.type == "cpu"
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+        return bf16_autocast(self.device, self.cfg.bf16 and self.device.type == "cpu")
 
     def _descriptor_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         with self._autocast():
