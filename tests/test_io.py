@@ -838,3 +838,50 @@ def test_write_transform_refuses_a_bad_matrix(tmp_path):
     with pytest.raises(BufferXError, match=r"T\.txt.*finite \(4, 4\).*\(3, 4\)"):
         write_transform(tmp_path / "T.txt", np.zeros((3, 4)))
     assert not (tmp_path / "T.txt").exists()
+
+
+# ---------------------------------------------------------------------------
+# optional formats: LAZ (compressed LAS) and E57 beyond the single-scan round trip
+# ---------------------------------------------------------------------------
+def test_laz_round_trip(tmp_path):
+    laspy = pytest.importorskip("laspy")
+    if not laspy.LazBackend.detect_available():
+        pytest.skip("no LAZ backend (pip install 'bufferx[las]' brings lazrs)")
+    header = laspy.LasHeader(point_format=3, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.array([500000.0, 4000000.0, 0.0])
+    las = laspy.LasData(header)
+    xyz = XYZ + header.offsets
+    las.x, las.y, las.z = xyz.T
+    las.write(str(tmp_path / "cloud.laz"))
+    data = (tmp_path / "cloud.laz").read_bytes()
+    assert data[:4] == b"LASF" and data[104] & 0x80  # bit 7 of the point format id: LAZ-compressed points
+    np.testing.assert_allclose(read_points(tmp_path / "cloud.laz"), xyz, rtol=0, atol=1e-9)
+
+
+def test_laz_without_a_decompressor_gives_the_install_hint(tmp_path, monkeypatch):
+    laspy = pytest.importorskip("laspy")
+    monkeypatch.setattr(laspy.LazBackend, "detect_available", staticmethod(lambda: ()))
+    path = tmp_path / "cloud.laz"
+    path.write_bytes(b"LASF")
+    with pytest.raises(MissingDependencyError, match=r"lazrs.*pip install 'bufferx\[las\]'"):
+        read_points(path)
+
+
+def test_e57_with_two_scans_merges_them_in_the_common_frame(tmp_path):
+    pye57 = pytest.importorskip("pye57")
+    writer = pye57.E57(str(tmp_path / "two.e57"), mode="w")
+    for shift in ([0.0, 0.0, 0.0], [10.0, 0.0, 0.0]):
+        writer.write_scan_raw({"cartesianX": XYZ[:, 0], "cartesianY": XYZ[:, 1], "cartesianZ": XYZ[:, 2]},
+                              translation=np.array(shift), rotation=np.array([1.0, 0.0, 0.0, 0.0]))
+    writer.close()
+    np.testing.assert_array_equal(read_points(tmp_path / "two.e57"), np.vstack([XYZ, XYZ + [10, 0, 0]]))
+
+
+def test_corrupt_e57(tmp_path):
+    pytest.importorskip("pye57")
+    path = tmp_path / "junk.e57"
+    path.write_bytes(b"ASTM-E57 but not really" * 4)
+    with pytest.raises(InputFileError) as excinfo:
+        read_points(path)
+    assert_message_names(excinfo, path, "not a readable E57")

@@ -135,10 +135,9 @@ def test_binning_of_dense_planar_patches_equals_loop_reference():
     np.testing.assert_allclose(spherical_binning(patches).numpy(), reference_binning(patches), atol=1e-6)
 
 
-def test_binning_chunk_size_does_not_change_the_result():
+def test_binning_takes_numpy_and_torch_alike():
     patches = random_unit_ball_patches(np.random.default_rng(8), 160, 24)
-    # 160 x 420 groups exceed 16 bits: the other sort path
-    assert torch.equal(spherical_binning(patches, chunk=160), spherical_binning(patches, chunk=80))
+    assert torch.equal(spherical_binning(patches), spherical_binning(torch.from_numpy(patches)))
 
 
 def test_binning_first_ten_in_patch_order_and_zero_slots():
@@ -191,3 +190,19 @@ def test_build_patch_tensor_chains_the_stages():
     assert torch.equal(gravity.binned, spherical_binning(offsets))
     with pytest.raises(PointCloudError, match="mode"):
         build_patch_tensor(points, keypoints, 0.5, 64, "other", origin, np.random.default_rng(0))
+
+
+def test_fused_point_features_equal_binning_then_the_point_layer():
+    from bufferx.patches import spherical_point_features
+
+    rng = np.random.default_rng(21)
+    patches = random_unit_ball_patches(rng, 40, 300)
+    patches[:5, 100:] = 0.0  # padded patches: many empty slots
+    weight = rng.normal(size=(16, 3)).astype(np.float32)
+    bias = rng.normal(size=16).astype(np.float32)
+    binned = spherical_binning(patches).numpy()  # (M, 3, 420, 10)
+    expected = np.maximum(np.einsum("mcks,fc->mkfs", binned, weight).max(axis=-1) + bias, 0.0)
+    got = spherical_point_features(patches, weight, bias).numpy()
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    with pytest.raises(PointCloudError, match="weight"):
+        spherical_point_features(patches, weight[:, :2], bias)

@@ -138,16 +138,49 @@ def test_yaw_method_in_the_config_picks_the_estimator():
     assert isinstance(costnet._yaw, CostNetYaw)
 
 
-def test_bf16_encoder_matches_float32_within_tolerance():
-    """network.precision="bfloat16" keeps descriptors and maps close to the float32 path."""
+def _unit_ball_patches(rng: np.random.Generator, m: int, p: int = 512) -> np.ndarray:
+    """(m, p, 3) random points in the unit ball, the keypoint (offset 0) in the last slot."""
+    d = rng.normal(size=(m, p, 3))
+    d *= (rng.uniform(0, 1, (m, p, 1)) ** (1 / 3)) / np.linalg.norm(d, axis=2, keepdims=True)
+    d[:, -1] = 0.0
+    return d
+
+
+def test_fused_encoder_equals_the_plain_network_in_float32_and_bf16_stays_close():
+    """NetworkEncoder (binning fused with the point layer, folded BN, channels-last) computes what
+    MiniSpinNet computes on the binned grid: float32 to 1e-5, bfloat16 to cosine > 0.99."""
+    import torch
+
+    from bufferx.nn.inference import InferenceSpinNet
     from bufferx.nn.weights import load_networks
     from bufferx.pipeline import NetworkEncoder
 
     networks = load_networks(None, device="cpu")
-    binned = torch.from_numpy(np.random.default_rng(0).uniform(-0.5, 0.5, (64, 3, 420, 10))).float()
-    batch = PatchBatch(binned, np.zeros((64, 3)), np.repeat(np.eye(3)[None], 64, 0), "source")
-    desc32, eqv32 = NetworkEncoder(networks.spinnet, networks.device, 32).encode(batch)
-    desc16, eqv16 = NetworkEncoder(networks.spinnet, networks.device, 32, "bfloat16").encode(batch)
-    cosine = np.sum(desc32 * desc16, axis=1)
-    assert cosine.min() > 0.98, cosine.min()
-    assert float((eqv32 * eqv16).sum(dim=1).mean()) > 0.97
+    offsets = _unit_ball_patches(np.random.default_rng(0), 48)
+    batch = PatchBatch(offsets, np.zeros((48, 3)), np.repeat(np.eye(3)[None], 48, 0), "source")
+    with torch.inference_mode():
+        desc_plain, eqv_plain = networks.spinnet(batch.binned)
+    encoder32 = NetworkEncoder(InferenceSpinNet(networks.spinnet, torch.float32), networks.device, 16)
+    desc32, eqv32 = encoder32.encode(batch)
+    np.testing.assert_allclose(desc32, desc_plain.numpy(), atol=1e-5)
+    np.testing.assert_allclose(eqv32.numpy(), eqv_plain.numpy(), atol=1e-5)
+    encoder16 = NetworkEncoder(InferenceSpinNet(networks.spinnet, torch.bfloat16), networks.device, 16)
+    desc16, eqv16 = encoder16.encode(batch)
+    assert np.sum(desc16 * desc_plain.numpy(), axis=1).min() > 0.99
+    assert float((eqv16 * eqv_plain).sum(dim=1).mean()) > 0.99
+
+
+def test_inference_costnet_equals_costnet_in_float32():
+    import torch
+
+    from bufferx.nn.inference import InferenceCostNet
+    from bufferx.nn.weights import load_networks
+
+    networks = load_networks(None, device="cpu")
+    maps = torch.nn.functional.normalize(torch.randn(24, 32, 7, 20), dim=1)
+    with torch.inference_mode():
+        plain = networks.costnet(maps[:12], maps[12:])
+        fast = InferenceCostNet(networks.costnet, torch.float32)(maps[:12], maps[12:])
+        half = InferenceCostNet(networks.costnet, torch.bfloat16)(maps[:12], maps[12:])
+    np.testing.assert_allclose(fast.numpy(), plain.numpy(), atol=1e-4)
+    assert (half.argmax(dim=1) == plain.argmax(dim=1)).float().mean() >= 0.9

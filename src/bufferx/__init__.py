@@ -8,7 +8,15 @@ Heavy modules are imported on first use so ``import bufferx`` stays light.
 """
 from __future__ import annotations
 
+import os
 from typing import Any
+
+# OpenMP threads that spin-wait at barriers make every parallel region crawl when another
+# process shares the cores (measured: Mini-SpinNet 9x slower at 2 threads under load;
+# BENCHMARKS.md). Passive waiting costs nothing measurable when the machine is idle. Read by
+# the OpenMP runtime when torch / numba load it, so it only takes effect when bufferx is
+# imported first; set OMP_WAIT_POLICY yourself to override.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from .config import BufferXConfig, PRESETS, get_preset
 from .errors import (
@@ -35,7 +43,9 @@ __all__ = [
     "RegistrationResult",
     "WeightsError",
     "get_preset",
+    "localize",
     "register",
+    "register_many",
 ]
 
 
@@ -44,4 +54,12 @@ def __getattr__(name: str) -> Any:
         from . import pipeline
 
         return getattr(pipeline, name)
+    if name == "register_many":  # layers on top of the pipeline, imported on first use
+        from .batch import register_many
+
+        return register_many
+    if name == "localize":
+        from .localize import localize
+
+        return localize
     raise AttributeError(f"module 'bufferx' has no attribute {name!r}")

@@ -200,6 +200,7 @@ def estimate_radii(
     rng: np.random.Generator,
     cap: float | None = None,
     min_neighbours: int = 0,
+    count_sample: int | None = None,
 ) -> tuple[float, ...]:
     """Patch radius per neighbourhood share tau (ALGORITHM 1.2), exact, one per share.
 
@@ -211,6 +212,10 @@ def estimate_radii(
     ``min_neighbours`` > 0 raises K to at least (1 + min_neighbours) * Q, so tiny clouds
     (tau % of N below one point) still get a ball that holds neighbours.
     Memory: KD-tree counts plus at most ~2M pair distances at a time, never Q x N.
+    ``count_sample``: count the pairs against a uniform random subsample of this many points
+    instead of all N (the shares are fractions, so the radii agree in expectation; measured on the
+    shared pairs within ~1 %). The queries stay an FPS of all the points: an FPS of the subsample
+    would not (FPS favours sparse regions, and a subsample makes more of them; measured 15 % off).
     """
     points = _check_cloud(points_down, "estimate_radii points")
     for tau in shares_percent:
@@ -219,6 +224,8 @@ def estimate_radii(
     if num_queries < 1:
         raise ConfigError(f"bootstrap.radius_queries must be >= 1, got {num_queries!r}")
     queries = points[farthest_point_sampling(points, num_queries, rng)]
+    if count_sample is not None and len(points) > count_sample:
+        points = points[np.sort(rng.choice(len(points), size=count_sample, replace=False))]
     n, q = len(points), len(queries)
     tree = cKDTree(points)
     span = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) * (1 + 1e-9) + 1e-300
@@ -375,7 +382,10 @@ def run_bootstrap(
                 f"v = {voxel:.4g}; too few to estimate patch radii (pin bootstrap.voxel_size smaller)"
             )
         # min_neighbours=1: a ball must hold at least one neighbour besides the query
-        uncapped = estimate_radii(dense, cfg.scale_shares_percent, cfg.radius_queries, rng, cap=None, min_neighbours=1)
+        uncapped = estimate_radii(
+            dense, cfg.scale_shares_percent, cfg.radius_queries, rng, cap=None, min_neighbours=1,
+            count_sample=cfg.radius_sample_points,
+        )
         radii = tuple(r if cap is None else min(r, cap) for r in uncapped)
         for name, tau, r_free, r in zip(SCALE_NAMES, cfg.scale_shares_percent, uncapped, radii):
             if tau / 100.0 * len(dense) < 2.0:

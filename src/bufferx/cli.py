@@ -46,12 +46,20 @@ def register(
     weights: Optional[str] = typer.Option(None, "--weights", help="weights file (own format or reference layout)"),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda"),
     strict: bool = typer.Option(False, "--strict", help="exit 1 when the registration is judged unsuccessful"),
+    refine: Optional[str] = typer.Option(None, "--refine", help="icp: refine the global pose with Open3D GICP on the "
+                                         "downsampled clouds (needs the open3d extra); none: off (default: the config's)"),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="write a before/after PNG: top and side views (atomic)"),
+    html: Optional[Path] = typer.Option(
+        None, "--html", help="write a self-contained interactive 3D viewer page, no network needed (atomic)"),
 ) -> None:
     """Register SOURCE to TARGET and print T_target_source."""
     from .pipeline import register as register_api
 
+    # Checked before the registration, which takes seconds to minutes, so a typo costs nothing.
+    _check_output_paths(inputs=(source, target), outputs={"-o/--output": output, "--plot": plot, "--html": html},
+                        suffixes={"--plot": (".png",), "--html": (".html", ".htm")})
     cfg = _load_config(preset, config_file)
-    result = register_api(source, target, config=cfg, seed=seed, weights=weights, device=device)
+    result = register_api(source, target, config=cfg, seed=seed, weights=weights, device=device, refine=refine)
     if output is not None:
         from .io import write_transform
 
@@ -60,8 +68,50 @@ def register(
         sys.stdout.write(json.dumps(result.to_dict()) + "\n")
     else:
         _print_result(result)
+    if plot is not None or html is not None:
+        _write_pictures(source, target, result, plot=plot, html=html)
     if strict and not result.success:
         raise typer.Exit(1)
+
+
+def _check_output_paths(inputs: tuple[str, ...], outputs: dict[str, Optional[Path]],
+                        suffixes: dict[str, tuple[str, ...]]) -> None:
+    """Refuse outputs that would overwrite an input or each other, or whose extension does not match."""
+    resolved_inputs = {Path(p).resolve() for p in inputs}
+    seen: dict[Path, str] = {}
+    for option, path in outputs.items():
+        if path is None:
+            continue
+        allowed = suffixes.get(option)
+        if allowed and path.suffix.lower() not in allowed:
+            raise BufferXError(f"{option} {path}: the file name must end in {' or '.join(allowed)}")
+        resolved = path.resolve()
+        if resolved in resolved_inputs:
+            raise BufferXError(f"{option} {path}: refusing to overwrite an input cloud")
+        if resolved in seen:
+            raise BufferXError(f"{option} {path}: the same file is already the {seen[resolved]} output")
+        seen[resolved] = option
+
+
+def _write_pictures(source: str, target: str, result, *, plot: Optional[Path], html: Optional[Path]) -> None:
+    """The --plot PNG and the --html page of a finished registration; 'wrote ...' goes to stderr."""
+    from .io import as_points
+    from .viz import registration_title
+
+    # The registration read these files already; reading them again keeps the pipeline's API unchanged.
+    source_points = as_points(source, name="source").points
+    target_points = as_points(target, name="target").points
+    title = registration_title(result, Path(source).name, Path(target).name)
+    if plot is not None:
+        from .viz import plot_registration
+
+        plot_registration(plot, source_points, target_points, result.T_target_source, title=title)
+        sys.stderr.write(f"wrote {plot}\n")  # plain write: a path is not rich markup
+    if html is not None:
+        from .viewer import write_registration_viewer
+
+        write_registration_viewer(html, source_points, target_points, result.T_target_source, title=title)
+        sys.stderr.write(f"wrote {html}\n")
 
 
 def _print_result(result) -> None:
@@ -79,6 +129,13 @@ def _print_result(result) -> None:
         f"mode {result.mode}  scales {','.join(result.scales_used)}  solver {result.solver}  "
         f"{result.timings.get('total', 0.0):.2f} s"
     )
+    if result.refinement is not None:
+        ref = result.refinement
+        console.print(
+            f"refine {ref.method} ({ref.variant}): fitness {ref.fitness_before:.3f} -> {ref.fitness:.3f}  "
+            f"inlier rmse {ref.inlier_rmse_before:.4g} -> {ref.inlier_rmse:.4g} (within {ref.max_correspondence_distance:.4g})"
+            f"{'' if ref.accepted else '  [rejected: global pose kept]'}  {result.timings.get('refine', 0.0):.2f} s"
+        )
     err = _stderr_console()
     for warning in result.warnings:
         err.print(f"[yellow]warning:[/yellow] {warning}")
@@ -147,9 +204,13 @@ def synth(
 
 
 def _register_layered_commands() -> None:
-    """Training and benchmark sit on top of the library; their heavy imports stay inside the commands."""
+    """Training, batch, localisation and benchmark sit on top of the library; heavy imports stay inside the commands."""
+    from .batch_command import register_many_command
+    from .localize_command import localize_command
     from .training.command import train_command
 
+    app.command("register-many")(register_many_command)
+    app.command("localize")(localize_command)
     app.command("train")(train_command)
     try:
         from .bench.command import benchmark_command
@@ -164,9 +225,11 @@ _register_layered_commands()
 def main(argv: Optional[list[str]] = None) -> int:
     """Console entry point: user errors become one line on stderr and exit code 2."""
     try:
-        app(args=argv, standalone_mode=False)
+        # without standalone mode, click returns a command's typer.Exit code (--strict) instead of raising it
+        returned = app(args=argv, standalone_mode=False)
     except BufferXError as exc:
-        sys.stderr.write(f"bufferx: error: {exc}\n")
+        one_line = " ".join(str(exc).split())  # a message quoting a library's error may span lines
+        sys.stderr.write(f"bufferx: error: {one_line}\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("bufferx: interrupted\n")
@@ -187,7 +250,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             sys.stderr.write("bufferx: aborted\n")
             return 1
         raise
-    return 0
+    return returned if isinstance(returned, int) and not isinstance(returned, bool) else 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -37,6 +37,7 @@ class BootstrapConfig:
     radii: tuple[float, float, float] | None = None  # None: from density, one per scale (global, middle, local)
     scale_shares_percent: tuple[float, float, float] = (5.0, 2.0, 0.5)
     radius_queries: int = 2000
+    radius_sample_points: int | None = 20_000  # radii from a random subsample this large (None: all points)
     # reference: absolute 5.0 in cloud units; [ours] "voxel": cap = radius_cap_voxels * v
     radius_cap_rule: Literal["absolute", "voxel", "none"] = "voxel"
     radius_cap: float = 5.0
@@ -71,9 +72,10 @@ class NetworkConfig:
     yaw_method: Literal["costnet", "correlation"] = "costnet"
     # "linear": the reference expectation sum p_w w; "circular" [ours]: circular mean (no 19/0 wrap error)
     yaw_expectation: Literal["linear", "circular"] = "circular"
-    num_threads: int | None = None  # None: torch's default
-    # "bfloat16": autocast the networks (fast on CPUs with avx512_bf16 and on GPUs); measured in BENCHMARKS.md
-    precision: Literal["float32", "bfloat16"] = "float32"
+    num_threads: int | None = None  # None: 1 or all cores, whichever a short probe finds faster (threads.py)
+    # "auto": bfloat16 where the device runs it natively (CPUs with AVX512-BF16/AMX, recent GPUs), else
+    # float32. Measured (BENCHMARKS.md): same successes on the shared pairs, Mini-SpinNet ~3x faster here.
+    precision: Literal["auto", "float32", "bfloat16"] = "auto"
 
 
 @dataclass(frozen=True)
@@ -96,6 +98,40 @@ class SolverConfig:
     kiss_noise_bound_voxels: float = 1.5  # beta = 1.5 v
     refine: Literal["none", "kabsch"] = "none"
     refine_iterations: int = 20
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Dense refinement of the global pose on the two downsampled clouds (Open3D ICP, ``bufferx[open3d]``).
+
+    Not to be confused with ``solver.refine`` ("kabsch"), which polishes the pose on the sparse
+    keypoint matches inside the solver. Distances are multiples of the voxel size v.
+    """
+
+    method: Literal["none", "icp"] = "none"
+    # "generalized" (GICP): measured on the 17 shared pairs and simulated pairs (docs/API.md), it never
+    # diverged; point-to-plane diverged on simulated spinning-LiDAR scans (normals across sparse rings)
+    icp_variant: Literal["generalized", "point_to_plane", "point_to_point"] = "generalized"
+    # coarse-to-fine stages: (cloud voxel, max correspondence distance) as multiples of v; the first
+    # distance must cover the global pose's error (a few v: the solver's inlier threshold is 4 v)
+    stages_voxels: tuple[tuple[float, float], ...] = ((2.0, 4.0), (1.0, 1.5))
+    # None: the last stage's distance from stages_voxels; a value (cloud units) scales all stage distances to it
+    max_correspondence_distance: float | None = None
+    max_iterations: int = 30  # per stage
+    normal_radius_voxels: float = 3.0  # point_to_plane: target normals from neighbours within this radius (<= 30)
+    # keep the ICP pose only if its fitness is at least this share of the global pose's (a divergence guard:
+    # good refinements measured 0.93-3.0x, diverged point-to-plane runs 0.02-0.09x); 0 keeps every ICP pose
+    min_fitness_ratio: float = 0.8
+
+    def __post_init__(self) -> None:
+        if not self.stages_voxels or any(len(stage) != 2 or min(stage) <= 0 for stage in self.stages_voxels):
+            raise ConfigError(f"refine.stages_voxels must be non-empty (voxel, distance) pairs > 0, got {self.stages_voxels}")
+        if self.max_correspondence_distance is not None and not self.max_correspondence_distance > 0:
+            raise ConfigError(f"refine.max_correspondence_distance must be positive, got {self.max_correspondence_distance}")
+        if self.max_iterations < 1:
+            raise ConfigError(f"refine.max_iterations must be at least 1, got {self.max_iterations}")
+        if not 0.0 <= self.min_fitness_ratio:
+            raise ConfigError(f"refine.min_fitness_ratio must be >= 0, got {self.min_fitness_ratio}")
 
 
 @dataclass(frozen=True)
@@ -122,6 +158,7 @@ class BufferXConfig:
     solver: SolverConfig = field(default_factory=SolverConfig)
     early_exit: EarlyExitConfig = field(default_factory=EarlyExitConfig)
     success: SuccessConfig = field(default_factory=SuccessConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     scales: tuple[str, ...] = SCALE_NAMES  # order in which scales are processed
 
     def __post_init__(self) -> None:
@@ -236,10 +273,14 @@ def _coerce(hint: Any, value: Any, where: str):
 
 PRESETS: dict[str, BufferXConfig] = {
     "default": BufferXConfig(),
-    # BUFFER-X-Lite (ALGORITHM 8): one scale first, KISS solver, early exit on tau_N inliers
+    # BUFFER-X-Lite (ALGORITHM 8): one scale first, KISS solver, early exit on tau_N solver inliers.
+    # Chosen by figures (benchmarks/lite_design.py, BENCHMARKS.md "Lite design", 35 shared + simulated
+    # pairs): the global scale first (reference code) registers 23/35 alone vs the middle (paper) 18/35;
+    # tau_N = 20 gives 24/35; 750 keypoints keep that success where 400 lose 3-4 pairs.
     "lite": BufferXConfig(
+        keypoints=KeypointConfig(num_keypoints=750),
         solver=SolverConfig(name="kiss"),
-        early_exit=EarlyExitConfig(enabled=True, first_scale="middle", min_inliers=50),
+        early_exit=EarlyExitConfig(enabled=True, first_scale="global", min_inliers=20),
     ),
 }
 

@@ -9,6 +9,7 @@ they write a temporary file in the target folder and ``os.replace`` it.
 Formats: PLY (ascii / binary little / big endian), PCD (ascii / binary /
 binary_compressed), text (.xyz .txt .csv .pts), .npy / .npz, KITTI .bin
 (float32 x, y, z, reflectance), and optionally .las / .laz (laspy) and .e57 (pye57).
+``from_open3d`` / ``to_open3d`` convert to and from Open3D point clouds explicitly.
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import os
 import re
 import struct
 import tempfile
+import warnings as python_warnings  # aliased: 'warnings' names the hygiene notes below
 from dataclasses import dataclass
 from io import BytesIO
 from pathlib import Path
@@ -24,7 +26,7 @@ from typing import Any, BinaryIO, Callable
 
 import numpy as np
 
-from .errors import BufferXError, ConfigError, InputFileError, PointCloudError, require
+from .errors import BufferXError, ConfigError, InputFileError, MissingDependencyError, PointCloudError, require
 from .geometry import pca
 
 __all__ = [
@@ -32,9 +34,12 @@ __all__ = [
     "READ_EXTENSIONS",
     "WRITE_EXTENSIONS",
     "as_points",
+    "atomic_write",
+    "from_open3d",
     "lzf_decompress",
     "read_points",
     "read_transform",
+    "to_open3d",
     "write_points",
     "write_transform",
 ]
@@ -42,12 +47,24 @@ __all__ = [
 TRANSFORM_HEADER = "# T_target_source: maps source points into the target frame"
 # sqrt(l2 / l1) below this means the cloud is a line: no rotation about it is observable.
 COLLINEAR_SPREAD_RATIO = 1e-6
+# Largest |coordinate| accepted: UTM / ECEF frames (1e6-1e7 m, 1e10 in mm) fit with room to spare; beyond it
+# float64 resolves less than 0.1 units and the squared distances the pipeline forms head for overflow.
+MAX_ABS_COORDINATE = 1e15
 _TEXT_EXTENSIONS = (".xyz", ".txt", ".csv", ".pts")
 _MAX_TEXT_HEADER_LINES = 1000
 
 
 def _fail(path: Path, problem: str) -> InputFileError:
-    return InputFileError(f"{path}: {problem}")
+    # one line: the CLI prints it as is, and some libraries' messages carry a debug dump after a newline
+    first_line = next((line.strip() for line in problem.splitlines() if line.strip()), problem)
+    return InputFileError(f"{path}: {first_line}")
+
+
+def _loadtxt(*args: Any, **kwargs: Any) -> np.ndarray:
+    """``np.loadtxt`` without its "input contained no data" warning: the callers report an empty body themselves."""
+    with python_warnings.catch_warnings():
+        python_warnings.simplefilter("ignore", UserWarning)
+        return np.loadtxt(*args, **kwargs)
 
 
 def _truncated(path: Path, promised: int, held: int) -> InputFileError:
@@ -177,7 +194,9 @@ def _list_lengths_dtype(props: tuple[_PlyProperty, ...], endian: str, lengths: d
 
 def _walk_binary_items(buf: bytes, offset: int, element: _PlyElement, endian: str, wanted: tuple[int, ...], count: int):
     """Item-by-item walk (any list lengths): -> (values (count, len(wanted)) float64, end offset, items read)."""
-    values = np.empty((count, len(wanted)), dtype=np.float64)
+    # a lying header must not allocate for more items than the bytes left can hold (empty lists)
+    smallest_item = sum(np.dtype(p.count_dtype or p.dtype).itemsize for p in element.properties)
+    values = np.empty((min(count, (len(buf) - offset) // max(smallest_item, 1) + 1), len(wanted)), dtype=np.float64)
     steps = []  # (output column or None, value struct, list-length struct or None) per property
     for i, prop in enumerate(element.properties):
         value_struct = struct.Struct(endian + _STRUCT_CODES[prop.dtype])
@@ -278,7 +297,7 @@ def _read_ascii_ply_vertices(path: Path, body: bytes, elements: list[_PlyElement
     if vertex.has_lists:
         return _ascii_items_with_lists(path, vertex_lines, vertex, wanted)
     try:
-        points = np.loadtxt(BytesIO(b"\n".join(vertex_lines)), dtype=np.float64, usecols=wanted, ndmin=2, comments=None)
+        points = _loadtxt(BytesIO(b"\n".join(vertex_lines)), dtype=np.float64, usecols=wanted, ndmin=2, comments=None)
     except ValueError as exc:
         raise _fail(path, f"non-numeric or malformed ASCII vertex data: {exc}") from None
     if len(points) < vertex.count:  # blank lines among the vertices
@@ -470,7 +489,7 @@ def _read_pcd_ascii(path: Path, body: bytes, header: _PcdHeader, axes: tuple[int
     first_column = np.cumsum([0, *header.counts])
     rows = _ascii_rows(path, body, 0, header.points, "data")
     try:
-        points = np.loadtxt(BytesIO(b"\n".join(rows)), dtype=np.float64, usecols=[int(first_column[i]) for i in axes],
+        points = _loadtxt(BytesIO(b"\n".join(rows)), dtype=np.float64, usecols=[int(first_column[i]) for i in axes],
                             ndmin=2, comments="#")
     except ValueError as exc:
         raise _fail(path, f"non-numeric or malformed ASCII PCD data: {exc}") from None
@@ -535,7 +554,7 @@ def _read_text(path: Path) -> np.ndarray:
         raise _fail(path, f"non-numeric data: no numeric row in the first {_MAX_TEXT_HEADER_LINES} lines")
     delimiter = "," if "," in data_line else None
     try:
-        return np.loadtxt(BytesIO(data[position:]), dtype=np.float64, delimiter=delimiter, usecols=(0, 1, 2),
+        return _loadtxt(BytesIO(data[position:]), dtype=np.float64, delimiter=delimiter, usecols=(0, 1, 2),
                           ndmin=2, comments="#")
     except ValueError as exc:
         raise _fail(path, f"non-numeric or malformed data (rows counted from line {line_number}, "
@@ -558,7 +577,7 @@ def _array_to_points(path: Path, array: np.ndarray, what: str) -> np.ndarray:
 def _read_npy(path: Path) -> np.ndarray:
     try:
         array = np.load(path, allow_pickle=False)
-    except (ValueError, EOFError, OSError) as exc:
+    except Exception as exc:  # ValueError, EOFError, and a garbled header's tokenize.TokenError / SyntaxError
         raise _fail(path, f"not a readable .npy array (corrupt, truncated or holding Python objects): {exc}") from None
     return _array_to_points(path, array, "the array")
 
@@ -588,6 +607,10 @@ def _read_kitti_bin(path: Path) -> np.ndarray:
 
 def _read_las(path: Path) -> np.ndarray:
     laspy = require("laspy", "las", f"reading {path.suffix} files")
+    if path.suffix.lower() == ".laz" and not laspy.LazBackend.detect_available():
+        # laspy alone reads only uncompressed LAS; without this the error would call a good file unreadable.
+        raise MissingDependencyError(f"{path}: reading .laz files needs a LAZ decompressor (lazrs); "
+                                     "install it with: pip install 'bufferx[las]'")
     try:
         las = laspy.read(str(path))
     except Exception as exc:  # laspy raises its own LaspyException and plain OSErrors
@@ -624,12 +647,15 @@ WRITE_EXTENSIONS: tuple[str, ...] = (".npy", ".pcd", ".ply", ".txt", ".xyz")
 
 
 def _check_readable_file(path: Path, what: str) -> None:
-    if not path.exists():
-        raise InputFileError(f"{path}: {what} not found")
-    if path.is_dir():
-        raise InputFileError(f"{path}: is a directory, not a {what}")
-    if path.stat().st_size == 0:
-        raise InputFileError(f"{path}: the file is empty (0 bytes)")
+    try:
+        if not path.exists():
+            raise InputFileError(f"{path}: {what} not found")
+        if path.is_dir():
+            raise InputFileError(f"{path}: is a directory, not a {what}")
+        if path.stat().st_size == 0:
+            raise InputFileError(f"{path}: the file is empty (0 bytes)")
+    except OSError as exc:  # e.g. a folder on the way that we may not enter
+        raise InputFileError(f"{path}: cannot read the file: {exc.strerror or exc}") from None
 
 
 def read_points(path: str | os.PathLike) -> np.ndarray:
@@ -645,7 +671,8 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
         raise InputFileError(f"{path}: unknown point-cloud extension '{path.suffix}'; "
                              f"supported: {', '.join(READ_EXTENSIONS)}")
     try:
-        points = reader(path)
+        with np.errstate(all="ignore"):  # garbage bytes may hold signalling NaNs; as_points drops non-finite rows
+            points = reader(path)
     except OSError as exc:
         raise InputFileError(f"{path}: cannot read the file: {exc}") from None
     if len(points) == 0:
@@ -722,10 +749,23 @@ def _drop_non_finite(points: np.ndarray, name: str, min_points: int) -> tuple[np
     return points, warnings
 
 
+def _check_coordinate_range(points: np.ndarray, name: str) -> None:
+    largest = float(np.abs(points).max())
+    if largest > MAX_ABS_COORDINATE:
+        raise PointCloudError(f"{name}: coordinates reach {largest:.3g}, beyond the {MAX_ABS_COORDINATE:g} bufferx "
+                              "accepts (float64 keeps under 0.1 units of resolution there); check the units, "
+                              "or whether the file holds garbage")
+
+
 def _check_not_degenerate(points: np.ndarray, name: str) -> None:
-    if np.ptp(points, axis=0).max() == 0:
+    extent = float(np.ptp(points, axis=0).max())
+    if extent == 0:
         raise PointCloudError(f"{name}: all {len(points)} points are identical (zero extent)")
-    eigenvalues, _ = pca(points)
+    # PCA of the cloud scaled to unit extent: the ratio below is scale-free, and neither
+    # huge nor subnormal coordinates can overflow or underflow the covariance
+    # an evenly strided 100k points tell a line from a surface as well as all of them, faster
+    sample = points[:: max(1, len(points) // 100_000)]
+    eigenvalues, _ = pca((sample - points[0]) / extent)
     l1, l2 = max(eigenvalues[0], 0.0), max(eigenvalues[1], 0.0)
     ratio = np.sqrt(l2 / l1)
     if ratio < COLLINEAR_SPREAD_RATIO:
@@ -740,15 +780,53 @@ def as_points(obj: Any, *, name: str = "cloud", min_points: int = 30) -> CloudIn
     ignored), a torch tensor, an open3d PointCloud or a nested list. Rows with
     NaN/Inf are dropped with a warning. Never modifies ``obj``. Raises
     ``PointCloudError`` naming ``name`` for a wrong shape or dtype, an empty
-    cloud, fewer than ``min_points`` finite points, or all-identical / collinear points.
+    cloud, fewer than ``min_points`` finite points, coordinates beyond
+    ``MAX_ABS_COORDINATE``, or all-identical / collinear points.
     """
     array, label = _to_array(obj, name)
     if isinstance(obj, (str, os.PathLike)):
         name = f"{name} {label}"  # messages about a file's content name the file
-    points = _xyz_float64(array, name)
+    with np.errstate(all="ignore"):  # casting signalling NaNs warns; they are dropped just below
+        points = _xyz_float64(array, name)
     points, warnings = _drop_non_finite(points, name, min_points)
+    _check_coordinate_range(points, name)
     _check_not_degenerate(points, name)
     return CloudInput(points=points, warnings=tuple(warnings), source_label=label)
+
+
+# ---------------------------------------------------------------------------
+# Open3D interop (as_points accepts open3d clouds directly; these convert explicitly)
+# ---------------------------------------------------------------------------
+def from_open3d(cloud: Any) -> np.ndarray:
+    """``open3d.geometry.PointCloud`` (or anything with a ``points`` attribute) -> (N, 3) float64 copy.
+
+    A plain conversion: no NaN dropping or degeneracy checks (that is ``as_points``);
+    an empty cloud gives a (0, 3) array. Raises ``PointCloudError`` for anything else.
+    """
+    if not hasattr(cloud, "points"):
+        raise PointCloudError(f"from_open3d: expected an open3d PointCloud, got {type(cloud).__name__}")
+    points = np.array(cloud.points, dtype=np.float64)  # np.array copies out of open3d's Vector3dVector
+    if points.size == 0:
+        return np.zeros((0, 3))
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise PointCloudError(f"from_open3d: the cloud's points have shape {points.shape}, expected (N, 3)")
+    return points
+
+
+def to_open3d(points: Any) -> Any:
+    """(N, >=3) numeric array (first three columns) -> a new ``open3d.geometry.PointCloud``.
+
+    Needs Open3D (``pip install 'bufferx[open3d]'``); bufferx itself never imports it otherwise.
+    """
+    o3d = require("open3d", "open3d", "Converting to an Open3D point cloud")
+    array = np.asarray(points)
+    if array.size == 0:
+        array = np.zeros((0, 3))
+    if array.ndim != 2 or array.shape[1] < 3 or array.dtype.kind not in "iuf":
+        raise PointCloudError(f"to_open3d: expected a numeric (N, >=3) array, got shape {array.shape} "
+                              f"and dtype {array.dtype}")
+    xyz = np.ascontiguousarray(array[:, :3], dtype=np.float64)  # Vector3dVector wants contiguous float64
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
 
 
 # ---------------------------------------------------------------------------
@@ -760,8 +838,19 @@ def _new_file_mode() -> int:
     return 0o666 & ~umask
 
 
-def _write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> None:
-    """Write via a temporary file in ``path``'s folder, then ``os.replace``: readers never see half a file."""
+def atomic_write(path: str | os.PathLike, data: bytes | str | Callable[[BinaryIO], None]) -> Path:
+    """Write a file so that readers see the old content or the new, never half of it; returns the path.
+
+    ``data``: bytes, text (written as UTF-8) or a function that writes to a binary handle
+    (``lambda f: torch.save(obj, f)``, ``lambda f: fig.savefig(f, format="png")``). It goes to
+    a temporary file in ``path``'s folder (same file system, so the rename is atomic), is
+    fsynced, then ``os.replace``s ``path``. On any failure, Ctrl-C included, the temporary
+    file is removed and an existing ``path`` is left as it was. The package's one atomic
+    writer: every file bufferx writes goes through it. Raises ``InputFileError`` for OS errors.
+    """
+    path = Path(path)
+    payload = data.encode("utf-8") if isinstance(data, str) else data
+    write = data if callable(data) else (lambda handle: handle.write(payload))
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -780,6 +869,21 @@ def _write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> None:
         if isinstance(exc, OSError):
             raise InputFileError(f"{path}: cannot write the file: {exc}") from None
         raise
+    _fsync_folder(path.parent)
+    return path
+
+
+_write_atomically = atomic_write  # the earlier private name, kept for code written against it
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make the rename itself durable (a crash right after it keeps the new file); best effort."""
+    with contextlib.suppress(OSError, AttributeError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def _points_to_write(points: Any) -> np.ndarray:
@@ -828,15 +932,15 @@ def write_points(path: str | os.PathLike, points: Any, *, dtype: Any = None) -> 
     xyz = _points_to_write(points)
     if suffix == ".ply":
         payload = _ply_bytes(xyz, dtype)
-        _write_atomically(path, lambda f: f.write(payload))
+        atomic_write(path, payload)
     elif suffix == ".pcd":
         payload = _pcd_bytes(xyz, dtype)
-        _write_atomically(path, lambda f: f.write(payload))
+        atomic_write(path, payload)
     elif suffix == ".npy":
-        _write_atomically(path, lambda f: np.save(f, xyz.astype(dtype)))
+        atomic_write(path, lambda f: np.save(f, xyz.astype(dtype)))
     else:
         fmt = "%.9g" if dtype == np.float32 else "%.17g"
-        _write_atomically(path, lambda f: np.savetxt(f, xyz.astype(dtype), fmt=fmt, delimiter=" "))
+        atomic_write(path, lambda f: np.savetxt(f, xyz.astype(dtype), fmt=fmt, delimiter=" "))
     return path
 
 
@@ -850,7 +954,7 @@ def write_transform(path: str | os.PathLike, T_target_source: Any) -> Path:
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise BufferXError(f"{path}: a transform to write must be a finite (4, 4) matrix, got shape {T.shape}")
     text = TRANSFORM_HEADER + "\n" + "".join(" ".join(repr(float(v)) for v in row) + "\n" for row in T)
-    _write_atomically(path, lambda f: f.write(text.encode("ascii")))
+    atomic_write(path, text)
     return path
 
 

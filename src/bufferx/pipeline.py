@@ -7,6 +7,7 @@ its own module; this file only wires them and times them.
 """
 from __future__ import annotations
 
+import functools
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -18,13 +19,16 @@ import torch
 from . import bootstrap as bootstrap_stage
 from . import consensus, matching, patches, sampling
 from .config import BufferXConfig, InputConfig, get_preset
+from .confidence import MODEL_PATH as CONFIDENCE_MODEL_PATH
+from .confidence import Evidence, aligned_overlap, scale_agreement_evidence
+from .confidence import load_model as load_confidence_model
 from .errors import ConfigError
 from .geometry import make_transform
 from .io import as_points
-from .nn.weights import bf16_autocast
-from .result import RegistrationResult
+from .result import Refinement, RegistrationResult
 from .solvers import make_solver, solver_threshold
 from .solvers.refine import kabsch_refine
+from .threads import ThreadPolicy
 
 
 # --------------------------------------------------------------------------- #
@@ -34,16 +38,21 @@ from .solvers.refine import kabsch_refine
 class PatchBatch:
     """Everything known about one cloud's keypoint patches at one scale.
 
-    binned: (M, 3, 420, 10) float32 spherical-grid input of Mini-SpinNet.
+    offsets: (M, P, 3) unit-ball patches in their local frames (patches.framed_patches).
     keypoints: (M, 3) keypoints in the working frame.
     frames: (M, 3, 3) rotations A taking each local z to +Z (identity in gravity mode).
     role: "source" or "target".
     """
 
-    binned: torch.Tensor
+    offsets: np.ndarray
     keypoints: np.ndarray
     frames: np.ndarray
     role: str
+
+    @functools.cached_property
+    def binned(self) -> torch.Tensor:
+        """(M, 3, 420, 10) float32 spherical grid, Mini-SpinNet's input (built on first use)."""
+        return patches.spherical_binning(self.offsets)
 
 
 class PatchEncoder(Protocol):
@@ -57,17 +66,19 @@ class YawEstimator(Protocol):
 
 
 class NetworkEncoder:
-    """Mini-SpinNet, batched under ``torch.inference_mode`` (optionally bf16 autocast)."""
+    """Mini-SpinNet (its frozen inference copy, nn/inference.py), batched under ``torch.inference_mode``."""
 
-    def __init__(self, spinnet: torch.nn.Module, device: torch.device, batch_size: int, precision: str = "float32"):
-        self.spinnet, self.device, self.batch_size, self.precision = spinnet, device, batch_size, precision
+    def __init__(self, spinnet: torch.nn.Module, device: torch.device, batch_size: int):
+        self.spinnet, self.device, self.batch_size = spinnet, device, batch_size
 
     def encode(self, batch: PatchBatch) -> tuple[np.ndarray, torch.Tensor]:
         descriptors, maps = [], []
-        with torch.inference_mode(), bf16_autocast(self.device, self.precision == "bfloat16"):
-            for start in range(0, len(batch.binned), self.batch_size):
-                chunk = batch.binned[start : start + self.batch_size].to(self.device)
-                desc, eqv = self.spinnet(chunk)
+        weight, bias = self.spinnet.point_layer()
+        with torch.inference_mode():
+            for start in range(0, len(batch.offsets), self.batch_size):
+                # binning fused with the point layer: the dense grid is never built
+                features = patches.spherical_point_features(batch.offsets[start : start + self.batch_size], weight, bias)
+                desc, eqv = self.spinnet.from_point_features(features.to(self.device))
                 descriptors.append(desc.float().cpu())
                 maps.append(eqv.float().cpu())
         if not descriptors:
@@ -78,10 +89,8 @@ class NetworkEncoder:
 class CostNetYaw:
     """The learned yaw head: CostNet scores -> expected index (linear or circular)."""
 
-    def __init__(self, costnet: torch.nn.Module, device: torch.device, batch_size: int, expectation: str,
-                 precision: str = "float32"):
+    def __init__(self, costnet: torch.nn.Module, device: torch.device, batch_size: int, expectation: str):
         self.costnet, self.device, self.batch_size, self.expectation = costnet, device, batch_size, expectation
-        self.precision = precision
 
     def yaw_index(self, eqv_source: torch.Tensor, eqv_target: torch.Tensor) -> np.ndarray:
         from .nn.yaw import expected_yaw_index
@@ -91,8 +100,7 @@ class CostNetYaw:
             for start in range(0, len(eqv_source), self.batch_size):
                 s = eqv_source[start : start + self.batch_size].to(self.device)
                 t = eqv_target[start : start + self.batch_size].to(self.device)
-                with bf16_autocast(self.device, self.precision == "bfloat16"):
-                    scores = self.costnet(s, t)
+                scores = self.costnet(s, t)
                 out.append(expected_yaw_index(scores.float(), self.expectation).cpu())
         return torch.cat(out).numpy().astype(np.float64) if out else np.zeros(0)
 
@@ -180,8 +188,8 @@ def _patch_batch(
     rng: np.random.Generator,
 ) -> PatchBatch:
     """Gather, frame and bin the patches of M keypoints -> PatchBatch."""
-    built = patches.build_patch_tensor(points_down, keypoints, radius, points_per_patch, mode, sensor_origin, rng)
-    return PatchBatch(built.binned, keypoints, built.rotations, role)
+    framed = patches.framed_patches(points_down, keypoints, radius, points_per_patch, mode, sensor_origin, rng)
+    return PatchBatch(framed.offsets, keypoints, framed.rotations, role)
 
 
 # --------------------------------------------------------------------------- #
@@ -195,6 +203,11 @@ class BufferX:
 
     ``encoder`` / ``yaw`` replace the networks (tests inject ground-truth oracles;
     research code can plug other descriptors); by default the shipped weights.
+    ``feature_cache``: a ``bufferx.feature_cache.FeatureCache`` for target features shared across
+    registrations (batch, localisation), read and filled by ``_target_scale_features``: with a
+    cache the target's keypoints and patches come from the target's own generators, so a cache
+    hit returns exactly what a recomputation would (results then differ slightly from a run
+    without a cache, whose target draws follow the source's on one generator).
     """
 
     def __init__(
@@ -203,14 +216,18 @@ class BufferX:
         *,
         encoder: PatchEncoder | None = None,
         yaw: YawEstimator | None = None,
+        feature_cache: Any = None,
     ) -> None:
         self.config = config if config is not None else BufferXConfig()
         if not isinstance(self.config, BufferXConfig):
             raise ConfigError(f"config must be a BufferXConfig, got {type(self.config).__name__}")
         self._encoder = encoder
         self._yaw = yaw
+        self.feature_cache = feature_cache
         self._network_warnings: tuple[str, ...] = ()
         self._device_name = "cpu"
+        self._precision = torch.float32
+        self._threads: ThreadPolicy | None = None
 
     # ---- networks, loaded once and reused across calls ---------------------
     def load(self) -> "BufferX":
@@ -221,22 +238,23 @@ class BufferX:
     def _models(self) -> tuple[PatchEncoder, YawEstimator]:
         net_cfg = self.config.network
         if self._encoder is None or (self._yaw is None and net_cfg.yaw_method == "costnet"):
+            from .nn.inference import InferenceCostNet, InferenceSpinNet, resolve_precision
             from .nn.weights import load_networks
 
-            if net_cfg.num_threads:
-                torch.set_num_threads(net_cfg.num_threads)
             networks = load_networks(net_cfg.weights, device=net_cfg.device)
             self._device_name = str(networks.device)
+            self._precision = resolve_precision(net_cfg.precision, networks.device)
             if not networks.trained:
                 self._network_warnings = (
                     f"no trained weights found ({networks.source}); the networks are randomly initialised "
                     "and registration will not be meaningful — pass weights=PATH",
                 )
             if self._encoder is None:
-                self._encoder = NetworkEncoder(networks.spinnet, networks.device, net_cfg.batch_size, net_cfg.precision)
+                spinnet = InferenceSpinNet(networks.spinnet, self._precision, networks.device)
+                self._encoder = NetworkEncoder(spinnet, networks.device, net_cfg.batch_size)
             if self._yaw is None and net_cfg.yaw_method == "costnet":
-                self._yaw = CostNetYaw(networks.costnet, networks.device, net_cfg.batch_size, net_cfg.yaw_expectation,
-                                       net_cfg.precision)
+                costnet = InferenceCostNet(networks.costnet, self._precision, networks.device)
+                self._yaw = CostNetYaw(costnet, networks.device, net_cfg.batch_size, net_cfg.yaw_expectation)
         if self._yaw is None:
             self._yaw = CorrelationYaw()
         return self._encoder, self._yaw
@@ -247,6 +265,25 @@ class BufferX:
 
         source, target: (N, >=3) arrays, torch tensors, open3d PointClouds or file paths.
         """
+        self._models()
+        with self._thread_policy().applied():
+            return self._register(source, target, seed)
+
+    def _thread_policy(self) -> ThreadPolicy:
+        if self._threads is None:
+            probe = None
+            if isinstance(self._encoder, NetworkEncoder) and self._encoder.device.type == "cpu":
+                features = torch.rand(16, 420, 16)
+                spinnet = self._encoder.spinnet
+
+                def probe() -> None:
+                    with torch.inference_mode():
+                        spinnet.from_point_features(features)
+
+            self._threads = ThreadPolicy(self.config.network.num_threads, probe)
+        return self._threads
+
+    def _register(self, source: Any, target: Any, seed: int) -> RegistrationResult:
         cfg = self.config
         rng = np.random.default_rng(seed)
         timer = _Timer()
@@ -268,10 +305,12 @@ class BufferX:
             warnings += list(boot.warnings)
         voxel = boot.voxel_size
 
-        # 2. keypoints (shared across scales unless per_scale)
+        # 2. keypoints (shared across scales unless per_scale); with a feature cache the target's
+        # keypoints and patches come from its own generators (_target_scale_features)
+        cached_target = self.feature_cache is not None
         with timer("keypoints"):
             kp_src = self._keypoints(boot.source_down, rng)
-            kp_tgt = self._keypoints(boot.target_down, rng)
+            kp_tgt = None if cached_target else self._keypoints(boot.target_down, rng)
 
         scale_order = _scale_order(cfg)
         pooled: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # p, q, R, t per scale
@@ -281,10 +320,14 @@ class BufferX:
             if cfg.keypoints.per_scale and index > 0:
                 with timer("keypoints"):
                     kp_src = self._keypoints(boot.source_down, rng)
-                    kp_tgt = self._keypoints(boot.target_down, rng)
+                    kp_tgt = None if cached_target else self._keypoints(boot.target_down, rng)
             radius = boot.radii[scale]
             feats = []
             for role, down, kp in (("source", boot.source_down, kp_src), ("target", boot.target_down, kp_tgt)):
+                if role == "target" and cached_target:
+                    feats.append(self._target_scale_features(
+                        down, scale, index, radius, boot.mode, voxel, sensor_origin, seed, encoder, timer))
+                    continue
                 with timer("patches"):
                     batch = _patch_batch(
                         down, kp, radius, boot.mode, sensor_origin, cfg.patches.points_per_patch, role, rng
@@ -315,6 +358,7 @@ class BufferX:
 
         assert outcome is not None
         T_work = outcome.T
+        T_work, refinement = self._refine(T_work, boot, offset, timer, warnings)  # [hook] config.refine (ICP); no-op when "none"
         # undo the common offset: x_t - o = R (x_s - o) + t  =>  x_t = R x_s + (t + o - R o)
         R_final = T_work[:3, :3]
         T_target_source = make_transform(R_final, T_work[:3, 3] + offset - R_final @ offset)
@@ -322,7 +366,9 @@ class BufferX:
         num_corr = outcome.num_correspondences
         inliers = outcome.num_inliers
         ratio = inliers / num_corr if num_corr else 0.0
-        success, confidence, reason = _judge(outcome, cfg)
+        with timer("confidence"):  # share of the source that lands on the target under the final pose
+            evidence = outcome.evidence.with_overlap(aligned_overlap(boot.source_down, boot.target_down, T_work, voxel))
+        success, confidence, reason = _judge(outcome, cfg, evidence, warnings)
         timer.seconds["total"] = time.perf_counter() - t_start
         return RegistrationResult(
             T_target_source=T_target_source,
@@ -347,12 +393,94 @@ class BufferX:
                 "target_downsampled": len(boot.target_down),
             },
             config=cfg.to_dict(),
+            refinement=refinement,
+            evidence=evidence.to_dict(),
         )
 
     # ---- steps --------------------------------------------------------------
+    def _refine(self, T_work: np.ndarray, boot, offset: np.ndarray, timer, warnings: list[str]):
+        """Dense refinement after the global pose (``config.refine``) on the downsampled clouds.
+
+        T_work (4, 4) in the working frame -> (T_work refined (4, 4), ``Refinement`` or None when off).
+        """
+        refine_cfg = self.config.refine
+        if refine_cfg.method == "none":
+            return T_work, None
+        from .solvers.icp import refine_icp
+
+        with timer("refine"):
+            out = refine_icp(boot.source_down, boot.target_down, T_work, boot.voxel_size, refine_cfg)
+        warnings += list(out.warnings)
+        R = T_work[:3, :3]  # the global pose in the original frame, as the result reports poses
+        T_global = make_transform(R, T_work[:3, 3] + offset - R @ offset)
+        refinement = Refinement(
+            method=refine_cfg.method,
+            variant=refine_cfg.icp_variant,
+            fitness=out.fitness,
+            inlier_rmse=out.inlier_rmse,
+            fitness_before=out.fitness_before,
+            inlier_rmse_before=out.inlier_rmse_before,
+            max_correspondence_distance=out.max_correspondence_distance,
+            accepted=out.accepted,
+            T_target_source_global=T_global,
+        )
+        return out.T_target_source, refinement
+
     def _keypoints(self, points_down: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         idx = sampling.farthest_point_sampling(points_down, self.config.keypoints.num_keypoints, rng)
         return points_down[idx]
+
+    def _target_scale_features(
+        self,
+        target_down: np.ndarray,
+        scale: str,
+        scale_index: int,
+        radius: float,
+        mode: str,
+        voxel: float,
+        sensor_origin: np.ndarray,
+        seed: int,
+        encoder: PatchEncoder,
+        timer: "_Timer",
+    ) -> ScaleFeatures:
+        """[hook] The target's features at one scale, drawn from the target's own generators.
+
+        target_down (K, 3) in the working frame. Keypoints and patch neighbours come from
+        ``feature_cache.target_rng(seed, ...)``, so they depend on the target and the seed only and
+        ``self.feature_cache`` (when set) can return them for every source registered against this
+        target; without a cache the same features are computed each time.
+        """
+        from .feature_cache import FeatureKey, cloud_fingerprint, target_rng
+
+        cfg = self.config
+
+        def compute() -> ScaleFeatures:
+            kp_index = scale_index if cfg.keypoints.per_scale else 0
+            with timer("keypoints"):
+                keypoints = self._keypoints(target_down, target_rng(seed, "keypoints", kp_index))
+            with timer("patches"):
+                batch = _patch_batch(target_down, keypoints, radius, mode, sensor_origin, cfg.patches.points_per_patch,
+                                     "target", target_rng(seed, "patches", scale_index))
+            with timer("descriptor"):
+                desc, eqv = encoder.encode(batch)
+            return ScaleFeatures(keypoints, batch.frames, desc, eqv)
+
+        if self.feature_cache is None:
+            return compute()
+        key = FeatureKey(
+            cloud=cloud_fingerprint(target_down),
+            sensor_origin=tuple(float(v) for v in sensor_origin),
+            voxel_size=float(voxel),
+            radius=float(radius),
+            mode=mode,
+            scale=scale,
+            keypoint_seed=int(seed),
+            num_keypoints=cfg.keypoints.num_keypoints,
+            per_scale_keypoints=cfg.keypoints.per_scale,
+            points_per_patch=cfg.patches.points_per_patch,
+            encoder=f"{type(encoder).__name__}@{id(encoder):x}",
+        )
+        return self.feature_cache.get_or_compute(key, compute)
 
     def _consensus_and_solve(self, pooled, voxel: float, sensor_origin: np.ndarray, rng, timer) -> "_Outcome":
         cfg = self.config
@@ -362,7 +490,8 @@ class BufferX:
         t = np.concatenate([x[3] for x in pooled])
         solver = make_solver(cfg.solver, voxel)
         if len(p) == 0:
-            return _Outcome(np.eye(4), 0, 0, 0, solver.name, False, 0.0, "no mutual matches between the clouds")
+            nothing = Evidence(False, 0, 0, 0, 1.0, (None,) * len(pooled), (None,) * len(pooled))
+            return _Outcome(np.eye(4), 0, 0, 0, solver.name, False, 0.0, "no mutual matches between the clouds", nothing)
         with timer("consensus"):
             eps = consensus.inlier_thresholds(
                 p,
@@ -383,7 +512,11 @@ class BufferX:
             if cfg.solver.refine == "kabsch":
                 T, _ = kabsch_refine(T, p, q, tau=solver_threshold(cfg.solver, voxel), iterations=cfg.solver.refine_iterations)
         reason = None if out.valid else f"the {solver.name} solver found no valid solution on {int(mask.sum())} consensus inliers"
-        return _Outcome(T, out.num_inliers if out.valid else 0, len(p), int(mask.sum()), solver.name, out.valid, margin, reason)
+        num_inliers = out.num_inliers if out.valid else 0
+        with timer("confidence"):  # does each scale's own best hypothesis agree with the final pose?
+            rotations, shifts = scale_agreement_evidence(pooled, eps, T, voxel, cfg.consensus.chunk_size)
+        evidence = Evidence(bool(out.valid), int(num_inliers), len(p), int(mask.sum()), float(margin), rotations, shifts)
+        return _Outcome(T, num_inliers, len(p), int(mask.sum()), solver.name, out.valid, margin, reason, evidence)
 
 
 @dataclass(frozen=True)
@@ -396,14 +529,31 @@ class _Outcome:
     valid: bool
     margin: float
     reason: str | None
+    evidence: Evidence | None = None  # without the overlap, which register measures on the final pose
 
 
-def _judge(outcome: _Outcome, cfg: BufferXConfig) -> tuple[bool, float, str | None]:
-    """Success decision and a confidence in [0, 1] from the final inlier evidence.
+def _judge(
+    outcome: _Outcome, cfg: BufferXConfig, evidence: Evidence | None = None, warnings: list[str] | None = None
+) -> tuple[bool, float, str | None]:
+    """Success decision and a confidence in [0, 1] from the final evidence.
 
-    Uncalibrated rule (inlier count threshold); a calibrated model replaces it
-    once it is fitted on simulated pairs.
+    With the shipped calibrated model (``data/confidence.json``, fitted on simulated pairs by
+    ``benchmarks/calibrate_confidence.py``): confidence = the model's probability that the pose is
+    right, success = confidence >= its threshold and a valid solver result. Without the file: the
+    old uncalibrated rule (``config.success``: >= min_inliers solver inliers), with a warning.
     """
+    evidence = evidence if evidence is not None else outcome.evidence
+    model = load_confidence_model() if evidence is not None else None
+    if model is not None:
+        success, confidence, reason = model.judge(evidence)
+        if outcome.reason:  # no matches / no valid solver result: that is the reason
+            return False, confidence, outcome.reason
+        return success, confidence, reason
+    if warnings is not None and evidence is not None:
+        warnings.append(
+            f"no calibrated confidence model ({CONFIDENCE_MODEL_PATH} is missing); success falls back to the "
+            f"uncalibrated rule (>= {cfg.success.min_inliers} solver inliers)"
+        )
     need = cfg.success.min_inliers
     ratio = outcome.num_inliers / outcome.num_correspondences if outcome.num_correspondences else 0.0
     confidence = float(1.0 - np.exp(-outcome.num_inliers / max(need, 1))) if outcome.valid else 0.0
@@ -444,12 +594,16 @@ def register(
     seed: int = 0,
     weights: str | None = None,
     device: str = "auto",
+    refine: str | None = None,
 ) -> RegistrationResult:
     """One call: ``T_target_source`` between two clouds (arrays, tensors, open3d clouds or paths).
 
-    ``config`` overrides ``preset``; ``weights`` and ``device`` override the config's network section.
+    ``config`` overrides ``preset``; ``weights`` and ``device`` override the config's network section;
+    ``refine`` ("icp" or "none") overrides ``config.refine.method`` (ICP needs ``bufferx[open3d]``).
     """
     cfg = config if config is not None else get_preset(preset)
+    if refine is not None:
+        cfg = cfg.replace(refine={"method": refine})
     overrides: dict[str, Any] = {}
     if weights is not None:
         overrides["weights"] = str(weights)

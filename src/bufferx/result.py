@@ -8,6 +8,42 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class Refinement:
+    """What the dense refinement after the global pose did (``config.refine``, e.g. ICP).
+
+    ``fitness``: share of the source's downsampled points with a target point within
+    ``max_correspondence_distance`` (the last stage's) at the returned pose; ``inlier_rmse``: RMS
+    distance of those pairs. The ``_before`` values are the same measures at the global pose.
+    ``accepted``: False when the refined pose lost too much fitness (``refine.min_fitness_ratio``)
+    and the global pose was kept.
+    ``T_target_source_global`` (4, 4): the pose before refinement.
+    """
+
+    method: str
+    variant: str
+    fitness: float
+    inlier_rmse: float
+    fitness_before: float
+    inlier_rmse_before: float
+    max_correspondence_distance: float
+    accepted: bool
+    T_target_source_global: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "variant": self.variant,
+            "fitness": float(self.fitness),
+            "inlier_rmse": float(self.inlier_rmse),
+            "fitness_before": float(self.fitness_before),
+            "inlier_rmse_before": float(self.inlier_rmse_before),
+            "max_correspondence_distance": float(self.max_correspondence_distance),
+            "accepted": bool(self.accepted),
+            "T_target_source_global": [[float(v) for v in row] for row in self.T_target_source_global],
+        }
+
+
+@dataclass(frozen=True)
 class RegistrationResult:
     """What ``BufferX.register`` returns.
 
@@ -32,6 +68,10 @@ class RegistrationResult:
     sphericity: dict[str, float] = field(default_factory=dict)
     num_points: dict[str, int] = field(default_factory=dict)
     config: dict[str, Any] = field(default_factory=dict)
+    refinement: Refinement | None = None  # set when config.refine.method is not "none"
+    # what success / confidence were judged on (bufferx.confidence.Evidence.to_dict()): inlier counts and
+    # ratios, consensus margin, agreement across scales, overlap of the aligned clouds
+    evidence: dict[str, Any] = field(default_factory=dict)
 
     @property
     def rotation(self) -> np.ndarray:
@@ -61,6 +101,8 @@ class RegistrationResult:
             "sphericity": {k: float(v) for k, v in self.sphericity.items()},
             "num_points": {k: int(v) for k, v in self.num_points.items()},
         }
+        out["refinement"] = self.refinement.to_dict() if self.refinement is not None else None
+        out["evidence"] = dict(self.evidence)
         if include_config:
             out["config"] = self.config
         return out

@@ -8,9 +8,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .errors import PointCloudError
+from .kernels import farthest_points, hash_grid
 
 # floor(p / v) must fit in int64 with room for the key arithmetic below.
 _MAX_VOXEL_INDEX = 2.0**61
@@ -71,11 +71,6 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return sums / occupancy[:, None]
 
 
-def _squared_distances_to(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """(N, 3), (3,) -> (N,) squared distances; one fixed formula so every FPS path agrees bit for bit."""
-    return (points[:, 0] - centre[0]) ** 2 + (points[:, 1] - centre[1]) ** 2 + (points[:, 2] - centre[2]) ** 2
-
-
 def farthest_point_sampling(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
     """Classic iterative FPS from a random start -> (min(k, N),) int64 indices, no repeats.
 
@@ -83,9 +78,8 @@ def farthest_point_sampling(points: np.ndarray, k: int, rng: np.random.Generator
     exact duplicates of chosen points come last, so indices never repeat).
     If N <= k all indices are returned in order (np.arange(N)) and ``rng`` is not used.
 
-    Speed-up with identical results: after a step, only points closer to the new
-    centre than the current maximum distance d_max can change their distance, so once
-    that ball is small its members come from a KD-tree instead of a full pass.
+    Exact and fast (kernels.farthest_points): after a step only points closer to the new
+    centre than the current maximum distance can change, and a hash grid finds them.
     """
     points = _as_points(points, "farthest_point_sampling points")
     if k < 0:
@@ -95,26 +89,9 @@ def farthest_point_sampling(points: np.ndarray, k: int, rng: np.random.Generator
         return np.arange(n, dtype=np.int64)
     if k == 0:
         return np.empty(0, dtype=np.int64)
-    tree = cKDTree(points)
-    nearest_sq = np.full(n, np.inf)
-    chosen = np.empty(k, dtype=np.int64)
-    current = int(rng.integers(n))
-    use_full_pass = True
-    for step in range(k):
-        chosen[step] = current
-        centre = points[current]
-        if use_full_pass:
-            np.minimum(nearest_sq, _squared_distances_to(points, centre), out=nearest_sq)
-        else:
-            # inflate the ball a little so rounding inside the tree never drops a point that changes
-            ball = np.asarray(tree.query_ball_point(centre, math.sqrt(max_sq) * (1 + 1e-9)), dtype=np.int64)
-            nearest_sq[ball] = np.minimum(nearest_sq[ball], _squared_distances_to(points[ball], centre))
-        # chosen points get -1 (not 0) so duplicates of them can never bring an index back
-        nearest_sq[current] = -1.0
-        current = int(np.argmax(nearest_sq))
-        max_sq = float(nearest_sq[current])
-        if use_full_pass and step % 8 == 7:
-            # switch to ball updates once the next ball holds fewer than N/16 points
-            ball_size = tree.query_ball_point(points[current], math.sqrt(max_sq) * (1 + 1e-9), return_length=True)
-            use_full_pass = ball_size > n // 16
-    return chosen
+    start = int(rng.integers(n))
+    points = np.ascontiguousarray(points)
+    diagonal = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    # about (N / 4)^(2/3) occupied cells on a surface, N / 4 in a volume
+    grid = hash_grid(points, max(diagonal / np.cbrt(n / 4.0), 1e-300))
+    return farthest_points(points, int(k), start, grid.order, grid.keys, grid.starts, grid.low, grid.dims, grid.cell_size)

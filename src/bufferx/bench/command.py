@@ -36,7 +36,7 @@ def benchmark_command(
                                             "lidar, tiers, kaist, mit, oxford, wod"),
     root: str = typer.Argument(..., help="the dataset's root folder (for 'pairs': the CSV file)"),
     methods: str = typer.Option(DEFAULT_METHODS, "--methods", "-m",
-                                help="comma-separated: bufferx, bufferx-lite, fpfh-ransac, fpfh-fgr, kiss-matcher, teaser"),
+                                help="comma-separated: bufferx, bufferx-lite, bufferx-icp, fpfh-ransac, fpfh-fgr, kiss-matcher, teaser"),
     out: Path = typer.Option(..., "--out", "-o", help="results folder (created; a rerun resumes it)"),
     workers: int = typer.Option(1, "--workers", "-j", help="local worker processes (0 = in this process, no timeout)"),
     ray: Optional[str] = typer.Option(None, "--ray", help="run the tasks on a Ray cluster: ADDRESS, 'auto' or 'local'"),

@@ -154,31 +154,48 @@ class BufferXMethod(Method):
     """
 
     preset = "default"
+    config_changes: dict[str, Any] = {}  # sections changed on top of the preset, as BufferXConfig.replace takes them
+
+    def _config(self):
+        from ..config import get_preset
+
+        config = get_preset(self.preset)
+        return config.replace(**self.config_changes) if self.config_changes else config
 
     def describe(self) -> dict[str, Any]:
-        from ..config import get_preset
-
-        return {"preset": self.preset, "config": get_preset(self.preset).to_dict()}
+        return {"preset": self.preset, "config": self._config().to_dict()}
 
     def prepare(self) -> None:
-        from ..config import get_preset
         from ..pipeline import BufferX
 
-        self._pipeline = BufferX(get_preset(self.preset)).load()  # networks load outside the timed call
+        self._pipeline = BufferX(self._config()).load()  # networks load outside the timed call
 
     def run(self, source, target, *, voxel_size, seed) -> MethodOutput:
         result = self._pipeline.register(source, target, seed=seed)
+        extra = {"claimed_success": bool(result.success), "failure_reason": result.failure_reason,
+                 "warnings": list(result.warnings), "timings": dict(result.timings)}
+        if result.refinement is not None:  # keeps the pose before refinement, for before/after tables
+            extra["refinement"] = result.refinement.to_dict()
         return MethodOutput(
             T_target_source=np.asarray(result.T_target_source, dtype=np.float64),
             num_inliers=int(result.num_inliers),
-            extra={"claimed_success": bool(result.success), "failure_reason": result.failure_reason,
-                   "warnings": list(result.warnings), "timings": dict(result.timings)},
+            extra=extra,
         )
 
 
 @register_method("bufferx-lite")
 class BufferXLiteMethod(BufferXMethod):
     preset = "lite"
+
+
+@register_method("bufferx-icp")
+class BufferXIcpMethod(BufferXMethod):
+    """The default preset followed by ICP refinement (``refine.method = "icp"``, needs open3d)."""
+
+    config_changes = {"refine": {"method": "icp"}}
+
+    def unavailable_reason(self) -> str | None:
+        return None if importlib.util.find_spec("open3d") else "open3d is not installed (pip install 'bufferx[open3d]')"
 
 
 # --------------------------------------------------------------------------- #

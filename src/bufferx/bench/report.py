@@ -167,7 +167,7 @@ def _plot_success(summary: dict[str, Any], path: Path) -> None:
         ax.text(0.5, 0.5, "no pair with ground truth", ha="center", transform=ax.transAxes)
     ax.set_title("Success rate per domain")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save_figure(fig, path)
     plt.close(fig)
 
 
@@ -194,16 +194,22 @@ def _plot_time(summary: dict[str, Any], path: Path) -> None:
     ax.set_ylim(-5, 105)
     ax.set_title("Time vs success (all domains)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save_figure(fig, path)
     plt.close(fig)
+
+
+def _save_figure(fig: Any, path: Path) -> None:
+    from ..io import atomic_write
+
+    atomic_write(path, lambda handle: fig.savefig(handle, format="png", dpi=120))
 
 
 def write_outputs(summary: dict[str, Any], paths: dict[str, Path]) -> None:
     """summary.json, summary.md and the two PNG plots."""
-    from .runner import _atomic_write_text
+    from ..io import atomic_write
 
-    _atomic_write_text(paths["summary_json"], json.dumps(summary, indent=2) + "\n")
-    _atomic_write_text(paths["summary_md"], summary_markdown(summary))
+    atomic_write(paths["summary_json"], json.dumps(summary, indent=2) + "\n")
+    atomic_write(paths["summary_md"], summary_markdown(summary))
     _plot_success(summary, paths["plot_success"])
     _plot_time(summary, paths["plot_time"])
 

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 from ..errors import BufferXError, ConfigError, require
+from ..io import atomic_write
 from .datasets import Pair, load_cloud
 from .methods import PEER_VOXEL_BY_DOMAIN, Method, get_method, method_names, resolve_peer_voxel
 
@@ -370,15 +371,6 @@ def _read_details(path: Path) -> dict[tuple[str, str], dict[str, Any]]:
     return details
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with tmp.open("w", newline="") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 def _csv_text(rows: Iterable[dict[str, str]], header: bool) -> str:
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
@@ -390,15 +382,21 @@ def _csv_text(rows: Iterable[dict[str, str]], header: bool) -> str:
 
 
 class _ResultsWriter:
-    """Appends each finished task to results.csv and details.jsonl, flushed and fsynced one line at a time."""
+    """Appends each finished task to results.csv and details.jsonl, flushed and fsynced one line at a time.
+
+    The two files are journals, appended (not rewritten) so that a killed run keeps every
+    finished task; ``run_benchmark`` rewrites both atomically at the start and the end, and a
+    line cut by a kill is dropped on resume. The CSV row is written last: it is what marks a
+    task done, so a kill between the two lines redoes the task instead of losing its details.
+    """
 
     def __init__(self, csv_path: Path, details_path: Path) -> None:
         self._csv = csv_path.open("a", newline="")
         self._details = details_path.open("a")
 
     def write(self, result: TaskResult) -> None:
-        for fh, text in ((self._csv, _csv_text([result.row], header=False)),
-                         (self._details, json.dumps(result.detail) + "\n")):
+        for fh, text in ((self._details, json.dumps(result.detail) + "\n"),
+                         (self._csv, _csv_text([result.row], header=False))):
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
@@ -516,13 +514,13 @@ def run_benchmark(
     }
     config["dataset"].pop("pairs", None)  # the count depends on limit; kept in "pairs"
     _check_resumable(paths["config"], config)
-    _atomic_write_text(paths["config"], json.dumps(config, indent=2, default=str) + "\n")
+    atomic_write(paths["config"], json.dumps(config, indent=2, default=str) + "\n")
 
     # resume: keep complete rows, clean any cut line, skip what is done
     previous_rows = read_results_csv(paths["csv"])
     details = _read_details(paths["details"])
-    _atomic_write_text(paths["csv"], _csv_text(previous_rows, header=True))
-    _atomic_write_text(paths["details"], "".join(json.dumps(d) + "\n" for d in details.values()))
+    atomic_write(paths["csv"], _csv_text(previous_rows, header=True))
+    atomic_write(paths["details"], "".join(json.dumps(d) + "\n" for d in details.values()))
     done = {(r["case_id"], r["method"]) for r in previous_rows}
     tasks = [Task(pair=p, method=m, seed=seed, peer_voxel=peer_voxel, plugins=plugins)
              for p in pairs for m in runnable if (p.case_id, m) not in done]
@@ -553,9 +551,9 @@ def run_benchmark(
     final_rows = sorted(rows.values(), key=lambda r: (order.get(r["case_id"], math.inf), r["case_id"],
                                                        methods.index(r["method"]) if r["method"] in methods else math.inf,
                                                        r["method"]))
-    _atomic_write_text(paths["csv"], _csv_text(final_rows, header=True))
+    atomic_write(paths["csv"], _csv_text(final_rows, header=True))
     final_details = [details[(r["case_id"], r["method"])] for r in final_rows if (r["case_id"], r["method"]) in details]
-    _atomic_write_text(paths["details"], "".join(json.dumps(d) + "\n" for d in final_details))
+    atomic_write(paths["details"], "".join(json.dumps(d) + "\n" for d in final_details))
 
     summary = report.summarize(final_rows, final_details, skipped=skipped, peer_voxel=peer_voxel)
     report.write_outputs(summary, paths)

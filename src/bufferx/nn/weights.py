@@ -15,9 +15,7 @@ nested under "state_dict" / "model" / "net" and prefixed "module.", with keys
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -315,20 +313,11 @@ def save_networks(path: str | Path, spinnet: MiniSpinNet, costnet: CostNet, meta
         "costnet": {k: v.detach().cpu().clone() for k, v in costnet.state_dict().items()},
         "meta": meta_plain,
     }
+    from ..errors import InputFileError
+    from ..io import atomic_write
+
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
+        atomic_write(path, lambda handle: torch.save(payload, handle))
+    except InputFileError as exc:
         raise WeightsError(f"cannot write weights file '{path}': {exc}") from exc
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException as exc:
-        Path(tmp_name).unlink(missing_ok=True)
-        if isinstance(exc, OSError):
-            raise WeightsError(f"cannot write weights file '{path}': {exc}") from exc
-        raise
     return path

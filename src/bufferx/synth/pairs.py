@@ -23,8 +23,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from io import StringIO
 from pathlib import Path
@@ -500,13 +498,6 @@ def _note(pair: SyntheticPair) -> str:
             f"(raw {m['raw_points'][0]}/{m['raw_points'][1]}, cap {m['max_points']})")
 
 
-def _write_text_atomically(path: Path, text: str) -> None:
-    fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w", newline="") as handle:
-        handle.write(text)
-    os.replace(temporary, path)
-
-
 def _case_row(case_id: str, pair: SyntheticPair) -> dict:
     rte, rre = success_thresholds(pair)
     return {
@@ -533,7 +524,7 @@ def write_pairs(out_dir: Path, n: int, seed: int = 0, kinds: Iterable[str] | Non
     ``pairs.csv`` (the format of the shared evaluation data, gt_kind "synthetic_exact");
     kinds cycle in order. Resumable: a case folder with its ``case.json`` (written last) is
     kept as it is. Returns the CSV path."""
-    from ..io import write_points
+    from ..io import atomic_write, write_points
 
     kinds = [resolve_kind(0, k) for k in (kinds or PAIR_KINDS)]
     if n < 0:
@@ -554,7 +545,7 @@ def write_pairs(out_dir: Path, n: int, seed: int = 0, kinds: Iterable[str] | Non
         write_points(folder / "source.ply", pair.source, dtype=np.float64)
         write_points(folder / "target.ply", pair.target, dtype=np.float64)
         row = _case_row(case_id, pair)
-        _write_text_atomically(record, json.dumps({"row": row, "overlap": pair.overlap, "meta": pair.meta}))
+        atomic_write(record, json.dumps({"row": row, "overlap": pair.overlap, "meta": pair.meta}))
         return row
 
     if progress:
@@ -573,5 +564,5 @@ def write_pairs(out_dir: Path, n: int, seed: int = 0, kinds: Iterable[str] | Non
     writer = csv.DictWriter(buffer, fieldnames=CSV_COLUMNS, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    _write_text_atomically(csv_path, buffer.getvalue())
+    atomic_write(csv_path, buffer.getvalue())
     return csv_path

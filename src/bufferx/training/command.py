@@ -130,7 +130,9 @@ def train_command(
             bar.update(tasks[stage], completed=step, figures=text)
 
         state = trainer.run(resume=resume, progress=report, max_minutes=max_minutes)
-    (workdir / "history.json").write_text(json.dumps(state.history, indent=1))
+    from ..io import atomic_write
+
+    atomic_write(workdir / "history.json", json.dumps(state.history, indent=1))
     finished = state.stage == "yaw" and state.step >= steps_yaw
     if finished:
         trainer.export(out, {"data": data, "pairs": pairs, "seed": seed, "samples": len(trainer.train_idx)})

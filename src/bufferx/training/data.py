@@ -19,6 +19,7 @@ from .. import patches
 from ..bootstrap import analyse_shape, choose_mode, run_bootstrap
 from ..config import BootstrapConfig
 from ..geometry import random_rotation, rotation_z, transform_points
+from ..io import atomic_write
 
 SCALES = ("global", "middle", "local")
 
@@ -172,12 +173,8 @@ def build_cache(
         if buffer and (buffered >= shard_size or position == len(indices) - 1):
             shard = {k: torch.cat([b[k] for b in buffer]) for k in buffer[0]}
             path = out_dir / f"shard_{len(shards):05d}.pt"
-            tmp = path.with_suffix(".tmp")
-            torch.save(shard, tmp)
-            tmp.replace(path)
-            tmp_state = out_dir / "pairs_done.tmp"
-            tmp_state.write_text(str(position + 1))
-            tmp_state.replace(state_file)
+            atomic_write(path, lambda handle: torch.save(shard, handle))
+            atomic_write(state_file, str(position + 1))
             shards.append(path)
             buffer, buffered = [], 0
     return shards

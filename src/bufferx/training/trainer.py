@@ -18,6 +18,7 @@ import torch
 
 from ..nn.costnet import CostNet
 from ..nn.spinnet import MiniSpinNet
+from ..io import atomic_write
 from ..nn.weights import bf16_autocast, resolve_device, save_networks
 from .data import PatchPairDataset
 from .losses import batch_hard_contrastive, equivariance_cross_entropy, yaw_huber
@@ -99,9 +100,7 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "config": asdict(self.cfg),
         }
-        tmp = self.checkpoint_path.with_suffix(".tmp")
-        torch.save(payload, tmp)
-        tmp.replace(self.checkpoint_path)
+        atomic_write(self.checkpoint_path, lambda handle: torch.save(payload, handle))
 
     def load_checkpoint(self) -> bool:
         if not self.checkpoint_path.exists():

@@ -1,0 +1,609 @@
+"""Fit the calibrated success / confidence model (src/bufferx/data/confidence.json) on simulated pairs.
+
+    python benchmarks/calibrate_confidence.py                 # resume, fit, write the JSON, print Markdown
+    python benchmarks/calibrate_confidence.py --fresh         # start over (after the pipeline changed)
+    python benchmarks/calibrate_confidence.py --fit-only      # refit on the records collected so far
+
+1. Simulated pairs (bufferx.synth, all six kinds cycling) from seeds disjoint from the training
+   seeds (0-499), the demo pair (11) and the simulated test set (``--seed 2026``): a calibration
+   split (fit + threshold) and a held-out split (evaluation only). Every ``--negative-every``-th
+   block of six cases (one per kind) has NO overlap at all, alternately
+   - ``cross_scene``: the source of one simulated scene against the target of another scene of the
+     same kind, and
+   - ``disjoint``: one pair's source cut to the points farther than ``DISJOINT_GAP`` overlap radii
+     from every target point under the ground truth (same scene, no common surface; a cross-scene
+     case instead when fewer than MIN_POINTS source points are left).
+   Right: RTE < tau_t and RRE < tau_r with the pair's thresholds; for the object kind the RTE is taken
+   at the source's centroid (see register_record). Cross-scene negatives are never right; a disjoint one only when its pose is within the pair's
+   thresholds of the ground truth, which still holds for the cut clouds (rare: there is no common
+   surface to align).
+2. BufferX with each preset (``--presets default,lite``) on every case, and on the shared real
+   pairs (``--shared``, evaluation only, never fitted on).
+3. One record per (case, preset) appended to ``OUT/records.jsonl`` (checkpoint / resume): the
+   result's evidence, RTE / RRE against the ground truth and whether the pose is right. Records
+   carry a hash of the preset's configuration; a changed preset makes its records stale (redone).
+4. A sign-constrained logistic regression (numpy + scipy L-BFGS-B) on the calibration records of
+   all presets together (the agreement's rotation / shift thresholds picked from a small grid by
+   cross-validated log loss); the threshold is the lowest one with precision >= ``--precision`` both
+   in-sample and with 5-fold cross-validated probabilities (floor 0.5).
+5. ``--model-out`` (default: the package's data/confidence.json) written atomically with the
+   coefficients, threshold and the fit report; the confusion matrices printed as Markdown.
+
+Use ``--workers 1`` on a 2-core machine. ``--max-minutes`` stops collecting cleanly (then fits on what
+there is); rerunning continues.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = ROOT / "runs" / "confidence"
+DEFAULT_SHARED = ROOT / ".." / "shared" / "data" / "pairs.csv"
+DEFAULT_MODEL = ROOT / "src" / "bufferx" / "data" / "confidence.json"
+
+# base seeds of the splits: case i uses case_seed(base, i) (bufferx.synth.pairs), like `bufferx synth`
+SPLIT_SEEDS = {"calibration": 61, "heldout": 62}
+OTHER_SCENE_OFFSET = 1000  # the other scene of a cross-scene negative: case_seed(base + 1000, i)
+TEST_SET_SEED = 2026
+TRAINING_SEEDS = range(0, 500)
+DEMO_SEED = 11
+DISJOINT_GAP = 4.0  # overlap radii (2 voxels each) between the cut source and the target
+
+# feature -> sign constraint of its coefficient (+1: confidence grows with it, -1: falls, 0: free)
+FEATURE_SIGNS = {
+    "log_inliers": +1,
+    "inlier_ratio": +1,
+    "log_consensus": +1,
+    "consensus_ratio": +1,
+    "margin": -1,
+    "overlap": +1,
+    "agreement": +1,
+    "single_scale": 0,
+}
+DEFAULT_FEATURES = ("log_inliers", "inlier_ratio", "log_consensus", "margin", "overlap", "agreement", "single_scale")
+AGREEMENT_ROTATION_GRID = (5.0, 10.0, 15.0, 25.0)  # degrees
+AGREEMENT_SHIFT_GRID = (3.0, 5.0, 10.0, 20.0)  # voxels
+L2 = 1e-2  # ridge on the standardised coefficients (mean loss + L2 / 2 |w|^2)
+FOLDS = 5
+
+
+# --------------------------------------------------------------------------- #
+# cases
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class Case:
+    split: str
+    index: int
+    kind: str
+    negative: str | None  # None, "cross_scene", "disjoint"
+    seed: int
+    other_seed: int
+
+    @property
+    def case_id(self) -> str:
+        return f"{self.split}_{self.index:04d}_{self.kind}_{self.negative or 'overlap'}"
+
+
+def synthetic_cases(split: str, n: int, negative_every: int) -> list[Case]:
+    from bufferx.synth.pairs import PAIR_KINDS, case_seed
+
+    base = SPLIT_SEEDS[split]
+    cases = []
+    forbidden = set(TRAINING_SEEDS) | {DEMO_SEED} | {case_seed(TEST_SET_SEED, i) for i in range(2000)}
+    for i in range(n):
+        kind = PAIR_KINDS[i % len(PAIR_KINDS)]
+        negative = None
+        block = i // len(PAIR_KINDS)  # every negative_every-th block of six cases (all kinds) has no overlap
+        if negative_every > 0 and block % negative_every == negative_every - 1:
+            negative = ("cross_scene", "disjoint")[(i + block // negative_every) % 2]
+        seed, other = case_seed(base, i), case_seed(base + OTHER_SCENE_OFFSET, i)
+        if seed in forbidden or other in forbidden:
+            raise SystemExit(f"seed collision with the training / test seeds at {split} case {i}")
+        cases.append(Case(split, i, kind, negative, seed, other))
+    return cases
+
+
+def build_case(case: Case):
+    """-> (source, target, T_gt or None, thresholds, info dict)."""
+    from scipy.spatial import cKDTree
+
+    from bufferx.geometry import transform_points
+    from bufferx.synth.pairs import MIN_POINTS, make_pair, success_thresholds
+
+    pair = make_pair(case.seed, case.kind)
+    info: dict[str, Any] = {"overlap_gt": float(pair.overlap), "negative": case.negative}
+    if case.negative is None:
+        return pair.source, pair.target, pair.T_target_source, success_thresholds(pair), info
+    if case.negative == "disjoint":
+        mapped = transform_points(pair.T_target_source, pair.source)
+        gap = DISJOINT_GAP * float(pair.meta["overlap_radius"])
+        distance, _ = cKDTree(pair.target).query(mapped, k=1, distance_upper_bound=gap)
+        keep = ~np.isfinite(distance)
+        if keep.sum() >= MIN_POINTS:
+            # the ground truth still holds: a pose within the thresholds of it is right (walls run on past the
+            # gap), anything else is wrong
+            info.update(overlap_gt=0.0, kept_source_points=int(keep.sum()))
+            return pair.source[keep], pair.target, pair.T_target_source, success_thresholds(pair), info
+        info["negative"] = "cross_scene"  # too little source left off the target: use another scene
+        info["disjoint_fallback"] = True
+    other = make_pair(case.other_seed, case.kind)
+    info["overlap_gt"] = 0.0
+    return pair.source, other.target, None, success_thresholds(other), info
+
+
+# --------------------------------------------------------------------------- #
+# registration records
+# --------------------------------------------------------------------------- #
+def config_hash(preset: str) -> str:
+    from bufferx.config import get_preset
+
+    return hashlib.sha1(get_preset(preset).to_json().encode()).hexdigest()[:12]
+
+
+_PIPELINES: dict[str, Any] = {}
+
+
+def pipeline(preset: str):
+    from bufferx.config import get_preset
+    from bufferx.pipeline import BufferX
+
+    if preset not in _PIPELINES:
+        _PIPELINES[preset] = BufferX(get_preset(preset)).load()
+    return _PIPELINES[preset]
+
+
+def register_record(source, target, T_gt, thresholds, preset: str, base: dict) -> dict:
+    from bufferx.bench.metrics import is_success, registration_errors
+
+    start = time.perf_counter()
+    try:
+        result = pipeline(preset).register(source, target, seed=0)
+    except Exception as exc:  # noqa: BLE001 - record and go on
+        return {**base, "preset": preset, "config": config_hash(preset), "error": f"{type(exc).__name__}: {exc}",
+                "seconds": time.perf_counter() - start}
+    seconds = time.perf_counter() - start
+    rte = rre = rte_centroid = None
+    correct = False
+    if T_gt is not None:
+        rte, rre = registration_errors(result.T_target_source, T_gt)
+        # the translation error at the source's centroid (frames centred on the clouds): the object protocol's
+        # intent; simulated object scans sit 0.6-0.9 m from their frame origin (the scanner), where a 1 deg
+        # rotation error alone moves the origin by more than the 5 %-of-diagonal threshold
+        centroid = np.asarray(source, dtype=np.float64).mean(axis=0)
+        rte_centroid = float(np.linalg.norm((result.T_target_source[:3, :3] - T_gt[:3, :3]) @ centroid
+                                            + result.T_target_source[:3, 3] - T_gt[:3, 3]))
+        correct = is_success(rte_centroid if base.get("kind") == "object" else rte, rre, thresholds)
+    return {
+        **base,
+        "preset": preset,
+        "config": config_hash(preset),
+        "evidence": result.evidence,
+        "correct": bool(correct),
+        "rte": rte,
+        "rte_centroid": rte_centroid,
+        "rre_deg": rre,
+        "thresholds": list(thresholds),
+        "pipeline_success": bool(result.success),
+        "pipeline_confidence": float(result.confidence),
+        "mode": result.mode,
+        "T_target_source": [[float(v) for v in row] for row in result.T_target_source],
+        "scales_used": list(result.scales_used),
+        "voxel_size": result.voxel_size,
+        "num_points": result.num_points,
+        "seconds": seconds,
+    }
+
+
+def run_synthetic_case(case: Case, presets: list[str]) -> list[dict]:
+    start = time.perf_counter()
+    base = {"split": case.split, "case_id": case.case_id, "kind": case.kind, "seed": case.seed}
+    try:
+        source, target, T_gt, thresholds, info = build_case(case)
+    except Exception as exc:  # noqa: BLE001
+        return [{**base, "preset": p, "config": config_hash(p), "error": f"simulation: {type(exc).__name__}: {exc}"}
+                for p in presets]
+    base.update(info, simulation_seconds=time.perf_counter() - start)
+    return [register_record(source, target, T_gt, thresholds, p, base) for p in presets]
+
+
+def run_shared_pair(pair, presets: list[str]) -> list[dict]:
+    from bufferx.bench.datasets import load_cloud
+
+    source, target = load_cloud(pair.source), load_cloud(pair.target)
+    base = {"split": "shared", "case_id": pair.case_id, "kind": pair.domain, "negative": None}
+    return [register_record(source, target, pair.T_target_source_gt, pair.thresholds, p, base) for p in presets]
+
+
+def _worker_init(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _stale(record: dict) -> bool:
+    """Records of an earlier version of this script: disjoint negatives without their ground-truth errors."""
+    return record.get("negative") == "disjoint" and "error" not in record and record.get("rte") is None
+
+
+def read_records(path: Path) -> list[dict]:
+    records = []
+    if not path.exists():
+        return records
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a line cut by a crash
+    return records
+
+
+def append_records(path: Path, records: Iterable[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as fh:
+        for record in records:
+            fh.write(json.dumps(record, allow_nan=False) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def collect(args, records_path: Path) -> None:
+    presets = args.presets
+    hashes = {p: config_hash(p) for p in presets}
+    done = {(r["split"], r["case_id"], r["preset"]) for r in read_records(records_path)
+            if r.get("config") == hashes.get(r.get("preset")) and not _stale(r)}
+    jobs: list[tuple[str, Any, list[str]]] = []
+    for split, n in (("calibration", args.calibration_pairs), ("heldout", args.heldout_pairs)):
+        for case in synthetic_cases(split, n, args.negative_every):
+            missing = [p for p in presets if (split, case.case_id, p) not in done]
+            if missing:
+                jobs.append(("synthetic", case, missing))
+    if args.shared and Path(args.shared).exists():
+        from bufferx.bench.datasets import get_dataset
+
+        dataset = get_dataset("pairs", root=str(args.shared))
+        for i in range(len(dataset)):
+            pair = dataset[i]
+            missing = [p for p in presets if ("shared", pair.case_id, p) not in done]
+            if missing:
+                jobs.append(("shared", pair, missing))
+    elif args.shared:
+        print(f"note: {args.shared} not found; no real-pair evaluation", file=sys.stderr)
+    print(f"{len(jobs)} cases to run ({len(done)} records done)", file=sys.stderr)
+    deadline = time.monotonic() + 60.0 * args.max_minutes if args.max_minutes else None
+
+    def report(records: list[dict]) -> None:
+        append_records(records_path, records)
+        for r in records:
+            ev = r.get("evidence") or {}
+            print(f"{r['split']} {r['case_id']} {r['preset']}: "
+                  + (f"ERROR {r['error']}" if "error" in r else
+                     f"{'right' if r['correct'] else 'wrong'} inliers {ev.get('num_inliers')} "
+                     f"overlap {ev.get('overlap', 0) or 0:.2f} agree {ev.get('scale_agreement')} {r['seconds']:.1f}s"),
+                  file=sys.stderr, flush=True)
+
+    if args.workers <= 1:
+        for kind, item, missing in jobs:
+            if deadline is not None and time.monotonic() > deadline:
+                print("--max-minutes reached; stopping the collection (rerun to continue)", file=sys.stderr)
+                return
+            report(run_synthetic_case(item, missing) if kind == "synthetic" else run_shared_pair(item, missing))
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    threads = max(1, (os.cpu_count() or 1) // args.workers)
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(args.workers, mp_context=context, initializer=_worker_init, initargs=(threads,)) as pool:
+        futures = [pool.submit(run_synthetic_case if kind == "synthetic" else run_shared_pair, item, missing)
+                   for kind, item, missing in jobs]
+        for future in as_completed(futures):
+            report(future.result())
+            if deadline is not None and time.monotonic() > deadline:
+                print("--max-minutes reached; cancelling the rest (rerun to continue)", file=sys.stderr)
+                for f in futures:
+                    f.cancel()
+                break
+
+
+# --------------------------------------------------------------------------- #
+# the model
+# --------------------------------------------------------------------------- #
+def usable(records: list[dict], split: str, hashes: dict[str, str]) -> list[dict]:
+    """Latest record per (case, preset) of this split, current configuration, no error."""
+    latest: dict[tuple[str, str], dict] = {}
+    for r in records:
+        if r.get("split") == split and "error" not in r and r.get("config") == hashes.get(r.get("preset")) and not _stale(r):
+            latest[(r["case_id"], r["preset"])] = r
+    return list(latest.values())
+
+
+def feature_matrix(records: list[dict], features: tuple[str, ...], params: dict) -> np.ndarray:
+    """Raw feature values (n, f); NaN where the evidence does not know one (imputed later)."""
+    from bufferx.confidence import FEATURES, Evidence
+
+    X = np.full((len(records), len(features)), np.nan)
+    for i, r in enumerate(records):
+        e = Evidence.from_dict(r["evidence"])
+        for k, name in enumerate(features):
+            value = FEATURES[name][0](e, params)
+            if value is not None and math.isfinite(value):
+                X[i, k] = value
+    return X
+
+
+def _loss(w: np.ndarray, Z: np.ndarray, y: np.ndarray, l2: float):
+    logit = w[0] + Z @ w[1:]
+    # mean log loss, stable: log(1 + e^-s) for s = +-logit
+    s = np.where(y > 0, logit, -logit)
+    loss = np.mean(np.logaddexp(0.0, -s)) + 0.5 * l2 * np.sum(w[1:] ** 2)
+    p = 0.5 * (1.0 + np.tanh(0.5 * logit))
+    g = (p - y) / len(y)
+    grad = np.concatenate([[g.sum()], Z.T @ g + l2 * w[1:]])
+    return loss, grad
+
+
+def fit_logistic(X: np.ndarray, y: np.ndarray, signs: list[int], l2: float = L2):
+    """-> (mean, scale, coef, intercept); X has no NaN (imputed)."""
+    from scipy.optimize import minimize
+
+    mean = X.mean(axis=0)
+    scale = X.std(axis=0)
+    scale = np.where(scale > 1e-9, scale, 1.0)
+    Z = (X - mean) / scale
+    bounds = [(None, None)] + [((0.0, None) if s > 0 else (None, 0.0) if s < 0 else (None, None)) for s in signs]
+    w0 = np.zeros(1 + X.shape[1])
+    opt = minimize(_loss, w0, args=(Z, y.astype(np.float64), l2), jac=True, method="L-BFGS-B", bounds=bounds)
+    return mean, scale, opt.x[1:], float(opt.x[0])
+
+
+def impute(X: np.ndarray, values: np.ndarray) -> np.ndarray:
+    X = X.copy()
+    rows, cols = np.where(~np.isfinite(X))
+    X[rows, cols] = values[cols]
+    return X
+
+
+def predict(X: np.ndarray, mean, scale, coef, intercept) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * (intercept + ((X - mean) / scale) @ coef)))
+
+
+def choose_threshold(p_sets: list[np.ndarray], y: np.ndarray, valid: np.ndarray, target: float, floor: float = 0.5) -> float:
+    """Lowest threshold (>= floor) whose claims are right at least ``target`` of the time in every one of
+    ``p_sets`` (in-sample and cross-validated probabilities); 1 - 1e-9 when none."""
+    candidates = np.unique(np.concatenate([p[valid] for p in p_sets]))
+    for t in candidates[candidates >= floor]:
+        ok = True
+        for p in p_sets:
+            claimed = (p >= t) & valid
+            if claimed.sum() and y[claimed].mean() < target:
+                ok = False
+                break
+        if ok:
+            return float(t)
+    return 1.0 - 1e-9
+
+
+def confusion(pred: np.ndarray, y: np.ndarray) -> dict[str, Any]:
+    tp = int(np.sum(pred & y))
+    fp = int(np.sum(pred & ~y))
+    fn = int(np.sum(~pred & y))
+    tn = int(np.sum(~pred & ~y))
+    return {
+        "tp": tp, "fp": fp, "fn": fn, "tn": tn,
+        "precision": tp / (tp + fp) if tp + fp else None,
+        "recall": tp / (tp + fn) if tp + fn else None,
+    }
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def confusion_markdown(title: str, rows: list[tuple[str, dict]]) -> str:
+    lines = [f"**{title}**", "",
+             "| decision | n | right & success (TP) | wrong & success (FP) | right & failure (FN) | wrong & failure (TN) | precision | recall |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, c in rows:
+        n = c["tp"] + c["fp"] + c["fn"] + c["tn"]
+        lines.append(f"| {name} | {n} | {c['tp']} | {c['fp']} | {c['fn']} | {c['tn']} | {_pct(c['precision'])} | {_pct(c['recall'])} |")
+    return "\n".join(lines)
+
+
+def old_rule(records: list[dict]) -> np.ndarray:
+    """The uncalibrated rule the model replaces: a valid solver result with >= 10 inliers."""
+    return np.array([bool(r["evidence"]["valid"]) and r["evidence"]["num_inliers"] >= 10 for r in records], dtype=bool)
+
+
+def fit_and_report(args, records_path: Path) -> dict:
+    from bufferx.confidence import ConfidenceModel, Evidence
+
+    records = read_records(records_path)
+    hashes = {p: config_hash(p) for p in args.presets}
+    calib = usable(records, "calibration", hashes)
+    if len(calib) < 20 or len({r["correct"] for r in calib}) < 2:
+        raise SystemExit(f"only {len(calib)} usable calibration records (need >= 20 with both outcomes); collect more")
+    features = tuple(args.features)
+    signs = [FEATURE_SIGNS[f] for f in features]
+    y = np.array([r["correct"] for r in calib], dtype=bool)
+    valid = np.array([bool(r["evidence"]["valid"]) for r in calib], dtype=bool)
+    # cross-validation folds by case, so both presets of one case stay together
+    cases = sorted({r["case_id"] for r in calib})
+    fold_of = {c: i % FOLDS for i, c in enumerate(cases)}
+    folds = np.array([fold_of[r["case_id"]] for r in calib])
+
+    def design(params: dict) -> tuple[np.ndarray, np.ndarray]:
+        X_raw = feature_matrix(calib, features, params)
+        fill = np.array([np.nanmean(X_raw[:, k]) if np.isfinite(X_raw[:, k]).any() else 0.0 for k in range(len(features))])
+        return impute(X_raw, fill), fill
+
+    def cross_validated(X: np.ndarray) -> np.ndarray:
+        p_cv = np.full(len(calib), float(y.mean()))
+        for f in range(FOLDS):
+            train, test = folds != f, folds == f
+            if test.any() and len(set(y[train])) == 2:
+                m, sc, c, b = fit_logistic(X[train], y[train], signs, args.l2)
+                p_cv[test] = predict(X[test], m, sc, c, b)
+        return p_cv
+
+    def logloss(p, t):
+        p = np.clip(p, 1e-9, 1 - 1e-9)
+        return float(-np.mean(np.where(t, np.log(p), np.log(1 - p))))
+
+    # the agreement's thresholds: given, or the pair with the best cross-validated log loss
+    rotations = [args.agreement_rotation_deg] if args.agreement_rotation_deg else list(AGREEMENT_ROTATION_GRID)
+    shifts = [args.agreement_shift_voxels] if args.agreement_shift_voxels else list(AGREEMENT_SHIFT_GRID)
+    grid = []
+    for rot in rotations:
+        for shift in shifts:
+            params = {"max_rotation_deg": float(rot), "max_shift_voxels": float(shift)}
+            grid.append((logloss(cross_validated(design(params)[0]), y), params))
+    grid.sort(key=lambda item: item[0])
+    params = grid[0][1]
+    if "agreement" in features and len(grid) > 1:
+        print("agreement thresholds by cross-validated log loss: " + ", ".join(
+            f"{g[1]['max_rotation_deg']:g} deg / {g[1]['max_shift_voxels']:g} vox: {g[0]:.4f}" for g in grid[:5]), file=sys.stderr)
+
+    X, fill = design(params)
+    mean, scale, coef, intercept = fit_logistic(X, y, signs, args.l2)
+    p_in = predict(X, mean, scale, coef, intercept)
+    p_cv = cross_validated(X)
+    threshold = choose_threshold([p_in, p_cv], y, valid, args.precision)
+
+    reference = {name: float(np.median(X[y, k])) for k, name in enumerate(features)} if y.any() else {}
+    impute_values = {name: float(fill[k]) for k, name in enumerate(features)}
+
+    model_meta: dict[str, Any] = {
+        "fitted_by": "benchmarks/calibrate_confidence.py",
+        "created": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "presets": {p: hashes[p] for p in args.presets},
+        "target_precision": args.precision,
+        "l2": args.l2,
+        "calibration": {"records": len(calib), "right": int(y.sum()), "cases": len(cases),
+                        "negatives": int(sum(1 for r in calib if r.get("negative"))),
+                        "log_loss": logloss(p_in, y), "log_loss_cv": logloss(p_cv, y),
+                        "brier": float(np.mean((p_in - y) ** 2)), "brier_cv": float(np.mean((p_cv - y) ** 2))},
+        "signs": dict(zip(features, signs)),
+    }
+    model = ConfidenceModel(features, mean, scale, coef, intercept, threshold, impute_values, reference, params, model_meta)
+
+    # ---- evaluate on every split ------------------------------------------
+    def decisions(rs: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        probs = np.array([model.probability(Evidence.from_dict(r["evidence"])) for r in rs])
+        ok = np.array([bool(r["evidence"]["valid"]) for r in rs], dtype=bool)
+        truth = np.array([r["correct"] for r in rs], dtype=bool)
+        return (probs >= threshold) & ok, truth, probs
+
+    report: dict[str, Any] = {}
+    markdown = []
+    for split, title in (("calibration", "Calibration split (fitted on)"), ("heldout", "Held-out simulated split"),
+                         ("shared", "Shared real pairs (evaluation only)")):
+        rs = usable(records, split, hashes)
+        if not rs:
+            continue
+        rows, entry = [], {}
+        for preset in [None, *args.presets]:
+            sub = [r for r in rs if preset is None or r["preset"] == preset]
+            if not sub:
+                continue
+            pred, truth, _ = decisions(sub)
+            name = "all presets" if preset is None else preset
+            c_new, c_old = confusion(pred, truth), confusion(old_rule(sub), truth)
+            rows += [(f"model, {name}", c_new), (f"old rule (>= 10 inliers), {name}", c_old)]
+            entry[name] = {"model": c_new, "old_rule": c_old}
+        if split == "calibration":
+            c_cv = confusion((p_cv >= threshold) & valid, y)
+            rows.insert(1, ("model, all presets, 5-fold cross-validated", c_cv))
+            entry["cross_validated"] = c_cv
+        negatives = sum(1 for r in rs if r.get("negative"))
+        right = sum(1 for r in rs if r["correct"])
+        markdown.append(confusion_markdown(
+            f"{title}: {len(rs)} registrations ({len({r['case_id'] for r in rs})} cases, {negatives} without overlap, "
+            f"{right} right poses)", rows))
+        report[split] = entry
+        if split == "shared":
+            lines = ["", "| pair | preset | right | confidence | success | failure reason |", "|---|---|---|---|---|---|"]
+            for r in sorted(rs, key=lambda r: (r["case_id"], r["preset"])):
+                e = Evidence.from_dict(r["evidence"])
+                ok, conf, why = model.judge(e)
+                lines.append(f"| {r['case_id']} | {r['preset']} | {'yes' if r['correct'] else 'no'} | {conf:.3f} | "
+                             f"{'yes' if ok else 'no'} | {why or ''} |")
+            markdown.append("\n".join(lines))
+
+    seconds = sum(r.get("seconds", 0.0) + r.get("simulation_seconds", 0.0) / max(1, len(args.presets))
+                  for r in records if r.get("config") == hashes.get(r.get("preset")))
+    coef_lines = ["| feature | sign | coefficient (standardised) | mean | scale | typical on right poses |",
+                  "|---|---|---|---|---|---|"]
+    for k, name in enumerate(features):
+        coef_lines.append(f"| {name} | {'+' if signs[k] > 0 else '-' if signs[k] < 0 else 'free'} | {coef[k]:+.3f} | "
+                          f"{mean[k]:.4g} | {scale[k]:.4g} | {reference.get(name, float('nan')):.4g} |")
+    coef_lines.append(f"| (intercept) | | {intercept:+.3f} | | | |")
+    header = (f"Threshold **{threshold:.3f}** (lowest with precision >= {100 * args.precision:.0f} % on the calibration "
+              f"split, in-sample and 5-fold cross-validated); log loss {model_meta['calibration']['log_loss']:.3f} "
+              f"(cross-validated {model_meta['calibration']['log_loss_cv']:.3f}); about {seconds / 60:.0f} min of "
+              "registration and simulation in all.")
+    text = "\n\n".join([header, "\n".join(coef_lines), *markdown])
+    model_meta["report"] = report
+    model_meta["collection_seconds"] = seconds
+    model = ConfidenceModel(features, mean, scale, coef, intercept, threshold, impute_values, reference, params, model_meta)
+    if not args.no_write:
+        from bufferx.io import atomic_write
+
+        atomic_write(args.model_out, json.dumps(model.to_dict(), indent=2, allow_nan=False) + "\n")
+        print(f"wrote {args.model_out}", file=sys.stderr)
+    (records_path.parent / "report.md").write_text(text + "\n")
+    print(text)
+    return model.to_dict()
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="records.jsonl and report.md go here (runs/ is gitignored)")
+    parser.add_argument("--calibration-pairs", type=int, default=140)
+    parser.add_argument("--heldout-pairs", type=int, default=48)
+    parser.add_argument("--negative-every", type=int, default=4, help="every k-th block of six cases has no overlap (4: 25 %%)")
+    parser.add_argument("--presets", type=lambda s: [p for p in s.split(",") if p], default=["default", "lite"])
+    parser.add_argument("--shared", default=str(DEFAULT_SHARED), help="real pairs CSV for evaluation ('' = none)")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--max-minutes", type=float, default=None)
+    parser.add_argument("--fresh", action="store_true", help="set the old records aside and start over")
+    parser.add_argument("--fit-only", action="store_true", help="no new registrations")
+    parser.add_argument("--no-fit", action="store_true", help="collect only")
+    parser.add_argument("--no-write", action="store_true", help="do not write the model JSON")
+    parser.add_argument("--model-out", type=Path, default=DEFAULT_MODEL)
+    parser.add_argument("--precision", type=float, default=0.99)
+    parser.add_argument("--l2", type=float, default=L2)
+    parser.add_argument("--features", type=lambda s: [f for f in s.split(",") if f], default=list(DEFAULT_FEATURES))
+    parser.add_argument("--agreement-rotation-deg", type=float, default=None, help="default: chosen from a grid by CV")
+    parser.add_argument("--agreement-shift-voxels", type=float, default=None, help="default: chosen from a grid by CV")
+    args = parser.parse_args(argv)
+
+    unknown = [f for f in args.features if f not in FEATURE_SIGNS]
+    if unknown:
+        parser.error(f"unknown features {unknown}; choose from {sorted(FEATURE_SIGNS)}")
+    records_path = args.out / "records.jsonl"
+    if args.fresh and records_path.exists():
+        aside = records_path.with_name(f"records.{time.strftime('%Y%m%d-%H%M%S')}.jsonl")
+        records_path.rename(aside)
+        print(f"old records set aside as {aside}", file=sys.stderr)
+    start = time.perf_counter()
+    if not args.fit_only:
+        collect(args, records_path)
+    print(f"collection: {time.perf_counter() - start:.0f} s this run", file=sys.stderr)
+    if not args.no_fit:
+        fit_and_report(args, records_path)
+
+
+if __name__ == "__main__":
+    main()

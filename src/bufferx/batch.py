@@ -1,0 +1,392 @@
+"""Many registrations with one loaded model: ``bufferx.register_many`` / ``bufferx register-many``.
+
+Sits on top of the pipeline (the algorithm never imports it). Reads a CSV of pairs,
+registers each with one ``BufferX`` object, and keeps a results CSV that is
+rewritten atomically after every pair, so an interrupted run resumes where it
+stopped: rows already in the results file are skipped. A pair that fails (a bad
+file, a degenerate cloud, anything) becomes a row with its error; the run goes on.
+
+Pairs CSV: a header with ``source`` and ``target`` columns (paths relative to the
+CSV's folder, or absolute) and optionally ``case_id``, ``T_target_source`` (16
+numbers, row-major: the ground truth, to report errors) and ``success_rte`` /
+``success_rre_deg`` (thresholds) — the shared ``pairs.csv`` format. A CSV without a
+header of exactly two columns is read as source, target.
+
+Pairs that share a target run one after the other and the target file is read once.
+"""
+from __future__ import annotations
+
+import csv
+import io as _stringio
+import os
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .config import BufferXConfig, get_preset
+from .errors import BufferXError, ConfigError, InputFileError
+from .geometry import transform_errors
+
+__all__ = ["RESULT_COLUMNS", "BatchPair", "BatchSummary", "CloudCache", "read_pairs_csv", "read_results_csv",
+           "register_many"]
+
+RESULT_COLUMNS = (
+    "case_id", "source", "target", "status", "success", "confidence", "num_inliers", "num_correspondences",
+    "voxel_size", "mode", "seconds", "T_target_source", "rte", "rre_deg", "gt_success",
+    "refine_fitness", "refine_inlier_rmse", "failure_reason", "error",
+)
+
+
+@dataclass(frozen=True)
+class BatchPair:
+    """One row of the pairs CSV: register ``source`` into ``target``'s frame.
+
+    source_text / target_text: the paths as written in the CSV (the results file repeats them);
+    T_target_source_gt: (4, 4) or None; thresholds: (RTE, RRE degrees) or None.
+    """
+
+    case_id: str
+    source: Path
+    target: Path
+    source_text: str
+    target_text: str
+    T_target_source_gt: np.ndarray | None = None
+    thresholds: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
+class BatchSummary:
+    """What ``register_many`` did. ``rows``: every row of the results file, in the pairs CSV's order."""
+
+    out: Path
+    total: int
+    ran: int
+    skipped: int
+    errors: int
+    successes: int
+    gt_successes: int | None
+    cloud_reads: int
+    feature_cache: dict[str, int]
+    rows: list[dict[str, str]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"out": str(self.out), "total": self.total, "ran": self.ran, "skipped": self.skipped,
+                "errors": self.errors, "successes": self.successes, "gt_successes": self.gt_successes,
+                "cloud_reads": self.cloud_reads, "feature_cache": dict(self.feature_cache)}
+
+
+# --------------------------------------------------------------------------- #
+# reading the pairs and the results
+# --------------------------------------------------------------------------- #
+def read_pairs_csv(path: str | os.PathLike) -> list[BatchPair]:
+    """The pairs of a CSV (see the module docstring) -> list of ``BatchPair`` in file order."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileError(f"{path}: pairs CSV not found")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(f"{path}: cannot read the pairs CSV: {exc}") from None
+    rows = [row for row in csv.reader(_stringio.StringIO(text)) if any(cell.strip() for cell in row)]
+    if not rows:
+        raise InputFileError(f"{path}: the pairs CSV is empty; expected a header with source,target columns")
+    header = [cell.strip().lower() for cell in rows[0]]
+    if "source" in header and "target" in header:
+        records = [dict(zip(header, row)) for row in rows[1:]]
+        first_line = 2
+    elif all(len(row) == 2 for row in rows):
+        records = [{"source": row[0], "target": row[1]} for row in rows]  # headerless source,target
+        first_line = 1
+    else:
+        raise InputFileError(f"{path}: no 'source' and 'target' columns in the header {rows[0]}; "
+                             "give a header (case_id,source,target[,T_target_source]) or two columns per line")
+    has_case_id = "case_id" in header
+    pairs: list[BatchPair] = []
+    seen: dict[str, int] = {}
+    for line, record in enumerate(records, start=first_line):
+        pair = _pair_from_record(path, record, line, has_case_id)
+        if pair.case_id in seen:
+            raise InputFileError(f"{path}: line {line}: case {pair.case_id!r} repeats line {seen[pair.case_id]}; "
+                                 "each pair must be unique (the results file is keyed by case_id)")
+        seen[pair.case_id] = line
+        pairs.append(pair)
+    if not pairs:
+        raise InputFileError(f"{path}: the pairs CSV has a header but no pairs")
+    return pairs
+
+
+def _pair_from_record(csv_path: Path, record: dict[str, str], line: int, has_case_id: bool) -> BatchPair:
+    where = f"{csv_path}: line {line}"
+    source_text, target_text = (record.get("source") or "").strip(), (record.get("target") or "").strip()
+    if not source_text or not target_text:
+        raise InputFileError(f"{where}: empty source or target path")
+    case_id = (record.get("case_id") or "").strip() if has_case_id else ""
+    if not case_id:
+        case_id = f"{source_text} -> {target_text}"
+    base = csv_path.parent
+    source, target = (Path(p) if Path(p).is_absolute() else base / p for p in (source_text, target_text))
+    gt_text = record.get("t_target_source") or record.get("t_target_source_gt") or ""
+    return BatchPair(case_id, source, target, source_text, target_text,
+                     _parse_transform(gt_text, where), _parse_thresholds(record, where))
+
+
+def _parse_transform(text: str, where: str) -> np.ndarray | None:
+    if not text.strip():
+        return None
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise InputFileError(f"{where}: T_target_source is not numeric") from None
+    if len(values) != 16:
+        raise InputFileError(f"{where}: T_target_source holds {len(values)} numbers, expected 16 (row-major 4x4)")
+    T = np.array(values).reshape(4, 4)
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-4):
+        raise InputFileError(f"{where}: T_target_source is not a rigid transform")
+    return T
+
+
+def _parse_thresholds(record: dict[str, str], where: str) -> tuple[float, float] | None:
+    rte, rre = (record.get("success_rte") or "").strip(), (record.get("success_rre_deg") or "").strip()
+    if not (rte and rre):
+        return None
+    try:
+        return float(rte), float(rre)
+    except ValueError:
+        raise InputFileError(f"{where}: success_rte / success_rre_deg are not numbers") from None
+
+
+def read_results_csv(path: str | os.PathLike) -> list[dict[str, str]]:
+    """Rows of an existing results file ([] when there is none); refuses a file that is not one."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    try:
+        with path.open(newline="", encoding="utf-8") as handle:
+            reader = csv.DictReader(handle)
+            columns = reader.fieldnames or []
+            rows = list(reader)
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputFileError(f"{path}: cannot read the results file to resume it: {exc}") from None
+    if "case_id" not in columns or "status" not in columns:
+        raise InputFileError(f"{path}: exists but is not a register-many results file (no case_id/status "
+                             "columns); refusing to overwrite it — choose another --out")
+    return rows
+
+
+def _write_results(path: Path, rows: list[dict[str, str]]) -> None:
+    from .io import atomic_write
+
+    buffer = _stringio.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=RESULT_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write(path, buffer.getvalue())
+
+
+# --------------------------------------------------------------------------- #
+# clouds read once
+# --------------------------------------------------------------------------- #
+class CloudCache:
+    """Least-recently-used cache of clouds read from files: (N, 3) float64, read-only.
+
+    Keyed by the resolved path and the file's size and modification time, so an edited
+    file is read again. A file that failed to read fails again without a second read.
+    """
+
+    def __init__(self, max_entries: int = 2, reader: Callable[[Path], np.ndarray] | None = None) -> None:
+        from .io import read_points
+
+        self.max_entries = max(1, int(max_entries))
+        self._read = reader or read_points
+        self._entries: OrderedDict[tuple, np.ndarray | BaseException] = OrderedDict()
+        self.reads = 0
+
+    def load(self, path: Path) -> np.ndarray:
+        key = self._key(path)
+        if key not in self._entries:
+            self.reads += 1
+            try:
+                points = np.array(self._read(path), dtype=np.float64)
+                points.setflags(write=False)  # shared by several pairs: nobody may write into it
+                value: np.ndarray | BaseException = points
+            except BufferXError as exc:
+                value = exc
+            self._entries[key] = value
+            while len(self._entries) > self.max_entries:
+                self._entries.popitem(last=False)
+        self._entries.move_to_end(key)
+        value = self._entries[key]
+        if isinstance(value, BaseException):
+            raise value
+        return value
+
+    @staticmethod
+    def _key(path: Path) -> tuple:
+        resolved = Path(path).resolve()
+        try:
+            stat = resolved.stat()
+            return (str(resolved), stat.st_size, stat.st_mtime_ns)
+        except OSError:
+            return (str(resolved), None, None)  # missing: the reader raises the error the user sees
+
+
+# --------------------------------------------------------------------------- #
+# the loop
+# --------------------------------------------------------------------------- #
+def register_many(
+    pairs_csv: str | os.PathLike,
+    out_csv: str | os.PathLike,
+    *,
+    preset: str = "default",
+    config: BufferXConfig | None = None,
+    seed: int = 0,
+    weights: str | None = None,
+    device: str = "auto",
+    refine: str | None = None,
+    pipeline: Any = None,
+    retry_errors: bool = False,
+    progress: bool = False,
+    console: Any = None,
+) -> BatchSummary:
+    """Register every pair of ``pairs_csv`` with one loaded model; write/resume ``out_csv``.
+
+    Results columns: ``RESULT_COLUMNS`` (``T_target_source`` as 16 numbers row-major, mapping
+    source into target; ``rte`` / ``rre_deg`` / ``gt_success`` when the CSV has ground truth).
+    Rows already in ``out_csv`` are skipped (``retry_errors`` redoes the error rows). The file is
+    rewritten atomically after every pair. ``pipeline``: a ready ``BufferX`` (or anything with
+    ``register(source, target, seed=)``) instead of one built from preset/config/weights/device/refine.
+    ``progress``: a rich progress bar on ``console`` (default: stderr).
+    """
+    pairs_csv, out_csv = Path(pairs_csv), Path(out_csv)
+    pairs = read_pairs_csv(pairs_csv)
+    _refuse_overwriting_inputs(out_csv, pairs_csv, pairs)
+    previous = {row["case_id"]: row for row in read_results_csv(out_csv)}
+    done = {case: row for case, row in previous.items() if not (retry_errors and row.get("status") == "error")}
+    todo = [pair for pair in pairs if pair.case_id not in done]
+    # pairs sharing a target run back to back, so its file is read once (stable: CSV order within a target)
+    todo.sort(key=lambda pair: str(pair.target.resolve()))
+
+    if pipeline is None and todo:
+        pipeline = _build_pipeline(preset, config, weights, device, refine)
+    clouds = CloudCache(max_entries=2)
+    order = {pair.case_id: k for k, pair in enumerate(pairs)}
+    results = dict(done)
+
+    def rows_in_order() -> list[dict[str, str]]:
+        known = sorted((case for case in results if case in order), key=order.__getitem__)
+        others = [case for case in results if case not in order]  # rows of pairs no longer in the CSV: kept
+        return [results[case] for case in known + others]
+
+    with _ProgressBar(progress, len(todo), console) as advance:
+        for pair in todo:
+            results[pair.case_id] = _run_one(pipeline, pair, clouds, seed)
+            _write_results(out_csv, rows_in_order())
+            advance(pair.case_id)
+
+    rows = rows_in_order()
+    current = [results[pair.case_id] for pair in pairs]
+    gt_rows = [row for row in current if row.get("gt_success") in ("0", "1")]
+    cache = getattr(pipeline, "feature_cache", None)
+    return BatchSummary(
+        out=out_csv,
+        total=len(pairs),
+        ran=len(todo),
+        skipped=len(pairs) - len(todo),
+        errors=sum(row.get("status") == "error" for row in current),
+        successes=sum(row.get("success") == "1" for row in current),
+        gt_successes=sum(row["gt_success"] == "1" for row in gt_rows) if gt_rows else None,
+        cloud_reads=clouds.reads,
+        feature_cache=cache.stats() if cache is not None else {},
+        rows=rows,
+    )
+
+
+def _build_pipeline(preset: str, config: BufferXConfig | None, weights: str | None, device: str, refine: str | None):
+    """One ``BufferX`` with its networks loaded now: a weights problem stops the run before the first pair."""
+    from .feature_cache import FeatureCache
+    from .pipeline import BufferX
+
+    cfg = config if config is not None else get_preset(preset)
+    network: dict[str, Any] = {}
+    if weights is not None:
+        network["weights"] = str(weights)
+    if device != "auto":
+        network["device"] = device
+    if network:
+        cfg = cfg.replace(network=network)
+    if refine is not None:
+        cfg = cfg.replace(refine={"method": refine})
+    return BufferX(cfg, feature_cache=FeatureCache()).load()
+
+
+def _run_one(pipeline: Any, pair: BatchPair, clouds: CloudCache, seed: int) -> dict[str, str]:
+    """Register one pair -> its results row; any exception becomes the row's error."""
+    row = {"case_id": pair.case_id, "source": pair.source_text, "target": pair.target_text}
+    start = time.perf_counter()
+    try:
+        source = clouds.load(pair.source)
+        target = clouds.load(pair.target)
+        result = pipeline.register(source, target, seed=seed)
+    except KeyboardInterrupt:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a failed pair is a row, never the end of the run
+        message = str(exc) if isinstance(exc, BufferXError) else f"{type(exc).__name__}: {exc}"
+        row.update(status="error", seconds=f"{time.perf_counter() - start:.3f}", error=" ".join(message.split()))
+        return row
+    T = np.asarray(result.T_target_source, dtype=np.float64)
+    row.update(
+        status="ok",
+        success="1" if result.success else "0",
+        confidence=f"{result.confidence:.4f}",
+        num_inliers=str(int(result.num_inliers)),
+        num_correspondences=str(int(result.num_correspondences)),
+        voxel_size=f"{result.voxel_size:.6g}",
+        mode=result.mode,
+        seconds=f"{time.perf_counter() - start:.3f}",
+        T_target_source=" ".join(f"{v:.9g}" for v in T.ravel()),
+        failure_reason=result.failure_reason or "",
+    )
+    refinement = getattr(result, "refinement", None)
+    if refinement is not None:
+        row.update(refine_fitness=f"{refinement.fitness:.4f}", refine_inlier_rmse=f"{refinement.inlier_rmse:.6g}")
+    if pair.T_target_source_gt is not None:
+        rte, rre = transform_errors(T, pair.T_target_source_gt)
+        row.update(rte=f"{rte:.6g}", rre_deg=f"{rre:.4f}")
+        if pair.thresholds is not None:
+            row["gt_success"] = "1" if (rte < pair.thresholds[0] and rre < pair.thresholds[1]) else "0"
+    return row
+
+
+def _refuse_overwriting_inputs(out_csv: Path, pairs_csv: Path, pairs: list[BatchPair]) -> None:
+    inputs = {pairs_csv.resolve()} | {p.source.resolve() for p in pairs} | {p.target.resolve() for p in pairs}
+    if out_csv.resolve() in inputs:
+        raise ConfigError(f"--out {out_csv}: refusing to overwrite an input (the pairs CSV or a cloud)")
+
+
+class _ProgressBar:
+    """Context manager yielding ``advance(label)``; a rich bar on stderr when enabled, else a no-op."""
+
+    def __init__(self, enabled: bool, total: int, console: Any) -> None:
+        self.enabled, self.total, self.console = enabled and total > 0, total, console
+
+    def __enter__(self) -> Callable[[str], None]:
+        if not self.enabled:
+            return lambda label: None
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
+            TimeRemainingColumn
+
+        self._progress = Progress(TextColumn("register-many"), BarColumn(), MofNCompleteColumn(),
+                                  TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.description}"),
+                                  console=self.console or Console(stderr=True))
+        self._progress.__enter__()
+        task = self._progress.add_task("", total=self.total)
+        return lambda label: self._progress.update(task, advance=1, description=label)
+
+    def __exit__(self, *exc_info: Any) -> None:
+        if self.enabled:
+            self._progress.__exit__(*exc_info)

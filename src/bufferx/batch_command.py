@@ -1,0 +1,49 @@
+"""``bufferx register-many``: the Typer command (registered in cli.py). Heavy imports stay inside the body."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def register_many_command(
+    pairs: Path = typer.Argument(..., metavar="PAIRS.csv", help="CSV of pairs: source,target columns (paths relative to the CSV), optional "
+                                           "case_id and T_target_source (ground truth, 16 numbers) - the shared "
+                                           "pairs.csv format - or two columns per line without a header"),
+    out: Path = typer.Option(..., "--out", "-o", help="results CSV (one row per pair, rewritten atomically after "
+                                                      "each; a rerun skips the rows already there)"),
+    preset: str = typer.Option("default", "--preset", help="default or lite"),
+    config_file: Optional[Path] = typer.Option(None, "--config", help="JSON/YAML config file (overrides --preset)"),
+    seed: int = typer.Option(0, "--seed", help="random seed for every pair"),
+    weights: Optional[str] = typer.Option(None, "--weights", help="weights file (own format or reference layout)"),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda"),
+    refine: Optional[str] = typer.Option(None, "--refine", help="icp: refine each pose with Open3D GICP "
+                                                                "(needs the open3d extra); none: off"),
+    retry_errors: bool = typer.Option(False, "--retry-errors", help="redo the rows that ended in an error"),
+    json_output: bool = typer.Option(False, "--json", help="print the summary as one JSON object on stdout"),
+    strict: bool = typer.Option(False, "--strict", help="exit 1 when any pair failed or was judged unsuccessful"),
+    no_progress: bool = typer.Option(False, "--no-progress", help="no progress bar on stderr"),
+) -> None:
+    """Register every pair of PAIRS with one loaded model; write T_target_source per pair to --out (resumable)."""
+    from rich.console import Console
+
+    from .batch import register_many
+    from .config import BufferXConfig, get_preset
+
+    cfg = BufferXConfig.from_file(config_file) if config_file else get_preset(preset)
+    summary = register_many(pairs, out, config=cfg, seed=seed, weights=weights, device=device, refine=refine,
+                            retry_errors=retry_errors, progress=not no_progress, console=Console(stderr=True))
+    if json_output:
+        sys.stdout.write(json.dumps(summary.to_dict()) + "\n")
+    else:
+        gt = "" if summary.gt_successes is None else f", within the ground-truth thresholds {summary.gt_successes}"
+        sys.stdout.write(
+            f"{summary.total} pairs: registered {summary.ran}, skipped {summary.skipped} (already in {out}); "
+            f"successful {summary.successes}{gt}; errors {summary.errors}\n"
+        )
+        sys.stdout.write(f"results: {summary.out}\n")
+    if strict and (summary.errors or summary.successes < summary.total):
+        raise typer.Exit(1)

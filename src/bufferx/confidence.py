@@ -1,0 +1,404 @@
+"""A calibrated ``success`` and ``confidence`` for one registration (issue 6).
+
+``Evidence`` is what the pipeline knows at the end of a registration: the solver's inliers, the
+consensus winner's support and its margin over the best rival, whether the scales agree on the pose
+and how much of the source lands on the target under the final pose. All of it is scale-free
+(counts, ratios, voxel-normalised distances).
+
+``ConfidenceModel`` is a logistic regression on a few transformed evidence features, fitted on
+simulated pairs (positive and non-overlapping ones) by ``benchmarks/calibrate_confidence.py`` and
+shipped as ``data/confidence.json``: ``confidence`` = the model's probability that the pose is
+right (within the protocol's RTE / RRE thresholds), ``success`` = confidence >= the shipped
+threshold (chosen for >= 99 % precision on the calibration pairs) and a valid solver result.
+The coefficients are sign-constrained, so the confidence never decreases when an inlier count, a
+ratio, the overlap or the agreement grows, nor when the consensus margin gets clearer.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+__all__ = [
+    "AGREEMENT_MAX_ROTATION_DEG",
+    "AGREEMENT_MAX_SHIFT_VOXELS",
+    "FEATURES",
+    "MODEL_PATH",
+    "OVERLAP_RADIUS_VOXELS",
+    "ConfidenceModel",
+    "Evidence",
+    "aligned_overlap",
+    "load_model",
+    "scale_agreement_evidence",
+]
+
+MODEL_PATH = Path(__file__).parent / "data" / "confidence.json"
+MODEL_FORMAT = "bufferx-confidence-v1"
+# a scale "agrees" when its own best hypothesis is within these of the final (global) pose
+AGREEMENT_MAX_ROTATION_DEG = 10.0
+AGREEMENT_MAX_SHIFT_VOXELS = 5.0  # median displacement over that hypothesis' own inlier matches
+OVERLAP_RADIUS_VOXELS = 2.5  # a source point overlaps when a target point lies within this many voxels
+OVERLAP_MAX_POINTS = 3000  # source points (evenly strided) used for the overlap
+
+
+# --------------------------------------------------------------------------- #
+# Evidence
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class Evidence:
+    """What the pipeline knows about its answer at the end of a registration.
+
+    num_inliers: the solver's inliers (0 when it found no valid solution); num_correspondences: the
+    pooled mutual matches; num_consensus: inliers of the winning hypothesis; margin: rival / winner
+    support in [0, 1] (``consensus.consensus_margin``; lower is clearer); scale_rotation_deg /
+    scale_shift_voxels: for each scale that ran, how far its own best hypothesis is from the final
+    global pose (None for a scale without hypotheses); overlap: share of the downsampled source's
+    points with a downsampled target point within ``OVERLAP_RADIUS_VOXELS`` voxels under the final
+    pose (None until measured).
+    """
+
+    valid: bool
+    num_inliers: int
+    num_correspondences: int
+    num_consensus: int
+    margin: float
+    scale_rotation_deg: tuple[float | None, ...] = ()
+    scale_shift_voxels: tuple[float | None, ...] = ()
+    overlap: float | None = None
+
+    @property
+    def num_scales(self) -> int:
+        return len(self.scale_rotation_deg)
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.num_inliers / self.num_correspondences if self.num_correspondences else 0.0
+
+    @property
+    def consensus_ratio(self) -> float:
+        return self.num_consensus / self.num_correspondences if self.num_correspondences else 0.0
+
+    def scale_agreement(self, max_rotation_deg: float | None = None, max_shift_voxels: float | None = None) -> float | None:
+        """Share of the scales whose best hypothesis is near the final pose; None with one scale.
+
+        Thresholds default to the shipped model's (``params``), else AGREEMENT_MAX_ROTATION_DEG / _SHIFT_VOXELS.
+        """
+        if self.num_scales < 2:
+            return None
+        if max_rotation_deg is None or max_shift_voxels is None:
+            default_rotation, default_shift = _agreement_thresholds()
+            max_rotation_deg = default_rotation if max_rotation_deg is None else max_rotation_deg
+            max_shift_voxels = default_shift if max_shift_voxels is None else max_shift_voxels
+        agree = [
+            r is not None and s is not None and r <= max_rotation_deg and s <= max_shift_voxels
+            for r, s in zip(self.scale_rotation_deg, self.scale_shift_voxels)
+        ]
+        return float(np.mean(agree))
+
+    def with_overlap(self, overlap: float) -> "Evidence":
+        return dataclasses.replace(self, overlap=float(overlap))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (strict JSON: no NaN / inf), derived ratios included."""
+        agreement = self.scale_agreement()
+        return {
+            "valid": bool(self.valid),
+            "num_inliers": int(self.num_inliers),
+            "inlier_ratio": _finite(self.inlier_ratio),
+            "num_correspondences": int(self.num_correspondences),
+            "num_consensus": int(self.num_consensus),
+            "consensus_ratio": _finite(self.consensus_ratio),
+            "margin": _finite(self.margin),
+            "num_scales": self.num_scales,
+            "scale_agreement": agreement,
+            "scale_rotation_deg": [_finite(v) for v in self.scale_rotation_deg],
+            "scale_shift_voxels": [_finite(v) for v in self.scale_shift_voxels],
+            "overlap": _finite(self.overlap),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Evidence":
+        return cls(
+            valid=bool(data["valid"]),
+            num_inliers=int(data["num_inliers"]),
+            num_correspondences=int(data["num_correspondences"]),
+            num_consensus=int(data["num_consensus"]),
+            margin=float(data["margin"]),
+            scale_rotation_deg=tuple(None if v is None else float(v) for v in data.get("scale_rotation_deg", ())),
+            scale_shift_voxels=tuple(None if v is None else float(v) for v in data.get("scale_shift_voxels", ())),
+            overlap=None if data.get("overlap") is None else float(data["overlap"]),
+        )
+
+
+def _agreement_thresholds() -> tuple[float, float]:
+    """(rotation degrees, shift voxels) of the agreement: the shipped model's, else the module's defaults."""
+    model = load_model()
+    params = model.params if model is not None else {}
+    return (float(params.get("max_rotation_deg", AGREEMENT_MAX_ROTATION_DEG)),
+            float(params.get("max_shift_voxels", AGREEMENT_MAX_SHIFT_VOXELS)))
+
+
+def _finite(value: float | None) -> float | None:
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def scale_agreement_evidence(
+    scales: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    eps: np.ndarray,
+    T: np.ndarray,
+    voxel: float,
+    chunk_size: int = 256,
+) -> tuple[tuple[float | None, ...], tuple[float | None, ...]]:
+    """Per scale: how far its own best hypothesis is from the final pose T (4, 4).
+
+    scales: per scale (p (L_k, 3), q (L_k, 3), R (L_k, 3, 3), t (L_k, 3)) as the pipeline pools them;
+    eps: the pooled per-match inlier thresholds (sum L_k,). Each scale's best hypothesis is chosen
+    on that scale's own matches (independent of the other scales). Returns (rotation angle to T in
+    degrees, median displacement |T_k p - T p| / voxel over that hypothesis' own inlier matches)
+    per scale; None for a scale without matches.
+    """
+    from .consensus import best_hypothesis
+
+    rotations: list[float | None] = []
+    shifts: list[float | None] = []
+    start = 0
+    R_final, t_final = T[:3, :3], T[:3, 3]
+    for p, q, R, t in scales:
+        n = len(p)
+        eps_k = eps[start : start + n]
+        start += n
+        if n == 0:
+            rotations.append(None)
+            shifts.append(None)
+            continue
+        best, mask, _ = best_hypothesis(R, t, p, q, eps_k, chunk_size)
+        R_k, t_k = R[best], t[best]
+        cos = (np.trace(R_final.T @ R_k) - 1.0) / 2.0
+        rotations.append(float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))))
+        support = p[mask] if mask.any() else p[best : best + 1]
+        moved = support @ (R_k - R_final).T + (t_k - t_final)
+        shifts.append(float(np.median(np.linalg.norm(moved, axis=1)) / voxel))
+    return tuple(rotations), tuple(shifts)
+
+
+def aligned_overlap(
+    source_down: np.ndarray,
+    target_down: np.ndarray,
+    T: np.ndarray,
+    voxel: float,
+    radius_voxels: float = OVERLAP_RADIUS_VOXELS,
+    max_points: int = OVERLAP_MAX_POINTS,
+) -> float:
+    """Share of the (downsampled) source's points with a target point within ``radius_voxels * voxel``
+    after mapping them by T (4, 4); at most ``max_points`` evenly strided source points (no
+    randomness, so the pipeline's random stream is untouched). Costs ~10-20 ms."""
+    from scipy.spatial import cKDTree
+
+    if len(source_down) == 0 or len(target_down) == 0:
+        return 0.0
+    index = np.unique(np.linspace(0, len(source_down) - 1, min(max_points, len(source_down))).astype(np.int64))
+    mapped = source_down[index] @ T[:3, :3].T + T[:3, 3]
+    radius = float(radius_voxels) * float(voxel)
+    # only target points near the mapped source matter: crop before building the tree
+    low, high = mapped.min(axis=0) - radius, mapped.max(axis=0) + radius
+    near = target_down[np.all((target_down >= low) & (target_down <= high), axis=1)]
+    if len(near) == 0:
+        return 0.0
+    tree = cKDTree(near, balanced_tree=False, compact_nodes=False)
+    distance, _ = tree.query(mapped, k=1, distance_upper_bound=radius)
+    return float(np.mean(np.isfinite(distance)))
+
+
+# --------------------------------------------------------------------------- #
+# Features: name -> (evidence -> value or None when unknown, failure message)
+# --------------------------------------------------------------------------- #
+def _agreement(e: Evidence, params: dict[str, Any]) -> float | None:
+    return e.scale_agreement(
+        float(params.get("max_rotation_deg", AGREEMENT_MAX_ROTATION_DEG)),
+        float(params.get("max_shift_voxels", AGREEMENT_MAX_SHIFT_VOXELS)),
+    )
+
+
+def _agreement_message(e: Evidence, params: dict[str, Any]) -> str:
+    a = _agreement(e, params)
+    k = int(round((a or 0.0) * e.num_scales))
+    return f"the scales disagree: {k} of {e.num_scales} per-scale best hypotheses agree with the pose"
+
+
+FEATURES: dict[str, tuple[Callable[[Evidence, dict], float | None], Callable[[Evidence, dict], str]]] = {
+    "log_inliers": (
+        lambda e, _: math.log1p(e.num_inliers),
+        lambda e, _: f"only {e.num_inliers} solver inliers",
+    ),
+    "inlier_ratio": (
+        lambda e, _: e.inlier_ratio,
+        lambda e, _: f"low inlier ratio {e.inlier_ratio:.3f} ({e.num_inliers} of {e.num_correspondences} matches)",
+    ),
+    "log_consensus": (
+        lambda e, _: math.log1p(e.num_consensus),
+        lambda e, _: f"only {e.num_consensus} consensus inliers",
+    ),
+    "consensus_ratio": (
+        lambda e, _: e.consensus_ratio,
+        lambda e, _: f"low consensus ratio {e.consensus_ratio:.3f} ({e.num_consensus} of {e.num_correspondences} matches)",
+    ),
+    "margin": (
+        lambda e, _: float(e.margin),
+        lambda e, _: f"weak consensus margin: the best rival hypothesis has {e.margin:.0%} of the winner's support",
+    ),
+    "overlap": (
+        lambda e, _: e.overlap,
+        lambda e, _: f"low overlap {e.overlap or 0.0:.2f} of the aligned clouds",
+    ),
+    "agreement": (_agreement, _agreement_message),
+    "single_scale": (
+        lambda e, _: float(e.num_scales < 2),
+        lambda e, _: "only one scale ran",
+    ),
+}
+
+
+# --------------------------------------------------------------------------- #
+# The model
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class ConfidenceModel:
+    """p = sigmoid(intercept + sum_i coef_i * (x_i - mean_i) / scale_i) over ``features`` (names in
+    FEATURES). ``impute``: value used for a feature the evidence does not know (e.g. the agreement
+    when one scale ran); ``reference``: a typical value of each feature on right poses (used to say
+    which evidence was weak); ``params``: feature parameters (agreement thresholds)."""
+
+    features: tuple[str, ...]
+    mean: np.ndarray
+    scale: np.ndarray
+    coef: np.ndarray
+    intercept: float
+    threshold: float
+    impute: dict[str, float] = field(default_factory=dict)
+    reference: dict[str, float] = field(default_factory=dict)
+    params: dict[str, Any] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        unknown = [f for f in self.features if f not in FEATURES]
+        if unknown:
+            raise ValueError(f"confidence model: unknown feature(s) {unknown}; known: {sorted(FEATURES)}")
+        n = len(self.features)
+        for name in ("mean", "scale", "coef"):
+            value = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
+            if len(value) != n or not np.isfinite(value).all():
+                raise ValueError(f"confidence model: {name} must hold {n} finite numbers, got {value.tolist()}")
+            object.__setattr__(self, name, value)
+        if np.any(self.scale <= 0):
+            raise ValueError("confidence model: every scale must be positive")
+        if not (math.isfinite(self.intercept) and 0.0 < self.threshold < 1.0):
+            raise ValueError(f"confidence model: bad intercept {self.intercept} or threshold {self.threshold}")
+
+    # ---- evaluation ------------------------------------------------------
+    def values(self, evidence: Evidence) -> np.ndarray:
+        """Raw feature values (n,), unknown ones imputed."""
+        out = np.empty(len(self.features))
+        for k, name in enumerate(self.features):
+            value = FEATURES[name][0](evidence, self.params)
+            if value is None or not math.isfinite(value):
+                value = self.impute.get(name, float(self.mean[k]))
+            out[k] = value
+        return out
+
+    def logit(self, evidence: Evidence) -> float:
+        z = (self.values(evidence) - self.mean) / self.scale
+        return float(self.intercept + z @ self.coef)
+
+    def probability(self, evidence: Evidence) -> float:
+        """The calibrated probability in [0, 1] that the pose is right."""
+        if not evidence.valid and evidence.num_correspondences == 0:
+            return 0.0
+        return float(_sigmoid(self.logit(evidence)))
+
+    def weakest(self, evidence: Evidence, limit: int = 2) -> list[str]:
+        """Messages for the features that pulled the confidence down most against a typical right pose."""
+        x = self.values(evidence)
+        ref = np.array([self.reference.get(n, m) for n, m in zip(self.features, self.mean)])
+        deficit = self.coef * (x - ref) / self.scale  # < 0: this feature lowers the logit
+        order = [int(i) for i in np.argsort(deficit) if deficit[i] < 0]
+        return [FEATURES[self.features[i]][1](evidence, self.params) for i in order[:limit]]
+
+    def judge(self, evidence: Evidence) -> tuple[bool, float, str | None]:
+        """-> (success, confidence, failure_reason); success needs a valid solver result too."""
+        confidence = self.probability(evidence)
+        if confidence >= self.threshold and evidence.valid:
+            return True, confidence, None
+        weak = self.weakest(evidence)
+        why = "; ".join(weak) if weak else "weak evidence overall"
+        return False, confidence, f"confidence {confidence:.2f} below {self.threshold:.2f}: {why}"
+
+    # ---- (de)serialisation -----------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": MODEL_FORMAT,
+            "features": list(self.features),
+            "mean": [float(v) for v in self.mean],
+            "scale": [float(v) for v in self.scale],
+            "coef": [float(v) for v in self.coef],
+            "intercept": float(self.intercept),
+            "threshold": float(self.threshold),
+            "impute": {k: float(v) for k, v in self.impute.items()},
+            "reference": {k: float(v) for k, v in self.reference.items()},
+            "params": dict(self.params),
+            "meta": self.meta,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ConfidenceModel":
+        if data.get("format") != MODEL_FORMAT:
+            raise ValueError(f"confidence model: format {data.get('format')!r}, expected {MODEL_FORMAT!r}")
+        return cls(
+            features=tuple(data["features"]),
+            mean=np.asarray(data["mean"], dtype=np.float64),
+            scale=np.asarray(data["scale"], dtype=np.float64),
+            coef=np.asarray(data["coef"], dtype=np.float64),
+            intercept=float(data["intercept"]),
+            threshold=float(data["threshold"]),
+            impute={k: float(v) for k, v in data.get("impute", {}).items()},
+            reference={k: float(v) for k, v in data.get("reference", {}).items()},
+            params=dict(data.get("params", {})),
+            meta=dict(data.get("meta", {})),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ConfidenceModel":
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def _sigmoid(x: float | np.ndarray) -> float | np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(x, dtype=np.float64)))
+
+
+@lru_cache(maxsize=4)
+def _load_cached(path: str, mtime_ns: int) -> ConfidenceModel:
+    return ConfidenceModel.load(path)
+
+
+def load_model(path: str | Path | None = None) -> ConfidenceModel | None:
+    """The shipped model (or the one at ``path``); None when the file does not exist.
+
+    A file that exists but is malformed raises ``ValueError`` (a broken package, not a fallback case).
+    """
+    path = Path(path) if path is not None else MODEL_PATH
+    try:
+        mtime = path.stat().st_mtime_ns
+    except OSError:
+        return None
+    try:
+        return _load_cached(str(path), mtime)
+    except (KeyError, TypeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: malformed confidence model ({exc})") from exc

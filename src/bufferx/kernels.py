@@ -1,0 +1,345 @@
+"""Compiled inner loops (numba) for the stages whose NumPy/PyTorch versions are loop-bound.
+
+Why hand-written loops here and not a library call: the spherical binning ("the first 10
+patch points within 0.8 / 3 of each of 420 cell centres") and the bounded random patch
+gather have no equivalent in NumPy, SciPy, PyTorch or Open3D; their vectorised versions
+spend most of their time building index lists. Measured on this project's 2-core CPU
+(BENCHMARKS.md, "Speed"): binning 3,000 KITTI patches 4.1 s (vectorised PyTorch) ->
+0.05 s here, with bit-identical output.
+
+Every kernel is compiled on first use and cached on disk (``cache=True``), so only the
+first run on a machine pays the compile time (a few seconds).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True)
+# OpenMP first: numba's default tries TBB first and warns when the installed TBB is too old
+numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+
+
+class HashGrid(NamedTuple):
+    """Points bucketed by a grid of edge ``cell_size``: order (N,) sorts them by packed cell key,
+    keys (K,) the sorted distinct keys, starts (K + 1,) their ranges in order; low (3,) / dims (3,)
+    the grid's first cell index and size per axis."""
+
+    order: np.ndarray
+    keys: np.ndarray
+    starts: np.ndarray
+    low: np.ndarray
+    dims: np.ndarray
+    cell_size: float
+
+
+def hash_grid(points: np.ndarray, radius: float) -> HashGrid:
+    """Bucket (N, 3) points for ball queries of ``radius``: a ball then spans at most 3 x 3 x 3 cells.
+
+    The cell edge grows above the radius when the grid would need more cells than int64 keys
+    (or the points) warrant; a ball still spans at most 3 cells per axis.
+    """
+    low_xyz, high_xyz = points.min(axis=0), points.max(axis=0)
+    cell_size = float(radius)
+    # keep the packed key below 2^62 and the grid no finer than the cloud needs
+    while np.prod(np.floor(high_xyz / cell_size) - np.floor(low_xyz / cell_size) + 1.0) > min(2.0**62, 8.0 * len(points) + 27):
+        cell_size *= 2.0
+    cells = np.floor(points / cell_size).astype(np.int64)
+    low = cells.min(axis=0)
+    dims = cells.max(axis=0) - low + 1
+    shifted = cells - low
+    packed = (shifted[:, 0] * dims[1] + shifted[:, 1]) * dims[2] + shifted[:, 2]
+    order = np.argsort(packed, kind="stable")
+    keys, starts = np.unique(packed[order], return_index=True)
+    return HashGrid(order, keys, np.append(starts, len(points)).astype(np.int64), low, dims, cell_size)
+
+
+@numba.njit(inline="always")
+def _bin_one_patch(
+    points, centres, cand_offsets, cand_cells, grid, grid_half, cell_radius_sq, samples_per_cell, num_azimuth,
+    cos_table, sin_table, values, filled,
+):
+    """Bin one (P, 3) patch: values (C, S, 3) float32 and filled (C,) int32 (zero on entry).
+
+    For each cell c (C = len(centres)), the first S points in patch order with
+    |p - centre_c|^2 < cell_radius_sq, rotated by Rz(-j * 360 / num_azimuth) for the cell's
+    azimuth bin j = c % num_azimuth. Candidate cells per voxel of a grid^3 grid over
+    [-grid_half, grid_half]^3 come in CSR form (cand_offsets (grid^3 + 1,), cand_cells).
+    """
+    scale = grid / (2.0 * grid_half)
+    open_cells = centres.shape[0]
+    for k in range(points.shape[0]):
+        if open_cells == 0:
+            break
+        x, y, z = points[k, 0], points[k, 1], points[k, 2]
+        ix = int(np.floor((x + grid_half) * scale))
+        iy = int(np.floor((y + grid_half) * scale))
+        iz = int(np.floor((z + grid_half) * scale))
+        if ix < 0 or iy < 0 or iz < 0 or ix >= grid or iy >= grid or iz >= grid:
+            continue  # outside the grid no cell can be reached
+        voxel = (ix * grid + iy) * grid + iz
+        for slot in range(cand_offsets[voxel], cand_offsets[voxel + 1]):
+            c = cand_cells[slot]
+            n = filled[c]
+            if n >= samples_per_cell:
+                continue
+            dx = x - centres[c, 0]
+            dy = y - centres[c, 1]
+            dz = z - centres[c, 2]
+            if dx * dx + dy * dy + dz * dz < cell_radius_sq:
+                j = c % num_azimuth
+                co, si = cos_table[j], sin_table[j]
+                values[c, n, 0] = co * x - si * y
+                values[c, n, 1] = si * x + co * y
+                values[c, n, 2] = z
+                filled[c] = n + 1
+                if n + 1 == samples_per_cell:
+                    open_cells -= 1
+
+
+@numba.njit(parallel=True, **_JIT)
+def bin_patches(
+    patches, centres, cand_offsets, cand_cells, grid, grid_half, cell_radius_sq, samples_per_cell, num_azimuth,
+    cos_table, sin_table, out,
+) -> None:
+    """Spherical binning (see _bin_one_patch), in place: patches (M, P, 3) float64 -> out (M, 3, C, S)
+    float32, zeros in the empty slots."""
+    num_cells = centres.shape[0]
+    for patch in numba.prange(patches.shape[0]):
+        values = np.zeros((num_cells, samples_per_cell, 3), dtype=np.float32)
+        filled = np.zeros(num_cells, dtype=np.int32)
+        _bin_one_patch(patches[patch], centres, cand_offsets, cand_cells, grid, grid_half, cell_radius_sq,
+                       samples_per_cell, num_azimuth, cos_table, sin_table, values, filled)
+        for c in range(num_cells):
+            for n in range(filled[c]):
+                for axis in range(3):
+                    out[patch, axis, c, n] = values[c, n, axis]
+
+
+@numba.njit(parallel=True, **_JIT)
+def bin_point_features(
+    patches, centres, cand_offsets, cand_cells, grid, grid_half, cell_radius_sq, samples_per_cell, num_azimuth,
+    cos_table, sin_table, weight, bias, out,
+) -> None:
+    """Binning fused with Mini-SpinNet's point layer, in place: patches (M, P, 3) float64 ->
+    out (M, C, F) float32 = ReLU(max over the cell's S slots of weight @ value + bias).
+
+    weight (F, 3) / bias (F,) are the 1x1 convolution with its BatchNorm folded in. An empty
+    slot holds the zero vector, whose pre-bias response is 0: it joins the max whenever a cell
+    has fewer than S members. Equal to binning and then the layer (ReLU after the max: ReLU is
+    monotonic), without the (M, 3, C, S) grid in memory.
+    """
+    num_cells = centres.shape[0]
+    features = weight.shape[0]
+    for patch in numba.prange(patches.shape[0]):
+        values = np.zeros((num_cells, samples_per_cell, 3), dtype=np.float32)
+        filled = np.zeros(num_cells, dtype=np.int32)
+        _bin_one_patch(patches[patch], centres, cand_offsets, cand_cells, grid, grid_half, cell_radius_sq,
+                       samples_per_cell, num_azimuth, cos_table, sin_table, values, filled)
+        for c in range(num_cells):
+            n = filled[c]
+            for f in range(features):
+                best = np.float32(0.0) if n < samples_per_cell else np.float32(-np.inf)
+                for slot in range(n):
+                    response = (weight[f, 0] * values[c, slot, 0] + weight[f, 1] * values[c, slot, 1]
+                                + weight[f, 2] * values[c, slot, 2])
+                    if response > best:
+                        best = response
+                best += bias[f]
+                out[patch, c, f] = best if best > 0 else np.float32(0.0)
+
+
+@numba.njit(inline="always")
+def _splitmix64(state: np.uint64) -> tuple[np.uint64, np.uint64]:
+    """One step of splitmix64: (new state, 64 random bits). A counter-based stream per keypoint
+    keeps the parallel gather deterministic whatever the thread count."""
+    state = state + np.uint64(0x9E3779B97F4A7C15)
+    z = state
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return state, z ^ (z >> np.uint64(31))
+
+
+@numba.njit(inline="always")
+def _below(state: np.uint64, bound: int) -> tuple[np.uint64, int]:
+    """(new state, uniform integer in [0, bound)); the modulo bias is below 2^-40 for bound < 2^24."""
+    state, bits = _splitmix64(state)
+    return state, int(bits % np.uint64(bound))
+
+
+@numba.njit(parallel=True, **_JIT)
+def gather_ball_samples(
+    points: np.ndarray,
+    order: np.ndarray,
+    cell_keys: np.ndarray,
+    cell_starts: np.ndarray,
+    cell_low: np.ndarray,
+    cell_dims: np.ndarray,
+    cell_size: float,
+    keypoints: np.ndarray,
+    radius: float,
+    seeds: np.ndarray,
+    offsets: np.ndarray,
+    counts: np.ndarray,
+) -> None:
+    """Random bounded ball neighbourhoods, in place (see patches.gather_patches_with_counts).
+
+    points (N, 3) float64 hashed into a grid of edge ``cell_size`` >= radius: ``order`` (N,)
+    sorts the points by packed cell key, ``cell_keys`` (K,) are the sorted distinct keys and
+    ``cell_starts`` (K + 1,) their ranges in ``order``; key = ((ix - lx) * dy + (iy - ly)) * dz + (iz - lz)
+    with (lx, ly, lz) = cell_low and (dx, dy, dz) = cell_dims. For keypoint m, every point with
+    0 < |p - k_m| < radius is a member; a uniformly random min(count, P - 1) of them, in random
+    order (reservoir sampling, then a shuffle, from the splitmix64 stream seeds[m]), go to
+    offsets[m, :len] as (p - k_m) / radius. offsets (M, P, 3) must be zero on entry; counts (M,)
+    receives the member counts.
+    """
+    m = keypoints.shape[0]
+    keep = offsets.shape[1] - 1
+    radius_sq = radius * radius
+    for row in numba.prange(m):
+        kx, ky, kz = keypoints[row, 0], keypoints[row, 1], keypoints[row, 2]
+        cx = int(np.floor(kx / cell_size))
+        cy = int(np.floor(ky / cell_size))
+        cz = int(np.floor(kz / cell_size))
+        state = np.uint64(seeds[row])
+        reservoir = np.empty(max(keep, 1), dtype=np.int64)
+        seen = 0
+        for ix in range(cx - 1, cx + 2):
+            sx = ix - cell_low[0]
+            if sx < 0 or sx >= cell_dims[0]:
+                continue
+            for iy in range(cy - 1, cy + 2):
+                sy = iy - cell_low[1]
+                if sy < 0 or sy >= cell_dims[1]:
+                    continue
+                for iz in range(cz - 1, cz + 2):
+                    sz = iz - cell_low[2]
+                    if sz < 0 or sz >= cell_dims[2]:
+                        continue
+                    key = (sx * cell_dims[1] + sy) * cell_dims[2] + sz
+                    slot = np.searchsorted(cell_keys, key)
+                    if slot >= cell_keys.shape[0] or cell_keys[slot] != key:
+                        continue
+                    for at in range(cell_starts[slot], cell_starts[slot + 1]):
+                        index = order[at]
+                        dx = points[index, 0] - kx
+                        dy = points[index, 1] - ky
+                        dz = points[index, 2] - kz
+                        d_sq = dx * dx + dy * dy + dz * dz
+                        if d_sq >= radius_sq or d_sq == 0.0:
+                            continue
+                        if seen < keep:
+                            reservoir[seen] = index
+                        elif keep > 0:
+                            state, j = _below(state, seen + 1)
+                            if j < keep:
+                                reservoir[j] = index
+                        seen += 1
+        counts[row] = seen
+        taken = min(seen, keep)
+        for i in range(taken - 1, 0, -1):  # Fisher-Yates: the reservoir's order is not random
+            state, j = _below(state, i + 1)
+            reservoir[i], reservoir[j] = reservoir[j], reservoir[i]
+        for i in range(taken):
+            index = reservoir[i]
+            offsets[row, i, 0] = (points[index, 0] - kx) / radius
+            offsets[row, i, 1] = (points[index, 1] - ky) / radius
+            offsets[row, i, 2] = (points[index, 2] - kz) / radius
+
+
+
+@numba.njit(**_JIT)
+def _refresh_cell_max(nearest_sq, order, starts, cell, cell_max, cell_arg):
+    """Maximum of nearest_sq over one cell's points, and the lowest point index that holds it."""
+    best, arg = -np.inf, -1
+    for at in range(starts[cell], starts[cell + 1]):
+        i = order[at]
+        v = nearest_sq[i]
+        if v > best or (v == best and i < arg):
+            best, arg = v, i
+    cell_max[cell], cell_arg[cell] = best, arg
+
+
+@numba.njit(**_JIT)
+def farthest_points(
+    points: np.ndarray,
+    k: int,
+    start: int,
+    order: np.ndarray,
+    cell_keys: np.ndarray,
+    cell_starts: np.ndarray,
+    cell_low: np.ndarray,
+    cell_dims: np.ndarray,
+    cell_size: float,
+) -> np.ndarray:
+    """Classic FPS -> (k,) int64 indices, exactly: each step adds the point farthest from those
+    chosen (ties: the lowest index); chosen points get distance -1, so duplicates of them never
+    bring an index back.
+
+    Fast because after a step only points closer to the new centre than the current maximum
+    distance can change: those are found through the hash grid (``order``, ``cell_keys``,
+    ``cell_starts``, ``cell_low``, ``cell_dims``, ``cell_size``, as in gather_ball_samples), and
+    the argmax runs over per-cell maxima instead of all N points.
+    """
+    n = points.shape[0]
+    num_cells = cell_keys.shape[0]
+    nearest_sq = np.full(n, np.inf)
+    cell_of = np.empty(n, dtype=np.int64)
+    for cell in range(num_cells):
+        for at in range(cell_starts[cell], cell_starts[cell + 1]):
+            cell_of[order[at]] = cell
+    cell_max = np.full(num_cells, np.inf)
+    cell_arg = np.empty(num_cells, dtype=np.int64)
+    for cell in range(num_cells):
+        cell_arg[cell] = order[cell_starts[cell]]  # every point is at +inf: the lowest index wins
+        for at in range(cell_starts[cell], cell_starts[cell + 1]):
+            cell_arg[cell] = min(cell_arg[cell], order[at])
+    chosen = np.empty(k, dtype=np.int64)
+    current = start
+    max_sq = np.inf
+    for step in range(k):
+        chosen[step] = current
+        cx, cy, cz = points[current, 0], points[current, 1], points[current, 2]
+        reach = int(np.ceil(np.sqrt(max_sq) / cell_size)) if np.isfinite(max_sq) else cell_dims.max()
+        span = 2 * reach + 1
+        if span * span * span >= num_cells:  # the ball covers most of the grid: one pass over all
+            for i in range(n):
+                d = (points[i, 0] - cx) ** 2 + (points[i, 1] - cy) ** 2 + (points[i, 2] - cz) ** 2
+                if d < nearest_sq[i]:
+                    nearest_sq[i] = d
+            nearest_sq[current] = -1.0
+            for cell in range(num_cells):
+                _refresh_cell_max(nearest_sq, order, cell_starts, cell, cell_max, cell_arg)
+        else:
+            gx = int(np.floor(cx / cell_size)) - cell_low[0]
+            gy = int(np.floor(cy / cell_size)) - cell_low[1]
+            gz = int(np.floor(cz / cell_size)) - cell_low[2]
+            for sx in range(max(0, gx - reach), min(cell_dims[0], gx + reach + 1)):
+                for sy in range(max(0, gy - reach), min(cell_dims[1], gy + reach + 1)):
+                    for sz in range(max(0, gz - reach), min(cell_dims[2], gz + reach + 1)):
+                        key = (sx * cell_dims[1] + sy) * cell_dims[2] + sz
+                        cell = np.searchsorted(cell_keys, key)
+                        if cell >= num_cells or cell_keys[cell] != key:
+                            continue
+                        changed = False
+                        for at in range(cell_starts[cell], cell_starts[cell + 1]):
+                            i = order[at]
+                            d = (points[i, 0] - cx) ** 2 + (points[i, 1] - cy) ** 2 + (points[i, 2] - cz) ** 2
+                            if d < nearest_sq[i]:
+                                nearest_sq[i] = d
+                                changed = True
+                        if changed:
+                            _refresh_cell_max(nearest_sq, order, cell_starts, cell, cell_max, cell_arg)
+            nearest_sq[current] = -1.0
+            _refresh_cell_max(nearest_sq, order, cell_starts, cell_of[current], cell_max, cell_arg)
+        best_cell = 0
+        for cell in range(1, num_cells):
+            if cell_max[cell] > cell_max[best_cell] or (
+                cell_max[cell] == cell_max[best_cell] and cell_arg[cell] < cell_arg[best_cell]
+            ):
+                best_cell = cell
+        current = cell_arg[best_cell]
+        max_sq = cell_max[best_cell]
+    return chosen

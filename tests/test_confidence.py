@@ -1,0 +1,183 @@
+"""The calibrated success / confidence (bufferx.confidence, data/confidence.json)."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from bufferx import BufferXConfig
+from bufferx.confidence import (
+    FEATURES,
+    MODEL_PATH,
+    ConfidenceModel,
+    Evidence,
+    aligned_overlap,
+    load_model,
+    scale_agreement_evidence,
+)
+from bufferx.geometry import make_transform, rotation_z
+
+
+def _evidence(**changes) -> Evidence:
+    base = Evidence(
+        valid=True,
+        num_inliers=40,
+        num_correspondences=1000,
+        num_consensus=60,
+        margin=0.6,
+        scale_rotation_deg=(2.0, 3.0, 90.0),
+        scale_shift_voxels=(1.0, 2.0, 40.0),
+        overlap=0.5,
+    )
+    return dataclasses.replace(base, **changes)
+
+
+@pytest.fixture(scope="module")
+def model() -> ConfidenceModel:
+    loaded = load_model()
+    assert loaded is not None, f"{MODEL_PATH} is missing: run benchmarks/calibrate_confidence.py"
+    return loaded
+
+
+# --------------------------------------------------------------------------- the shipped model
+def test_shipped_model_is_well_formed(model):
+    data = json.loads(MODEL_PATH.read_text())
+    assert data["format"] == "bufferx-confidence-v1"
+    assert set(model.features) <= set(FEATURES) and len(model.features) >= 3
+    assert len(model.coef) == len(model.mean) == len(model.scale) == len(model.features)
+    assert np.all(np.isfinite(model.coef)) and np.all(model.scale > 0)
+    assert 0.5 <= model.threshold < 1.0
+    # the fit's sign constraints hold, so the confidence is monotone in each feature
+    for name, coef in zip(model.features, model.coef):
+        sign = data["meta"]["signs"][name]
+        assert sign == 0 or coef * sign >= 0, (name, coef, sign)
+    calibration = data["meta"]["report"]["calibration"]["all presets"]["model"]
+    assert calibration["precision"] >= 0.99
+    # a round trip through the dict gives the same model
+    again = ConfidenceModel.from_dict(model.to_dict())
+    assert again.probability(_evidence()) == pytest.approx(model.probability(_evidence()))
+
+
+def test_malformed_model_file_is_an_error_and_a_missing_one_is_none(tmp_path):
+    assert load_model(tmp_path / "absent.json") is None
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"format": "bufferx-confidence-v1", "features": ["overlap"]}))
+    with pytest.raises(ValueError, match="malformed"):
+        load_model(bad)
+    with pytest.raises(ValueError, match="unknown feature"):
+        ConfidenceModel(("no_such_thing",), np.zeros(1), np.ones(1), np.ones(1), 0.0, 0.9)
+
+
+def test_confidence_is_a_probability_and_monotone_in_the_evidence(model):
+    grid = np.linspace(0.0, 1.0, 21)
+    by_overlap = [model.probability(_evidence(overlap=float(v))) for v in grid]
+    assert all(0.0 <= p <= 1.0 for p in by_overlap)
+    assert np.all(np.diff(by_overlap) >= -1e-12), by_overlap
+    counts = [0, 3, 6, 10, 20, 40, 80, 160, 320]
+    by_inliers = [model.probability(_evidence(num_inliers=n, num_consensus=max(n, 5))) for n in counts]
+    assert all(0.0 <= p <= 1.0 for p in by_inliers)
+    assert np.all(np.diff(by_inliers) >= -1e-12), by_inliers
+    clearer = [model.probability(_evidence(margin=m)) for m in (1.0, 0.8, 0.5, 0.2, 0.0)]
+    assert np.all(np.diff(clearer) >= -1e-12), clearer
+    # strong evidence is a success, none at all is not
+    strong = _evidence(num_inliers=300, num_consensus=350, margin=0.1, overlap=0.9,
+                       scale_rotation_deg=(1.0, 1.0, 1.0), scale_shift_voxels=(0.5, 0.5, 0.5))
+    assert model.judge(strong)[0]
+    weak = _evidence(num_inliers=3, num_consensus=4, margin=1.0, overlap=0.02,
+                     scale_rotation_deg=(1.0, 80.0, 120.0), scale_shift_voxels=(0.5, 30.0, 50.0))
+    ok, confidence, reason = model.judge(weak)
+    assert not ok and confidence < model.threshold
+    assert "below" in reason and ("overlap 0.02" in reason or "inliers" in reason), reason
+    # an invalid solver result is never a success, whatever the rest says
+    assert not model.judge(dataclasses.replace(strong, valid=False))[0]
+
+
+def test_evidence_round_trips_as_strict_json():
+    e = _evidence(scale_rotation_deg=(2.0, None), scale_shift_voxels=(1.0, None))
+    data = json.loads(json.dumps(e.to_dict(), allow_nan=False))
+    assert Evidence.from_dict(data) == e
+    assert data["scale_agreement"] == 0.5 and data["inlier_ratio"] == pytest.approx(0.04)
+    assert _evidence(scale_rotation_deg=(1.0,), scale_shift_voxels=(1.0,)).scale_agreement() is None
+
+
+# --------------------------------------------------------------------------- evidence functions
+def test_aligned_overlap_counts_source_points_on_the_target():
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform(0, 10, size=(20_000, 3))
+    assert aligned_overlap(cloud, cloud, np.eye(4), voxel=0.1) == 1.0
+    far = make_transform(np.eye(3), [100.0, 0.0, 0.0])
+    assert aligned_overlap(cloud, cloud, far, voxel=0.1) == 0.0
+    half = cloud[cloud[:, 0] < 5.0]
+    assert aligned_overlap(cloud, half, np.eye(4), voxel=0.01) == pytest.approx(0.5, abs=0.05)
+    assert aligned_overlap(cloud[:0], cloud, np.eye(4), voxel=0.1) == 0.0
+
+
+def test_scale_agreement_evidence_finds_the_scales_that_agree():
+    rng = np.random.default_rng(1)
+    T = make_transform(rotation_z(0.3), [1.0, 2.0, 0.5])
+    scales, eps = [], []
+    for k in range(3):
+        p = rng.uniform(-5, 5, size=(50, 3))
+        q = p @ T[:3, :3].T + T[:3, 3]
+        if k == 2:  # a scale of wrong matches
+            q = rng.uniform(-5, 5, size=(50, 3))
+        # every match proposes the true pose (scale 2: each its own random pose)
+        R = np.repeat(T[:3, :3][None], 50, axis=0)
+        t = q - np.einsum("lij,lj->li", R, p)
+        scales.append((p, q, R, t))
+        eps.append(np.full(50, 0.5))
+    rotations, shifts = scale_agreement_evidence(scales, np.concatenate(eps), T, voxel=0.1)
+    assert rotations[0] < 1e-6 and shifts[0] < 1e-6 and rotations[1] < 1e-6 and shifts[1] < 1e-6
+    assert shifts[2] > 5.0
+    e = _evidence(scale_rotation_deg=rotations, scale_shift_voxels=shifts)
+    assert e.scale_agreement() == pytest.approx(2 / 3)
+
+
+def test_without_the_model_file_the_old_rule_applies_with_a_warning(monkeypatch):
+    import bufferx.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "load_confidence_model", lambda: None)
+    cfg = BufferXConfig()
+    outcome = pipeline._Outcome(np.eye(4), 12, 100, 15, "ransac", True, 0.5, None, _evidence(num_inliers=12))
+    warnings: list[str] = []
+    success, confidence, reason = pipeline._judge(outcome, cfg, outcome.evidence, warnings)
+    assert success and reason is None and 0.0 <= confidence <= 1.0
+    assert len(warnings) == 1 and "uncalibrated" in warnings[0]
+    few = dataclasses.replace(outcome, num_inliers=5)
+    assert pipeline._judge(few, cfg, few.evidence, [])[0] is False
+
+
+# --------------------------------------------------------------------------- through the real API
+def test_pair_without_overlap_is_flagged_unsuccessful(model):
+    """Two different simulated objects: whatever pose comes out, it must not be called a success."""
+    import bufferx
+    from bufferx.synth.pairs import make_pair
+
+    a, b = make_pair(5, "object"), make_pair(8, "object")
+    result = bufferx.register(a.source, b.target, preset="lite")
+    assert not result.success
+    assert 0.0 <= result.confidence < model.threshold
+    assert isinstance(result.failure_reason, str) and result.failure_reason
+    assert set(result.evidence) >= {"num_inliers", "num_consensus", "margin", "overlap", "scale_agreement"}
+    assert not any("uncalibrated" in w for w in result.warnings)
+    json.dumps(result.to_dict(), allow_nan=False)
+    assert result.to_dict()["evidence"] == result.evidence
+
+
+def test_correct_oracle_registration_is_flagged_successful(model):
+    from test_pipeline import _oracle_pipeline
+
+    from bufferx.geometry import transform_errors
+    from bufferx.synth.pairs import make_pair, success_thresholds
+
+    pair = make_pair(3, kind="object")
+    config = BufferXConfig().replace(keypoints={"num_keypoints": 300})
+    result = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
+    rte, rre = transform_errors(result.T_target_source, pair.T_target_source)
+    tau_t, tau_r = success_thresholds(pair)
+    assert rte < tau_t and rre < tau_r
+    assert result.success, (result.confidence, result.failure_reason, result.evidence)
+    assert result.confidence >= model.threshold and result.failure_reason is None
+    assert result.evidence["overlap"] > 0.3
