@@ -72,3 +72,27 @@ def test_pipeline_hook_returns_cached_target_features_identical_to_a_recomputati
     np.testing.assert_array_equal(fresh.keypoints, first.keypoints)
     np.testing.assert_array_equal(fresh.descriptors, first.descriptors)
     assert len(first.keypoints) == 80
+
+
+def test_register_reuses_the_target_features_for_a_second_source():
+    """Through BufferX.register: two sources against one (larger, hence reference) target; the second
+    call takes every scale's target features from the cache, and a cached run equals a fresh one."""
+    from test_pipeline import GroundTruthOracle
+
+    from bufferx.pipeline import BufferX, CorrelationYaw
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind="object")
+    oracle = GroundTruthOracle(pair.T_target_source, pair.target.mean(axis=0))
+    config = BufferXConfig().replace(keypoints={"num_keypoints": 80})
+    sources = [pair.source[::3], pair.source[1::3]]  # both smaller than the target: same voxel and radii
+    cache = FeatureCache()
+    pipeline = BufferX(config, encoder=oracle, yaw=CorrelationYaw(), feature_cache=cache)
+    first = pipeline.register(sources[0], pair.target, seed=2)
+    misses = cache.stats()["misses"]
+    second = pipeline.register(sources[1], pair.target, seed=2)
+    assert misses == 3 and cache.stats()["hits"] == 3 and cache.stats()["misses"] == misses
+    again = BufferX(config, encoder=oracle, yaw=CorrelationYaw(), feature_cache=FeatureCache()).register(
+        sources[1], pair.target, seed=2)
+    np.testing.assert_array_equal(again.T_target_source, second.T_target_source)
+    assert first.voxel_size == second.voxel_size

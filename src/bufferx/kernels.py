@@ -133,22 +133,27 @@ def bin_point_features(
     """
     num_cells = centres.shape[0]
     features = weight.shape[0]
+    weight_t = np.ascontiguousarray(weight.T)  # (3, F): the inner loop over F is contiguous and vectorises
     for patch in numba.prange(patches.shape[0]):
-        values = np.zeros((num_cells, samples_per_cell, 3), dtype=np.float32)
+        values = np.empty((num_cells, samples_per_cell, 3), dtype=np.float32)  # only filled slots are read
         filled = np.zeros(num_cells, dtype=np.int32)
+        best = np.empty(features, dtype=np.float32)
         _bin_one_patch(patches[patch], centres, cand_offsets, cand_cells, grid, grid_half, cell_radius_sq,
                        samples_per_cell, num_azimuth, cos_table, sin_table, values, filled)
         for c in range(num_cells):
             n = filled[c]
+            start = np.float32(0.0) if n < samples_per_cell else np.float32(-np.inf)
             for f in range(features):
-                best = np.float32(0.0) if n < samples_per_cell else np.float32(-np.inf)
-                for slot in range(n):
-                    response = (weight[f, 0] * values[c, slot, 0] + weight[f, 1] * values[c, slot, 1]
-                                + weight[f, 2] * values[c, slot, 2])
-                    if response > best:
-                        best = response
-                best += bias[f]
-                out[patch, c, f] = best if best > 0 else np.float32(0.0)
+                best[f] = start
+            for slot in range(n):
+                v0, v1, v2 = values[c, slot, 0], values[c, slot, 1], values[c, slot, 2]
+                for f in range(features):
+                    response = weight_t[0, f] * v0 + weight_t[1, f] * v1 + weight_t[2, f] * v2
+                    if response > best[f]:
+                        best[f] = response
+            for f in range(features):
+                value = best[f] + bias[f]
+                out[patch, c, f] = value if value > 0 else np.float32(0.0)
 
 
 @numba.njit(inline="always")
