@@ -71,8 +71,11 @@ FEATURE_SIGNS = {
     "overlap": +1,
     "agreement": +1,
     "single_scale": 0,
+    "rival_support": -1,
+    "rival_overlap": -1,
 }
-DEFAULT_FEATURES = ("log_inliers", "inlier_ratio", "log_consensus", "margin", "overlap", "agreement", "single_scale")
+DEFAULT_FEATURES = ("log_inliers", "inlier_ratio", "log_consensus", "margin", "overlap", "agreement", "single_scale",
+                    "rival_support", "rival_overlap")
 AGREEMENT_ROTATION_GRID = (5.0, 10.0, 15.0, 25.0)  # degrees
 AGREEMENT_SHIFT_GRID = (3.0, 5.0, 10.0, 20.0)  # voxels
 L2 = 1e-2  # ridge on the standardised coefficients (mean loss + L2 / 2 |w|^2)
@@ -233,8 +236,10 @@ def _worker_init(threads: int) -> None:
 
 
 def _stale(record: dict) -> bool:
-    """Records of an earlier version of this script: disjoint negatives without their ground-truth errors."""
-    return record.get("negative") == "disjoint" and "error" not in record and record.get("rte") is None
+    """Records of an earlier version: disjoint negatives without their ground-truth errors, evidence without rivals."""
+    if "error" in record:
+        return False
+    return (record.get("negative") == "disjoint" and record.get("rte") is None) or "rival_support" not in record["evidence"]
 
 
 def read_records(path: Path) -> list[dict]:
@@ -320,11 +325,12 @@ def collect(args, records_path: Path) -> None:
 # --------------------------------------------------------------------------- #
 # the model
 # --------------------------------------------------------------------------- #
-def usable(records: list[dict], split: str, hashes: dict[str, str]) -> list[dict]:
-    """Latest record per (case, preset) of this split, current configuration, no error."""
+def usable(records: list[dict], split: str, hashes: dict[str, str] | None) -> list[dict]:
+    """Latest record per (case, preset) of this split, current configuration (any when hashes is None), no error."""
     latest: dict[tuple[str, str], dict] = {}
     for r in records:
-        if r.get("split") == split and "error" not in r and r.get("config") == hashes.get(r.get("preset")) and not _stale(r):
+        current = hashes is None or r.get("config") == hashes.get(r.get("preset"))
+        if r.get("split") == split and "error" not in r and current and not _stale(r):
             latest[(r["case_id"], r["preset"])] = r
     return list(latest.values())
 
@@ -429,8 +435,8 @@ def old_rule(records: list[dict]) -> np.ndarray:
 def fit_and_report(args, records_path: Path) -> dict:
     from bufferx.confidence import ConfidenceModel, Evidence
 
-    records = read_records(records_path)
-    hashes = {p: config_hash(p) for p in args.presets}
+    records = [r for r in read_records(records_path) if r.get("preset") in args.presets]
+    hashes = None if args.any_config else {p: config_hash(p) for p in args.presets}
     calib = usable(records, "calibration", hashes)
     if len(calib) < 20 or len({r["correct"] for r in calib}) < 2:
         raise SystemExit(f"only {len(calib)} usable calibration records (need >= 20 with both outcomes); collect more")
@@ -487,11 +493,12 @@ def fit_and_report(args, records_path: Path) -> dict:
     model_meta: dict[str, Any] = {
         "fitted_by": "benchmarks/calibrate_confidence.py",
         "created": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "presets": {p: hashes[p] for p in args.presets},
+        "presets": {p: sorted({r["config"] for r in calib if r["preset"] == p}) for p in args.presets},
+        "presets_now": {p: config_hash(p) for p in args.presets},
         "target_precision": args.precision,
         "l2": args.l2,
         "calibration": {"records": len(calib), "right": int(y.sum()), "cases": len(cases),
-                        "negatives": int(sum(1 for r in calib if r.get("negative"))),
+                        "negative_cases": len({r["case_id"] for r in calib if r.get("negative")}),
                         "log_loss": logloss(p_in, y), "log_loss_cv": logloss(p_cv, y),
                         "brier": float(np.mean((p_in - y) ** 2)), "brier_cv": float(np.mean((p_cv - y) ** 2))},
         "signs": dict(zip(features, signs)),
@@ -526,11 +533,11 @@ def fit_and_report(args, records_path: Path) -> dict:
             c_cv = confusion((p_cv >= threshold) & valid, y)
             rows.insert(1, ("model, all presets, 5-fold cross-validated", c_cv))
             entry["cross_validated"] = c_cv
-        negatives = sum(1 for r in rs if r.get("negative"))
+        negatives = len({r["case_id"] for r in rs if r.get("negative")})
         right = sum(1 for r in rs if r["correct"])
         markdown.append(confusion_markdown(
-            f"{title}: {len(rs)} registrations ({len({r['case_id'] for r in rs})} cases, {negatives} without overlap, "
-            f"{right} right poses)", rows))
+            f"{title}: {len(rs)} registrations ({len({r['case_id'] for r in rs})} cases, {negatives} of them without "
+            f"overlap; {right} registrations gave a right pose)", rows))
         report[split] = entry
         if split == "shared":
             lines = ["", "| pair | preset | right | confidence | success | failure reason |", "|---|---|---|---|---|---|"]
@@ -542,7 +549,7 @@ def fit_and_report(args, records_path: Path) -> dict:
             markdown.append("\n".join(lines))
 
     seconds = sum(r.get("seconds", 0.0) + r.get("simulation_seconds", 0.0) / max(1, len(args.presets))
-                  for r in records if r.get("config") == hashes.get(r.get("preset")))
+                  for r in records if hashes is None or r.get("config") == hashes.get(r.get("preset")))
     coef_lines = ["| feature | sign | coefficient (standardised) | mean | scale | typical on right poses |",
                   "|---|---|---|---|---|---|"]
     for k, name in enumerate(features):
@@ -581,6 +588,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--fit-only", action="store_true", help="no new registrations")
     parser.add_argument("--no-fit", action="store_true", help="collect only")
     parser.add_argument("--no-write", action="store_true", help="do not write the model JSON")
+    parser.add_argument("--any-config", action="store_true",
+                        help="fit on records of any preset configuration (with --fit-only: before a stale rerun)")
     parser.add_argument("--model-out", type=Path, default=DEFAULT_MODEL)
     parser.add_argument("--precision", type=float, default=0.99)
     parser.add_argument("--l2", type=float, default=L2)

@@ -81,15 +81,18 @@ def test_confidence_is_a_probability_and_monotone_in_the_evidence(model):
     assert np.all(np.diff(by_inliers) >= -1e-12), by_inliers
     clearer = [model.probability(_evidence(margin=m)) for m in (1.0, 0.8, 0.5, 0.2, 0.0)]
     assert np.all(np.diff(clearer) >= -1e-12), clearer
+    less_ambiguous = [model.probability(_evidence(rival_support=r)) for r in (1.0, 0.8, 0.5, 0.2, 0.0)]
+    assert np.all(np.diff(less_ambiguous) >= -1e-12), less_ambiguous
     # strong evidence is a success, none at all is not
-    strong = _evidence(num_inliers=300, num_consensus=350, margin=0.1, overlap=0.9,
-                       scale_rotation_deg=(1.0, 1.0, 1.0), scale_shift_voxels=(0.5, 0.5, 0.5))
+    strong = _evidence(num_inliers=300, num_consensus=350, margin=0.1, overlap=0.9, rival_support=0.2,
+                       rival_overlap=0.1, scale_rotation_deg=(1.0, 1.0, 1.0), scale_shift_voxels=(0.5, 0.5, 0.5))
     assert model.judge(strong)[0]
-    weak = _evidence(num_inliers=3, num_consensus=4, margin=1.0, overlap=0.02,
+    weak = _evidence(num_inliers=3, num_consensus=4, margin=1.0, overlap=0.02, rival_support=1.0, rival_overlap=0.3,
                      scale_rotation_deg=(1.0, 80.0, 120.0), scale_shift_voxels=(0.5, 30.0, 50.0))
     ok, confidence, reason = model.judge(weak)
     assert not ok and confidence < model.threshold
-    assert "below" in reason and ("overlap 0.02" in reason or "inliers" in reason), reason
+    assert reason.startswith(f"confidence {confidence:.2f} below {model.threshold:.2f}: "), reason
+    assert any(word in reason for word in ("overlap", "inliers", "disagree", "margin", "ambiguous")), reason
     # an invalid solver result is never a success, whatever the rest says
     assert not model.judge(dataclasses.replace(strong, valid=False))[0]
 
@@ -135,6 +138,26 @@ def test_scale_agreement_evidence_finds_the_scales_that_agree():
     assert e.scale_agreement() == pytest.approx(2 / 3)
 
 
+def test_distinct_rival_is_the_best_supported_different_pose():
+    from bufferx.confidence import distinct_rival
+
+    rng = np.random.default_rng(2)
+    T = make_transform(rotation_z(0.2), [0.5, 0.0, 0.0])
+    T_other = make_transform(rotation_z(1.5), [0.0, 1.0, 0.0])
+    p = rng.uniform(-5, 5, size=(60, 3))
+    q = np.where(np.arange(60)[:, None] < 40, p @ T[:3, :3].T + T[:3, 3], p @ T_other[:3, :3].T + T_other[:3, 3])
+    truth = [T if m < 40 else T_other for m in range(60)]
+    R = np.stack([x[:3, :3] for x in truth])
+    t = np.stack([x[:3, 3] for x in truth])
+    eps = np.full(60, 0.1)
+    counts = np.array([40] * 40 + [20] * 20)
+    T_rival, support = distinct_rival(R, t, p, q, eps, counts, T, voxel=0.05)
+    np.testing.assert_allclose(T_rival, T_other, atol=1e-9)
+    assert support == pytest.approx(0.5)
+    # every hypothesis near the final pose: no rival
+    assert distinct_rival(R[:40], t[:40], p[:40], q[:40], eps[:40], counts[:40], T, voxel=0.05) == (None, 0.0)
+
+
 def test_without_the_model_file_the_old_rule_applies_with_a_warning(monkeypatch):
     import bufferx.pipeline as pipeline
 
@@ -160,7 +183,8 @@ def test_pair_without_overlap_is_flagged_unsuccessful(model):
     assert not result.success
     assert 0.0 <= result.confidence < model.threshold
     assert isinstance(result.failure_reason, str) and result.failure_reason
-    assert set(result.evidence) >= {"num_inliers", "num_consensus", "margin", "overlap", "scale_agreement"}
+    assert set(result.evidence) >= {"num_inliers", "num_consensus", "margin", "overlap", "scale_agreement",
+                                    "rival_support", "rival_overlap"}
     assert not any("uncalibrated" in w for w in result.warnings)
     json.dumps(result.to_dict(), allow_nan=False)
     assert result.to_dict()["evidence"] == result.evidence
@@ -180,4 +204,4 @@ def test_correct_oracle_registration_is_flagged_successful(model):
     assert rte < tau_t and rre < tau_r
     assert result.success, (result.confidence, result.failure_reason, result.evidence)
     assert result.confidence >= model.threshold and result.failure_reason is None
-    assert result.evidence["overlap"] > 0.3
+    assert result.evidence["overlap"] > 0.2

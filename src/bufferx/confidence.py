@@ -34,6 +34,7 @@ __all__ = [
     "ConfidenceModel",
     "Evidence",
     "aligned_overlap",
+    "distinct_rival",
     "load_model",
     "scale_agreement_evidence",
 ]
@@ -60,7 +61,10 @@ class Evidence:
     scale_shift_voxels: for each scale that ran, how far its own best hypothesis is from the final
     global pose (None for a scale without hypotheses); overlap: share of the downsampled source's
     points with a downsampled target point within ``OVERLAP_RADIUS_VOXELS`` voxels under the final
-    pose (None until measured).
+    pose (None until measured). rival_support / rival_overlap: the same for the best *distinct* pose
+    (``distinct_rival``: the best-supported hypothesis far from the final pose, refined on its own
+    inliers), its support as a share of the winner's and its overlap; high values mean an ambiguous
+    answer (a symmetric object, a box-like room, repeated structure). 0 when there is no rival.
     """
 
     valid: bool
@@ -71,6 +75,8 @@ class Evidence:
     scale_rotation_deg: tuple[float | None, ...] = ()
     scale_shift_voxels: tuple[float | None, ...] = ()
     overlap: float | None = None
+    rival_support: float = 0.0
+    rival_overlap: float | None = None
 
     @property
     def num_scales(self) -> int:
@@ -101,8 +107,8 @@ class Evidence:
         ]
         return float(np.mean(agree))
 
-    def with_overlap(self, overlap: float) -> "Evidence":
-        return dataclasses.replace(self, overlap=float(overlap))
+    def with_overlap(self, overlap: float, rival_overlap: float = 0.0) -> "Evidence":
+        return dataclasses.replace(self, overlap=float(overlap), rival_overlap=float(rival_overlap))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (strict JSON: no NaN / inf), derived ratios included."""
@@ -120,6 +126,8 @@ class Evidence:
             "scale_rotation_deg": [_finite(v) for v in self.scale_rotation_deg],
             "scale_shift_voxels": [_finite(v) for v in self.scale_shift_voxels],
             "overlap": _finite(self.overlap),
+            "rival_support": _finite(self.rival_support),
+            "rival_overlap": _finite(self.rival_overlap),
         }
 
     @classmethod
@@ -133,6 +141,8 @@ class Evidence:
             scale_rotation_deg=tuple(None if v is None else float(v) for v in data.get("scale_rotation_deg", ())),
             scale_shift_voxels=tuple(None if v is None else float(v) for v in data.get("scale_shift_voxels", ())),
             overlap=None if data.get("overlap") is None else float(data["overlap"]),
+            rival_support=float(data.get("rival_support") or 0.0),
+            rival_overlap=None if data.get("rival_overlap") is None else float(data["rival_overlap"]),
         )
 
 
@@ -190,6 +200,63 @@ def scale_agreement_evidence(
     return tuple(rotations), tuple(shifts)
 
 
+def distinct_rival(
+    R: np.ndarray,
+    t: np.ndarray,
+    p: np.ndarray,
+    q: np.ndarray,
+    eps: np.ndarray,
+    counts: np.ndarray,
+    T: np.ndarray,
+    voxel: float,
+    max_rotation_deg: float = AGREEMENT_MAX_ROTATION_DEG,
+    max_shift_voxels: float = 2.0 * AGREEMENT_MAX_SHIFT_VOXELS,
+    candidates: int = 256,
+) -> tuple[np.ndarray | None, float]:
+    """The best-supported hypothesis that is a *different* answer from T (4, 4), refined on its own inliers.
+
+    R (H, 3, 3), t (H, 3): the hypotheses (one per match, H == L); p, q (L, 3), eps (L,): the matches
+    and their thresholds; counts (H,): each hypothesis' inliers. A rival must be a different pose
+    (rotation to T above ``max_rotation_deg`` or, at the centroid of p, a displacement above
+    ``max_shift_voxels`` voxels), before and after its refinement, and be supported by other matches
+    than T (at most half of its inliers are inliers of T): a noisy copy of the winner is no rival.
+    The ``candidates`` best-supported different poses are tried in order.
+    Returns (T_rival (4, 4) or None when there is none, its support / the best support).
+    """
+    from .geometry import make_transform
+    from .solvers.refine import kabsch_refine
+
+    if len(counts) == 0 or counts.max() <= 0:
+        return None, 0.0
+    centre = p.mean(axis=0)
+
+    def different(R_h: np.ndarray, t_h: np.ndarray) -> np.ndarray:
+        """(H,) bool for poses R_h (H, 3, 3), t_h (H, 3)."""
+        cos = (np.einsum("ij,hij->h", T[:3, :3], R_h) - 1.0) / 2.0
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        shift = np.linalg.norm(R_h @ centre + t_h - (T[:3, :3] @ centre + T[:3, 3]), axis=1) / voxel
+        return (angle > max_rotation_deg) | (shift > max_shift_voxels)
+
+    final_inliers = np.linalg.norm(p @ T[:3, :3].T + T[:3, 3] - q, axis=1) < eps
+    order = np.flatnonzero(different(R, t))
+    order = order[np.argsort(-counts[order], kind="stable")][:candidates]
+    if len(order) == 0:
+        return None, 0.0
+    # inlier masks of the candidates (C, L) in one go
+    residual = p[None] @ R[order].transpose(0, 2, 1) + (t[order][:, None, :] - q[None])
+    owns = np.einsum("cli,cli->cl", residual, residual) < (eps * eps)[None]
+    for index, own in zip(order, owns):
+        if not own.any() or (own & final_inliers).sum() > 0.5 * own.sum():
+            continue
+        T_rival = make_transform(R[index], t[index])
+        if own.sum() >= 3:
+            T_rival, _ = kabsch_refine(T_rival, p[own], q[own], tau=float(np.median(eps)), iterations=10, inliers_only=True)
+            if not different(T_rival[None, :3, :3], T_rival[None, :3, 3])[0]:
+                continue
+        return T_rival, float(counts[index] / counts.max())
+    return None, 0.0
+
+
 def aligned_overlap(
     source_down: np.ndarray,
     target_down: np.ndarray,
@@ -230,6 +297,8 @@ def _agreement(e: Evidence, params: dict[str, Any]) -> float | None:
 
 def _agreement_message(e: Evidence, params: dict[str, Any]) -> str:
     a = _agreement(e, params)
+    if a is None:
+        return "one scale only: no cross-scale agreement to confirm the pose"
     k = int(round((a or 0.0) * e.num_scales))
     return f"the scales disagree: {k} of {e.num_scales} per-scale best hypotheses agree with the pose"
 
@@ -263,6 +332,14 @@ FEATURES: dict[str, tuple[Callable[[Evidence, dict], float | None], Callable[[Ev
     "single_scale": (
         lambda e, _: float(e.num_scales < 2),
         lambda e, _: "only one scale ran",
+    ),
+    "rival_support": (
+        lambda e, _: float(e.rival_support),
+        lambda e, _: f"ambiguous: a different pose has {e.rival_support:.0%} of the winner's consensus support",
+    ),
+    "rival_overlap": (
+        lambda e, _: e.rival_overlap,
+        lambda e, _: f"ambiguous: a different pose also overlaps {e.rival_overlap or 0.0:.2f} of the aligned clouds",
     ),
 }
 

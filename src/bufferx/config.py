@@ -138,6 +138,10 @@ class RefineConfig:
 class EarlyExitConfig:
     enabled: bool = False
     first_scale: Literal["global", "middle", "local"] = "middle"
+    # "inliers" (reference): stop when the first scale's solver inliers >= min_inliers (tau_N);
+    # "confidence" [ours]: stop when the calibrated success flag (confidence.py) says the first
+    # scale's pose is right (KISS's inlier count is near zero on sparse LiDAR keypoints even then)
+    rule: Literal["inliers", "confidence"] = "inliers"
     min_inliers: int = 50  # tau_N
 
 

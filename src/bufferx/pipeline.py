@@ -20,7 +20,7 @@ from . import bootstrap as bootstrap_stage
 from . import consensus, matching, patches, sampling
 from .config import BufferXConfig, InputConfig, get_preset
 from .confidence import MODEL_PATH as CONFIDENCE_MODEL_PATH
-from .confidence import Evidence, aligned_overlap, scale_agreement_evidence
+from .confidence import Evidence, aligned_overlap, distinct_rival, scale_agreement_evidence
 from .confidence import load_model as load_confidence_model
 from .errors import ConfigError
 from .geometry import make_transform
@@ -353,7 +353,7 @@ class BufferX:
             if early or last:
                 outcome = self._consensus_and_solve(pooled, voxel, sensor_origin, rng, timer)
                 # a failed early exit goes on: the remaining scales are pooled and solved once at the end
-                if early and outcome.num_inliers >= cfg.early_exit.min_inliers:
+                if early and self._exit_early(outcome, boot, voxel, timer):
                     break
 
         assert outcome is not None
@@ -366,8 +366,8 @@ class BufferX:
         num_corr = outcome.num_correspondences
         inliers = outcome.num_inliers
         ratio = inliers / num_corr if num_corr else 0.0
-        with timer("confidence"):  # share of the source that lands on the target under the final pose
-            evidence = outcome.evidence.with_overlap(aligned_overlap(boot.source_down, boot.target_down, T_work, voxel))
+        with timer("confidence"):  # share of the source that lands on the target under the final pose (and the rival)
+            evidence = _final_evidence(outcome, boot, T_work, voxel)
         success, confidence, reason = _judge(outcome, cfg, evidence, warnings)
         timer.seconds["total"] = time.perf_counter() - t_start
         return RegistrationResult(
@@ -482,6 +482,16 @@ class BufferX:
         )
         return self.feature_cache.get_or_compute(key, compute)
 
+    def _exit_early(self, outcome: "_Outcome", boot, voxel: float, timer) -> bool:
+        """Is the first scale's pose good enough to stop (config.early_exit.rule)?"""
+        rule = self.config.early_exit
+        if rule.rule == "inliers" or outcome.evidence is None:
+            return outcome.num_inliers >= rule.min_inliers
+        with timer("confidence"):
+            evidence = _final_evidence(outcome, boot, outcome.T, voxel)
+        success, _, _ = _judge(outcome, self.config, evidence)
+        return success
+
     def _consensus_and_solve(self, pooled, voxel: float, sensor_origin: np.ndarray, rng, timer) -> "_Outcome":
         cfg = self.config
         p = np.concatenate([x[0] for x in pooled])
@@ -513,10 +523,12 @@ class BufferX:
                 T, _ = kabsch_refine(T, p, q, tau=solver_threshold(cfg.solver, voxel), iterations=cfg.solver.refine_iterations)
         reason = None if out.valid else f"the {solver.name} solver found no valid solution on {int(mask.sum())} consensus inliers"
         num_inliers = out.num_inliers if out.valid else 0
-        with timer("confidence"):  # does each scale's own best hypothesis agree with the final pose?
+        with timer("confidence"):  # do the scales agree on the pose; is there a distinct rival pose?
             rotations, shifts = scale_agreement_evidence(pooled, eps, T, voxel, cfg.consensus.chunk_size)
-        evidence = Evidence(bool(out.valid), int(num_inliers), len(p), int(mask.sum()), float(margin), rotations, shifts)
-        return _Outcome(T, num_inliers, len(p), int(mask.sum()), solver.name, out.valid, margin, reason, evidence)
+            T_rival, rival_support = distinct_rival(R, t, p, q, eps, counts, T, voxel)
+        evidence = Evidence(bool(out.valid), int(num_inliers), len(p), int(mask.sum()), float(margin), rotations, shifts,
+                            rival_support=rival_support)
+        return _Outcome(T, num_inliers, len(p), int(mask.sum()), solver.name, out.valid, margin, reason, evidence, T_rival)
 
 
 @dataclass(frozen=True)
@@ -529,7 +541,16 @@ class _Outcome:
     valid: bool
     margin: float
     reason: str | None
-    evidence: Evidence | None = None  # without the overlap, which register measures on the final pose
+    evidence: Evidence | None = None  # without the overlaps, which _final_evidence measures on the final pose
+    T_rival: np.ndarray | None = None  # the best distinct rival pose (confidence.distinct_rival), working frame
+
+
+def _final_evidence(outcome: _Outcome, boot, T_work: np.ndarray, voxel: float) -> Evidence:
+    """The outcome's evidence completed with the overlap of the aligned (downsampled) clouds under the pose
+    T_work (4, 4, working frame) and under the distinct rival pose."""
+    overlap = aligned_overlap(boot.source_down, boot.target_down, T_work, voxel)
+    rival = 0.0 if outcome.T_rival is None else aligned_overlap(boot.source_down, boot.target_down, outcome.T_rival, voxel)
+    return outcome.evidence.with_overlap(overlap, rival)
 
 
 def _judge(
