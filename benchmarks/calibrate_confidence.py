@@ -24,8 +24,8 @@
    carry a hash of the preset's configuration; a changed preset makes its records stale (redone).
 4. A sign-constrained logistic regression (numpy + scipy L-BFGS-B) on the calibration records of
    all presets together (the agreement's rotation / shift thresholds picked from a small grid by
-   cross-validated log loss); the threshold is the lowest one with precision >= ``--precision`` both
-   in-sample and with 5-fold cross-validated probabilities (floor 0.5).
+   cross-validated log loss); the threshold is the lowest one with precision >= ``--precision`` on
+   the calibration split (floor 0.5; ``--cv-threshold``: with 5-fold cross-validated probabilities too).
 5. ``--model-out`` (default: the package's data/confidence.json) written atomically with the
    coefficients, threshold and the fit report; the confusion matrices printed as Markdown.
 
@@ -74,10 +74,10 @@ FEATURE_SIGNS = {
     "rival_support": -1,
     "rival_overlap": -1,
 }
-DEFAULT_FEATURES = ("log_inliers", "inlier_ratio", "log_consensus", "margin", "overlap", "agreement", "single_scale",
-                    "rival_support", "rival_overlap")
-AGREEMENT_ROTATION_GRID = (5.0, 10.0, 15.0, 25.0)  # degrees
-AGREEMENT_SHIFT_GRID = (3.0, 5.0, 10.0, 20.0)  # voxels
+# inlier_ratio, consensus_ratio and single_scale fit to ~0 and do not change the operating point (measured)
+DEFAULT_FEATURES = ("log_inliers", "log_consensus", "margin", "overlap", "agreement", "rival_support", "rival_overlap")
+AGREEMENT_ROTATION_GRID = (3.0, 5.0, 10.0, 15.0, 25.0)  # degrees
+AGREEMENT_SHIFT_GRID = (3.0, 5.0, 10.0, 20.0, 40.0)  # voxels
 L2 = 1e-2  # ridge on the standardised coefficients (mean loss + L2 / 2 |w|^2)
 FOLDS = 5
 
@@ -485,7 +485,9 @@ def fit_and_report(args, records_path: Path) -> dict:
     mean, scale, coef, intercept = fit_logistic(X, y, signs, args.l2)
     p_in = predict(X, mean, scale, coef, intercept)
     p_cv = cross_validated(X)
-    threshold = choose_threshold([p_in, p_cv], y, valid, args.precision)
+    # the brief: precision >= target on the calibration set (in-sample); --cv-threshold also asks it of the
+    # cross-validated probabilities (more conservative: the tail of a few hundred records is coarse)
+    threshold = choose_threshold([p_in, p_cv] if args.cv_threshold else [p_in], y, valid, args.precision)
 
     reference = {name: float(np.median(X[y, k])) for k, name in enumerate(features)} if y.any() else {}
     impute_values = {name: float(fill[k]) for k, name in enumerate(features)}
@@ -539,6 +541,17 @@ def fit_and_report(args, records_path: Path) -> dict:
             f"{title}: {len(rs)} registrations ({len({r['case_id'] for r in rs})} cases, {negatives} of them without "
             f"overlap; {right} registrations gave a right pose)", rows))
         report[split] = entry
+        if split != "shared":
+            lines = ["", "| kind | registrations | right poses | model: success (right / wrong) | old rule: success (right / wrong) |",
+                     "|---|---|---|---|---|"]
+            pred_all, truth_all, _ = decisions(rs)
+            old_all = old_rule(rs)
+            for kind in sorted({r["kind"] for r in rs}):
+                k = np.array([r["kind"] == kind for r in rs])
+                lines.append(f"| {kind} | {int(k.sum())} | {int(truth_all[k].sum())} | "
+                             f"{int((pred_all & truth_all & k).sum())} / {int((pred_all & ~truth_all & k).sum())} | "
+                             f"{int((old_all & truth_all & k).sum())} / {int((old_all & ~truth_all & k).sum())} |")
+            markdown.append("\n".join(lines))
         if split == "shared":
             lines = ["", "| pair | preset | right | confidence | success | failure reason |", "|---|---|---|---|---|---|"]
             for r in sorted(rs, key=lambda r: (r["case_id"], r["preset"])):
@@ -547,6 +560,28 @@ def fit_and_report(args, records_path: Path) -> dict:
                 lines.append(f"| {r['case_id']} | {r['preset']} | {'yes' if r['correct'] else 'no'} | {conf:.3f} | "
                              f"{'yes' if ok else 'no'} | {why or ''} |")
             markdown.append("\n".join(lines))
+
+    # the trade-off at other thresholds (precision / recall per split, all presets)
+    grid_t = sorted({0.5, 0.7, 0.8, 0.9, round(threshold, 3), 0.95, 0.98})
+    trade = ["| threshold | " + " | ".join(f"{name}: precision / recall" for name in ("calibration", "held-out", "shared real"))
+             + " |", "|---|---|---|---|"]
+    split_data = {}
+    for split in ("calibration", "heldout", "shared"):
+        rs = usable(records, split, hashes)
+        if rs:
+            _, truth, probs = decisions(rs)
+            split_data[split] = (truth, probs, np.array([bool(r["evidence"]["valid"]) for r in rs]))
+    for t in grid_t:
+        cells = []
+        for split in ("calibration", "heldout", "shared"):
+            if split not in split_data:
+                cells.append("-")
+                continue
+            truth, probs, ok = split_data[split]
+            c = confusion((probs >= t) & ok, truth)
+            cells.append(f"{_pct(c['precision'])} / {_pct(c['recall'])} ({c['fp']} FP)")
+        trade.append(f"| {t:.3f}{' (shipped)' if t == round(threshold, 3) else ''} | " + " | ".join(cells) + " |")
+    markdown.append("\n".join(trade))
 
     seconds = sum(r.get("seconds", 0.0) + r.get("simulation_seconds", 0.0) / max(1, len(args.presets))
                   for r in records if hashes is None or r.get("config") == hashes.get(r.get("preset")))
@@ -557,7 +592,8 @@ def fit_and_report(args, records_path: Path) -> dict:
                           f"{mean[k]:.4g} | {scale[k]:.4g} | {reference.get(name, float('nan')):.4g} |")
     coef_lines.append(f"| (intercept) | | {intercept:+.3f} | | | |")
     header = (f"Threshold **{threshold:.3f}** (lowest with precision >= {100 * args.precision:.0f} % on the calibration "
-              f"split, in-sample and 5-fold cross-validated); log loss {model_meta['calibration']['log_loss']:.3f} "
+              f"split, {'in-sample and 5-fold cross-validated' if args.cv_threshold else 'in-sample'}); "
+              f"log loss {model_meta['calibration']['log_loss']:.3f} "
               f"(cross-validated {model_meta['calibration']['log_loss_cv']:.3f}); about {seconds / 60:.0f} min of "
               "registration and simulation in all.")
     text = "\n\n".join([header, "\n".join(coef_lines), *markdown])
@@ -592,6 +628,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="fit on records of any preset configuration (with --fit-only: before a stale rerun)")
     parser.add_argument("--model-out", type=Path, default=DEFAULT_MODEL)
     parser.add_argument("--precision", type=float, default=0.99)
+    parser.add_argument("--cv-threshold", action="store_true",
+                        help="the threshold must also give the precision with cross-validated probabilities")
     parser.add_argument("--l2", type=float, default=L2)
     parser.add_argument("--features", type=lambda s: [f for f in s.split(",") if f], default=list(DEFAULT_FEATURES))
     parser.add_argument("--agreement-rotation-deg", type=float, default=None, help="default: chosen from a grid by CV")
