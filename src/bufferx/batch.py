@@ -27,9 +27,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import BufferXConfig, get_preset
+from .bench.datasets import explicit_thresholds
+from .config import BufferXConfig, resolve_config
 from .errors import BufferXError, ConfigError, InputFileError
 from .geometry import transform_errors
+from .io import parse_transform_text
 
 __all__ = ["RESULT_COLUMNS", "BatchPair", "BatchSummary", "CloudCache", "read_pairs_csv", "read_results_csv",
            "register_many"]
@@ -131,32 +133,7 @@ def _pair_from_record(csv_path: Path, record: dict[str, str], line: int, has_cas
     source, target = (Path(p) if Path(p).is_absolute() else base / p for p in (source_text, target_text))
     gt_text = record.get("t_target_source") or record.get("t_target_source_gt") or ""
     return BatchPair(case_id, source, target, source_text, target_text,
-                     _parse_transform(gt_text, where), _parse_thresholds(record, where))
-
-
-def _parse_transform(text: str, where: str) -> np.ndarray | None:
-    if not text.strip():
-        return None
-    try:
-        values = [float(v) for v in text.replace(",", " ").split()]
-    except ValueError:
-        raise InputFileError(f"{where}: T_target_source is not numeric") from None
-    if len(values) != 16:
-        raise InputFileError(f"{where}: T_target_source holds {len(values)} numbers, expected 16 (row-major 4x4)")
-    T = np.array(values).reshape(4, 4)
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-4):
-        raise InputFileError(f"{where}: T_target_source is not a rigid transform")
-    return T
-
-
-def _parse_thresholds(record: dict[str, str], where: str) -> tuple[float, float] | None:
-    rte, rre = (record.get("success_rte") or "").strip(), (record.get("success_rre_deg") or "").strip()
-    if not (rte and rre):
-        return None
-    try:
-        return float(rte), float(rre)
-    except ValueError:
-        raise InputFileError(f"{where}: success_rte / success_rre_deg are not numbers") from None
+                     parse_transform_text(gt_text, where), explicit_thresholds(record, where))
 
 
 def read_results_csv(path: str | os.PathLike) -> list[dict[str, str]]:
@@ -310,16 +287,7 @@ def _build_pipeline(preset: str, config: BufferXConfig | None, weights: str | No
     from .feature_cache import FeatureCache
     from .pipeline import BufferX
 
-    cfg = config if config is not None else get_preset(preset)
-    network: dict[str, Any] = {}
-    if weights is not None:
-        network["weights"] = str(weights)
-    if device != "auto":
-        network["device"] = device
-    if network:
-        cfg = cfg.replace(network=network)
-    if refine is not None:
-        cfg = cfg.replace(refine={"method": refine})
+    cfg = resolve_config(preset, config, weights=weights, device=device, refine=refine)
     return BufferX(cfg, feature_cache=FeatureCache()).load()
 
 

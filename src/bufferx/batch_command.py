@@ -31,9 +31,9 @@ def register_many_command(
     from rich.console import Console
 
     from .batch import register_many
-    from .config import BufferXConfig, get_preset
+    from .config import load_config
 
-    cfg = BufferXConfig.from_file(config_file) if config_file else get_preset(preset)
+    cfg = load_config(preset, config_file)
     summary = register_many(pairs, out, config=cfg, seed=seed, weights=weights, device=device, refine=refine,
                             retry_errors=retry_errors, progress=not no_progress, console=Console(stderr=True))
     if json_output:

@@ -29,9 +29,9 @@ def _stderr_console():
 
 
 def _load_config(preset: str, config_file: Optional[Path]):
-    from .config import BufferXConfig, get_preset
+    from .config import load_config
 
-    return BufferXConfig.from_file(config_file) if config_file else get_preset(preset)
+    return load_config(preset, config_file)
 
 
 @app.command()

@@ -289,6 +289,34 @@ PRESETS: dict[str, BufferXConfig] = {
 }
 
 
+def resolve_config(
+    preset: str = "default",
+    config: BufferXConfig | None = None,
+    *,
+    weights: str | None = None,
+    device: str = "auto",
+    refine: str | None = None,
+) -> BufferXConfig:
+    """The configuration a call asks for: ``config`` (else the ``preset``), with ``weights``,
+    ``device`` (unless "auto") and ``refine`` (unless None) overriding their config fields."""
+    cfg = config if config is not None else get_preset(preset)
+    network: dict[str, Any] = {}
+    if weights is not None:
+        network["weights"] = str(weights)
+    if device != "auto":
+        network["device"] = device
+    if network:
+        cfg = cfg.replace(network=network)
+    if refine is not None:
+        cfg = cfg.replace(refine={"method": refine})
+    return cfg
+
+
+def load_config(preset: str, config_file: str | Path | None) -> BufferXConfig:
+    """The CLI's ``--preset`` / ``--config FILE`` (the file wins)."""
+    return BufferXConfig.from_file(config_file) if config_file else get_preset(preset)
+
+
 def get_preset(name: str) -> BufferXConfig:
     try:
         return PRESETS[name]

@@ -958,6 +958,28 @@ def write_transform(path: str | os.PathLike, T_target_source: Any) -> Path:
     return path
 
 
+def parse_transform_text(text: str | None, where: str) -> np.ndarray | None:
+    """16 numbers of a row-major 4 x 4 rigid transform on one line (space or comma separated; a
+    pairs.csv cell) -> (4, 4) float64, or None for an empty cell.
+
+    Raises ``InputFileError`` naming ``where`` for non-numeric text, a count other than 16, or a
+    matrix that is not rigid (last row 0 0 0 1, orthonormal rotation).
+    """
+    if not (text or "").strip():
+        return None
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise InputFileError(f"{where}: T_target_source is not numeric") from None
+    if len(values) != 16:
+        raise InputFileError(f"{where}: T_target_source holds {len(values)} numbers, expected 16 (row-major 4x4)")
+    T = np.array(values).reshape(4, 4)
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(R.T @ R, np.eye(3), atol=1e-4):
+        raise InputFileError(f"{where}: T_target_source is not a rigid transform")
+    return T
+
+
 def read_transform(path: str | os.PathLike) -> np.ndarray:
     """Read a (4, 4) transform written as 4 rows of 4 numbers (space or comma separated; '#' lines skipped).
 

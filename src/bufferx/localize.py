@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import BufferXConfig, get_preset
+from .config import BufferXConfig, resolve_config
 from .errors import ConfigError, PointCloudError
 from .geometry import make_transform, transform_errors
 from .result import Refinement, RegistrationResult
@@ -183,9 +183,7 @@ def localize(
     from .io import as_points
 
     start = time.perf_counter()
-    cfg = config if config is not None else get_preset(preset)
-    if refine is not None:
-        cfg = cfg.replace(refine={"method": refine})
+    cfg = resolve_config(preset, config, refine=refine)
     if not tile_factor > 0:
         raise ConfigError(f"tile_factor must be positive, got {tile_factor}")
     warnings: list[str] = []
@@ -269,12 +267,7 @@ def localize(
 def _build_pipeline(cfg: BufferXConfig, weights: str | None, device: str):
     from .pipeline import BufferX
 
-    network: dict[str, Any] = {}
-    if weights is not None:
-        network["weights"] = str(weights)
-    if device != "auto":
-        network["device"] = device
-    return BufferX(cfg.replace(network=network) if network else cfg).load()
+    return BufferX(resolve_config(config=cfg, weights=weights, device=device)).load()
 
 
 def _register_tile(pipeline, submap_points, tile_points, index, center, seed, registrations) -> TileOutcome:

@@ -29,10 +29,10 @@ def localize_command(
     from rich.console import Console
     from rich.table import Table
 
-    from .config import BufferXConfig, get_preset
+    from .config import load_config
     from .localize import localize
 
-    cfg = BufferXConfig.from_file(config_file) if config_file else get_preset(preset)
+    cfg = load_config(preset, config_file)
     err = Console(stderr=True)
     progress = None if json_output else (lambda done, total, label: err.print(f"localize: {label} done ({done}/{total})"))
     result = localize(submap, map_path, config=cfg, seed=seed, weights=weights, device=device,

@@ -18,7 +18,7 @@ import torch
 
 from . import bootstrap as bootstrap_stage
 from . import consensus, matching, patches, sampling
-from .config import BufferXConfig, InputConfig, get_preset
+from .config import BufferXConfig, InputConfig, resolve_config
 from .confidence import MODEL_PATH as CONFIDENCE_MODEL_PATH
 from .confidence import Evidence, aligned_overlap, distinct_rival, scale_agreement_evidence
 from .confidence import load_model as load_confidence_model
@@ -622,16 +622,7 @@ def register(
     ``config`` overrides ``preset``; ``weights`` and ``device`` override the config's network section;
     ``refine`` ("icp" or "none") overrides ``config.refine.method`` (ICP needs ``bufferx[open3d]``).
     """
-    cfg = config if config is not None else get_preset(preset)
-    if refine is not None:
-        cfg = cfg.replace(refine={"method": refine})
-    overrides: dict[str, Any] = {}
-    if weights is not None:
-        overrides["weights"] = str(weights)
-    if device != "auto":
-        overrides["device"] = device
-    if overrides:
-        cfg = cfg.replace(network=overrides)
+    cfg = resolve_config(preset, config, weights=weights, device=device, refine=refine)
     return _cached_pipeline(cfg).register(source, target, seed=seed)
 
 

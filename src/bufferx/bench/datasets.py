@@ -25,6 +25,7 @@ import numpy as np
 
 from ..errors import ConfigError, InputFileError
 from ..geometry import invert_transform, make_transform
+from ..io import parse_transform_text
 
 __all__ = [
     "CloudFile",
@@ -371,7 +372,7 @@ class PairsCsv(_ListDataset):
             domain=row["domain"],
             source=source,
             target=target,
-            T_target_source_gt=_parse_transform(row["T_target_source"], where),
+            T_target_source_gt=parse_transform_text(row["T_target_source"], where),
             thresholds=_row_thresholds(row, where),
             meta={"gt_kind": row.get("gt_kind", ""), "note": row.get("note", ""), "line": line},
         )
@@ -380,29 +381,21 @@ class PairsCsv(_ListDataset):
         return {**super().describe(), "root": str(self.root)}
 
 
-def _parse_transform(text: str, where: str) -> np.ndarray | None:
-    if not (text or "").strip():
+def explicit_thresholds(row: dict[str, str], where: str) -> tuple[float, float] | None:
+    """A pairs.csv row's own (success_rte, success_rre_deg), or None when either cell is empty."""
+    rte, rre = (row.get("success_rte") or "").strip(), (row.get("success_rre_deg") or "").strip()
+    if not (rte and rre):
         return None
     try:
-        values = [float(v) for v in text.replace(",", " ").split()]
+        return float(rte), float(rre)
     except ValueError:
-        raise InputFileError(f"{where}: T_target_source is not numeric") from None
-    if len(values) != 16:
-        raise InputFileError(f"{where}: T_target_source holds {len(values)} numbers, expected 16 (row-major 4x4)")
-    T = np.array(values).reshape(4, 4)
-    R = T[:3, :3]
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(R.T @ R, np.eye(3), atol=1e-4):
-        raise InputFileError(f"{where}: T_target_source is not a rigid transform")
-    return T
+        raise InputFileError(f"{where}: success thresholds {rte!r}, {rre!r} are not numbers") from None
 
 
 def _row_thresholds(row: dict[str, str], where: str) -> tuple[float, float]:
-    rte, rre = (row.get("success_rte") or "").strip(), (row.get("success_rre_deg") or "").strip()
-    if rte and rre:
-        try:
-            return float(rte), float(rre)
-        except ValueError:
-            raise InputFileError(f"{where}: success thresholds {rte!r}, {rre!r} are not numbers") from None
+    explicit = explicit_thresholds(row, where)
+    if explicit is not None:
+        return explicit
     guess = _domain_thresholds(row["domain"])
     if guess is None:
         raise InputFileError(f"{where}: no success_rte / success_rre_deg and domain {row['domain']!r} "
