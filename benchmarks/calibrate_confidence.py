@@ -18,7 +18,8 @@
    thresholds of the ground truth, which still holds for the cut clouds (rare: there is no common
    surface to align).
 2. BufferX with each preset (``--presets default,lite``) on every case, and on the shared real
-   pairs (``--shared``, evaluation only, never fitted on).
+   pairs (``--shared``, evaluation only, never fitted on) and on real pairs without overlap (each shared
+   pair's source against the target of a pair of another domain; also evaluation only).
 3. One record per (case, preset) appended to ``OUT/records.jsonl`` (checkpoint / resume): the
    result's evidence, RTE / RRE against the ground truth and whether the pose is right. Records
    carry a hash of the preset's configuration; a changed preset makes its records stale (redone).
@@ -73,9 +74,13 @@ FEATURE_SIGNS = {
     "single_scale": 0,
     "rival_support": -1,
     "rival_overlap": -1,
+    "log_refine_rotation": -1,
+    "log_constraint": +1,
+    "lrf_mode": 0,
 }
 # inlier_ratio, consensus_ratio and single_scale fit to ~0 and do not change the operating point (measured)
-DEFAULT_FEATURES = ("log_inliers", "log_consensus", "margin", "overlap", "agreement", "rival_support", "rival_overlap")
+DEFAULT_FEATURES = ("log_consensus", "margin", "overlap", "agreement", "rival_support", "rival_overlap",
+                    "log_refine_rotation", "log_constraint", "lrf_mode")
 AGREEMENT_ROTATION_GRID = (3.0, 5.0, 10.0, 15.0, 25.0)  # degrees
 AGREEMENT_SHIFT_GRID = (3.0, 5.0, 10.0, 20.0, 40.0)  # voxels
 L2 = 1e-2  # ridge on the standardised coefficients (mean loss + L2 / 2 |w|^2)
@@ -229,6 +234,32 @@ def run_shared_pair(pair, presets: list[str]) -> list[dict]:
     return [register_record(source, target, pair.T_target_source_gt, pair.thresholds, p, base) for p in presets]
 
 
+def shared_negatives(dataset) -> list[tuple[Any, Any]]:
+    """Real pairs without overlap: each pair's source against the target of the next pair (cyclic) of
+    another domain (a different scene for sure); evaluation only, like the shared pairs."""
+    pairs = [dataset[i] for i in range(len(dataset))]
+    out = []
+    for i, a in enumerate(pairs):
+        for k in range(1, len(pairs)):
+            b = pairs[(i + k) % len(pairs)]
+            if b.domain != a.domain:
+                out.append((a, b))
+                break
+    return out
+
+
+def run_shared_negative(item, presets: list[str]) -> list[dict]:
+    from bufferx.bench.datasets import load_cloud
+
+    a, b = item
+    source, target = load_cloud(a.source), load_cloud(b.target)
+    base = {"split": "shared", "case_id": f"{a.case_id}__against__{b.case_id}", "kind": a.domain, "negative": "cross_scene"}
+    return [register_record(source, target, None, b.thresholds, p, base) for p in presets]
+
+
+RUNNERS = {"synthetic": run_synthetic_case, "shared": run_shared_pair, "shared_negative": run_shared_negative}
+
+
 def _worker_init(threads: int) -> None:
     import torch
 
@@ -236,10 +267,10 @@ def _worker_init(threads: int) -> None:
 
 
 def _stale(record: dict) -> bool:
-    """Records of an earlier version: disjoint negatives without their ground-truth errors, evidence without rivals."""
+    """Records of an earlier version: disjoint negatives without their ground-truth errors, evidence without verification."""
     if "error" in record:
         return False
-    return (record.get("negative") == "disjoint" and record.get("rte") is None) or "rival_support" not in record["evidence"]
+    return (record.get("negative") == "disjoint" and record.get("rte") is None) or "constraint" not in record["evidence"]
 
 
 def read_records(path: Path) -> list[dict]:
@@ -283,6 +314,10 @@ def collect(args, records_path: Path) -> None:
             missing = [p for p in presets if ("shared", pair.case_id, p) not in done]
             if missing:
                 jobs.append(("shared", pair, missing))
+        for a, b in shared_negatives(dataset):
+            missing = [p for p in presets if ("shared", f"{a.case_id}__against__{b.case_id}", p) not in done]
+            if missing:
+                jobs.append(("shared_negative", (a, b), missing))
     elif args.shared:
         print(f"note: {args.shared} not found; no real-pair evaluation", file=sys.stderr)
     print(f"{len(jobs)} cases to run ({len(done)} records done)", file=sys.stderr)
@@ -303,7 +338,7 @@ def collect(args, records_path: Path) -> None:
             if deadline is not None and time.monotonic() > deadline:
                 print("--max-minutes reached; stopping the collection (rerun to continue)", file=sys.stderr)
                 return
-            report(run_synthetic_case(item, missing) if kind == "synthetic" else run_shared_pair(item, missing))
+            report(RUNNERS[kind](item, missing))
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -311,7 +346,7 @@ def collect(args, records_path: Path) -> None:
     threads = max(1, (os.cpu_count() or 1) // args.workers)
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(args.workers, mp_context=context, initializer=_worker_init, initargs=(threads,)) as pool:
-        futures = [pool.submit(run_synthetic_case if kind == "synthetic" else run_shared_pair, item, missing)
+        futures = [pool.submit(RUNNERS[kind], item, missing)
                    for kind, item, missing in jobs]
         for future in as_completed(futures):
             report(future.result())
@@ -613,8 +648,8 @@ def fit_and_report(args, records_path: Path) -> dict:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="records.jsonl and report.md go here (runs/ is gitignored)")
-    parser.add_argument("--calibration-pairs", type=int, default=140)
-    parser.add_argument("--heldout-pairs", type=int, default=48)
+    parser.add_argument("--calibration-pairs", type=int, default=204)
+    parser.add_argument("--heldout-pairs", type=int, default=84)
     parser.add_argument("--negative-every", type=int, default=4, help="every k-th block of six cases has no overlap (4: 25 %%)")
     parser.add_argument("--presets", type=lambda s: [p for p in s.split(",") if p], default=["default", "lite"])
     parser.add_argument("--shared", default=str(DEFAULT_SHARED), help="real pairs CSV for evaluation ('' = none)")

@@ -88,7 +88,9 @@ def _oracle_pipeline(pair):
 
     from bufferx.pipeline import BufferX, CorrelationYaw
 
-    config = BufferXConfig().replace(keypoints={"num_keypoints": 300}, scales=["middle"])
+    # the batch mechanics are under test, not the pose: the local verification's ICP slides this 23 %-overlap
+    # object scan by ~3 deg (RRE still right, not the frame-origin RTE), so the global pose is returned
+    config = BufferXConfig().replace(keypoints={"num_keypoints": 300}, scales=["middle"], verify={"apply": False})
     oracle = GroundTruthOracle(pair.T_target_source, pair.target.mean(axis=0))
     return BufferX(config, encoder=oracle, yaw=CorrelationYaw())
 

@@ -247,3 +247,17 @@ def test_run_bootstrap_on_bunny_scans():
     assert 0.004 <= est.voxel_size <= 0.005  # ALGORITHM 1.1 measured range
     assert est.mode == "lrf"
     assert all(0.05 < s.sphericity for s in est.shapes.values())
+
+
+def test_voxel_is_capped_by_the_cloud_size():
+    # a 3 mm cloud: the sqrt formula (and the 1 mm floor) would give a voxel as large as a third of the
+    # cloud; the cap keeps it at 3 % of the bounding-box diagonal
+    points = grid(41, 41, [0.0, 0.0003]) * 0.003
+    shape = analyse_shape(points, 1.0, np.random.default_rng(0))
+    voxel = voxel_size_from_shape(shape, BootstrapConfig())
+    assert voxel == pytest.approx(0.03 * shape.bounding_box_diagonal, rel=1e-9)
+    assert voxel < 0.001
+    # metre-sized clouds are not affected
+    big = analyse_shape(grid(41, 41, [0.0, 0.3]), 1.0, np.random.default_rng(0))
+    assert voxel_size_from_shape(big, BootstrapConfig()) == voxel_size_from_shape(
+        big, BootstrapConfig(voxel_max_diagonal_fraction=1e9))

@@ -13,11 +13,11 @@ from bufferx.confidence import (
     MODEL_PATH,
     ConfidenceModel,
     Evidence,
-    aligned_overlap,
     load_model,
     scale_agreement_evidence,
 )
 from bufferx.geometry import make_transform, rotation_z
+from bufferx.verification import aligned_overlap
 
 
 def _evidence(**changes) -> Evidence:

@@ -100,9 +100,12 @@ def analyse_shape(points: np.ndarray, sample_ratio: float, rng: np.random.Genera
 
 
 def voxel_size_from_shape(shape: CloudShape, cfg: BootstrapConfig) -> float:
-    """v = coef * sqrt(extent along v3), coef_disc if sphericity < threshold else coef_spheric; floored."""
+    """v = coef * sqrt(extent along v3), coef_disc if sphericity < threshold else coef_spheric; floored at
+    ``voxel_floor``, then capped at ``voxel_max_diagonal_fraction`` of the bounding-box diagonal."""
     coef = cfg.voxel_coef_disc if shape.is_disc_like(cfg.sphericity_threshold) else cfg.voxel_coef_spheric
-    return max(coef * math.sqrt(shape.extent_v3), cfg.voxel_floor)
+    voxel = max(coef * math.sqrt(shape.extent_v3), cfg.voxel_floor)
+    cap = cfg.voxel_max_diagonal_fraction * shape.bounding_box_diagonal
+    return min(voxel, cap) if cap > 0 else voxel
 
 
 # --------------------------------------------------------------------------- #

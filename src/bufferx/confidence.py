@@ -30,10 +30,8 @@ __all__ = [
     "AGREEMENT_MAX_SHIFT_VOXELS",
     "FEATURES",
     "MODEL_PATH",
-    "OVERLAP_RADIUS_VOXELS",
     "ConfidenceModel",
     "Evidence",
-    "aligned_overlap",
     "distinct_rival",
     "load_model",
     "scale_agreement_evidence",
@@ -41,11 +39,12 @@ __all__ = [
 
 MODEL_PATH = Path(__file__).parent / "data" / "confidence.json"
 MODEL_FORMAT = "bufferx-confidence-v1"
+# log(offset + rotation): right poses move ~0.3-2 deg under the local refinement, wrong ones several;
+# the offset keeps sub-0.1-deg moves (already converged) from dominating the feature
+REFINE_ROTATION_OFFSET_DEG = 0.25
 # a scale "agrees" when its own best hypothesis is within these of the final (global) pose
 AGREEMENT_MAX_ROTATION_DEG = 10.0
 AGREEMENT_MAX_SHIFT_VOXELS = 5.0  # median displacement over that hypothesis' own inlier matches
-OVERLAP_RADIUS_VOXELS = 2.5  # a source point overlaps when a target point lies within this many voxels
-OVERLAP_MAX_POINTS = 3000  # source points (evenly strided) used for the overlap
 
 
 # --------------------------------------------------------------------------- #
@@ -61,10 +60,14 @@ class Evidence:
     scale_shift_voxels: for each scale that ran, how far its own best hypothesis is from the final
     global pose (None for a scale without hypotheses); overlap: share of the downsampled source's
     points with a downsampled target point within ``OVERLAP_RADIUS_VOXELS`` voxels under the final
-    pose (None until measured). rival_support / rival_overlap: the same for the best *distinct* pose
-    (``distinct_rival``: the best-supported hypothesis far from the final pose, refined on its own
-    inliers), its support as a share of the winner's and its overlap; high values mean an ambiguous
-    answer (a symmetric object, a box-like room, repeated structure). 0 when there is no rival.
+    pose (None until measured; ``verification.aligned_overlap``, after the local verification when it
+    ran). rival_support / rival_overlap: the same for the best *distinct* pose (``distinct_rival``: the
+    best-supported hypothesis far from the final pose, refined on its own inliers and verified like
+    the winner), its support as a share of the winner's and its overlap; high values mean an
+    ambiguous answer (a symmetric object, a box-like room, repeated structure). 0 when there is no
+    rival. refine_rotation_deg / refine_shift_voxels / constraint: what the local verification
+    (verification.py) showed: how far its ICP moved the pose and how well the overlap pins it (None
+    when it did not run). mode: "gravity" or "lrf" (bootstrap), None when unknown.
     """
 
     valid: bool
@@ -77,6 +80,10 @@ class Evidence:
     overlap: float | None = None
     rival_support: float = 0.0
     rival_overlap: float | None = None
+    refine_rotation_deg: float | None = None
+    refine_shift_voxels: float | None = None
+    constraint: float | None = None
+    mode: str | None = None
 
     @property
     def num_scales(self) -> int:
@@ -110,6 +117,10 @@ class Evidence:
     def with_overlap(self, overlap: float, rival_overlap: float = 0.0) -> "Evidence":
         return dataclasses.replace(self, overlap=float(overlap), rival_overlap=float(rival_overlap))
 
+    def with_verification(self, rotation_deg: float, shift_voxels: float, constraint: float, mode: str | None) -> "Evidence":
+        return dataclasses.replace(self, refine_rotation_deg=float(rotation_deg), refine_shift_voxels=float(shift_voxels),
+                                   constraint=float(constraint), mode=mode)
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (strict JSON: no NaN / inf), derived ratios included."""
         agreement = self.scale_agreement()
@@ -128,6 +139,10 @@ class Evidence:
             "overlap": _finite(self.overlap),
             "rival_support": _finite(self.rival_support),
             "rival_overlap": _finite(self.rival_overlap),
+            "refine_rotation_deg": _finite(self.refine_rotation_deg),
+            "refine_shift_voxels": _finite(self.refine_shift_voxels),
+            "constraint": _finite(self.constraint),
+            "mode": self.mode,
         }
 
     @classmethod
@@ -142,7 +157,11 @@ class Evidence:
             scale_shift_voxels=tuple(None if v is None else float(v) for v in data.get("scale_shift_voxels", ())),
             overlap=None if data.get("overlap") is None else float(data["overlap"]),
             rival_support=float(data.get("rival_support") or 0.0),
-            rival_overlap=None if data.get("rival_overlap") is None else float(data["rival_overlap"]),
+            rival_overlap=_optional_float(data.get("rival_overlap")),
+            refine_rotation_deg=_optional_float(data.get("refine_rotation_deg")),
+            refine_shift_voxels=_optional_float(data.get("refine_shift_voxels")),
+            constraint=_optional_float(data.get("constraint")),
+            mode=data.get("mode"),
         )
 
 
@@ -152,6 +171,10 @@ def _agreement_thresholds() -> tuple[float, float]:
     params = model.params if model is not None else {}
     return (float(params.get("max_rotation_deg", AGREEMENT_MAX_ROTATION_DEG)),
             float(params.get("max_shift_voxels", AGREEMENT_MAX_SHIFT_VOXELS)))
+
+
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)
 
 
 def _finite(value: float | None) -> float | None:
@@ -257,34 +280,6 @@ def distinct_rival(
     return None, 0.0
 
 
-def aligned_overlap(
-    source_down: np.ndarray,
-    target_down: np.ndarray,
-    T: np.ndarray,
-    voxel: float,
-    radius_voxels: float = OVERLAP_RADIUS_VOXELS,
-    max_points: int = OVERLAP_MAX_POINTS,
-) -> float:
-    """Share of the (downsampled) source's points with a target point within ``radius_voxels * voxel``
-    after mapping them by T (4, 4); at most ``max_points`` evenly strided source points (no
-    randomness, so the pipeline's random stream is untouched). Costs ~10-20 ms."""
-    from scipy.spatial import cKDTree
-
-    if len(source_down) == 0 or len(target_down) == 0:
-        return 0.0
-    index = np.unique(np.linspace(0, len(source_down) - 1, min(max_points, len(source_down))).astype(np.int64))
-    mapped = source_down[index] @ T[:3, :3].T + T[:3, 3]
-    radius = float(radius_voxels) * float(voxel)
-    # only target points near the mapped source matter: crop before building the tree
-    low, high = mapped.min(axis=0) - radius, mapped.max(axis=0) + radius
-    near = target_down[np.all((target_down >= low) & (target_down <= high), axis=1)]
-    if len(near) == 0:
-        return 0.0
-    tree = cKDTree(near, balanced_tree=False, compact_nodes=False)
-    distance, _ = tree.query(mapped, k=1, distance_upper_bound=radius)
-    return float(np.mean(np.isfinite(distance)))
-
-
 # --------------------------------------------------------------------------- #
 # Features: name -> (evidence -> value or None when unknown, failure message)
 # --------------------------------------------------------------------------- #
@@ -340,6 +335,19 @@ FEATURES: dict[str, tuple[Callable[[Evidence, dict], float | None], Callable[[Ev
     "rival_overlap": (
         lambda e, _: e.rival_overlap,
         lambda e, _: f"ambiguous: a different pose also overlaps {e.rival_overlap or 0.0:.2f} of the aligned clouds",
+    ),
+    # the local verification (verification.py); None (imputed) when it did not run
+    "log_refine_rotation": (
+        lambda e, _: None if e.refine_rotation_deg is None else math.log(REFINE_ROTATION_OFFSET_DEG + e.refine_rotation_deg),
+        lambda e, _: f"the local refinement had to rotate the pose by {e.refine_rotation_deg or 0.0:.1f} deg",
+    ),
+    "log_constraint": (
+        lambda e, _: None if e.constraint is None else math.log(max(e.constraint, 1e-6)),
+        lambda e, _: f"the overlapping surfaces barely pin the pose (constraint {e.constraint or 0.0:.1e}: mostly one plane)",
+    ),
+    "lrf_mode": (
+        lambda e, _: None if e.mode is None else float(e.mode == "lrf"),
+        lambda e, _: "no common gravity axis (LRF mode): the evidence must be stronger",
     ),
 }
 

@@ -34,6 +34,10 @@ class BootstrapConfig:
     voxel_coef_disc: float = 0.010  # v = coef * sqrt(extent along v3)
     voxel_coef_spheric: float = 0.015
     voxel_floor: float = 0.001
+    # [ours] v <= this share of the cloud's bounding-box diagonal (applied last): the sqrt formula is not
+    # scale-free, and below ~1 cm extent it (or the floor) gives a voxel as large as the cloud itself;
+    # 0.03 binds on none of the shared clouds (at most 0.75 of the cap) nor 480 simulated ones (at most 0.84)
+    voxel_max_diagonal_fraction: float = 0.03
     radii: tuple[float, float, float] | None = None  # None: from density, one per scale (global, middle, local)
     scale_shares_percent: tuple[float, float, float] = (5.0, 2.0, 0.5)
     radius_queries: int = 2000
@@ -146,6 +150,34 @@ class EarlyExitConfig:
 
 
 @dataclass(frozen=True)
+class VerificationConfig:
+    """[ours] Local verification of the global pose (verification.py): a short robust point-to-plane ICP on
+    a strided source sample, then the evidence the calibrated confidence reads (overlap, how far the ICP
+    moved the pose, how well the overlap pins it). Distances are multiples of the voxel size v."""
+
+    enabled: bool = True
+    apply: bool = True  # return the verified (refined) pose; False: measure only, return the global pose
+    max_points: int = 3000  # source sample size (evenly strided, no randomness)
+    # coarse-to-fine pair cut-offs. Starting at 6 v turned more near-miss poses right (15 vs 11 of 376 simulated
+    # registrations) but worsened right ones by > 1 deg (2 of 176) and slid an exact pose 3.4 deg on a 23 %-overlap
+    # object (non-overlapping parts snap onto nearby surfaces); from 3 v: none worsened (BENCHMARKS.md "Verification")
+    distances_voxels: tuple[float, ...] = (3.0, 2.0, 1.5)
+    iterations: int = 5  # Gauss-Newton steps per cut-off at most
+    normal_neighbours: int = 10  # target normals from this many nearest target points
+    # keep the refined pose only when its overlap is at least this share of the global pose's (a divergence guard)
+    min_overlap_ratio: float = 0.8
+
+    def __post_init__(self) -> None:
+        if not self.distances_voxels or any(not d > 0 for d in self.distances_voxels):
+            raise ConfigError(f"verify.distances_voxels must be non-empty and positive, got {self.distances_voxels}")
+        if self.max_points < 10 or self.iterations < 1 or self.normal_neighbours < 3:
+            raise ConfigError("verify: max_points >= 10, iterations >= 1 and normal_neighbours >= 3 are needed, got "
+                              f"{self.max_points}, {self.iterations}, {self.normal_neighbours}")
+        if not 0.0 <= self.min_overlap_ratio:
+            raise ConfigError(f"verify.min_overlap_ratio must be >= 0, got {self.min_overlap_ratio}")
+
+
+@dataclass(frozen=True)
 class SuccessConfig:
     min_inliers: int = 10
     min_inlier_ratio: float = 0.0
@@ -163,6 +195,7 @@ class BufferXConfig:
     early_exit: EarlyExitConfig = field(default_factory=EarlyExitConfig)
     success: SuccessConfig = field(default_factory=SuccessConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+    verify: VerificationConfig = field(default_factory=VerificationConfig)
     scales: tuple[str, ...] = SCALE_NAMES  # order in which scales are processed
 
     def __post_init__(self) -> None:

@@ -7,6 +7,7 @@ its own module; this file only wires them and times them.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from contextlib import contextmanager
@@ -20,7 +21,7 @@ from . import bootstrap as bootstrap_stage
 from . import consensus, matching, patches, sampling
 from .config import BufferXConfig, InputConfig, resolve_config
 from .confidence import MODEL_PATH as CONFIDENCE_MODEL_PATH
-from .confidence import Evidence, aligned_overlap, distinct_rival, scale_agreement_evidence
+from .confidence import Evidence, distinct_rival, scale_agreement_evidence
 from .confidence import load_model as load_confidence_model
 from .errors import ConfigError
 from .geometry import make_transform
@@ -29,6 +30,7 @@ from .result import Refinement, RegistrationResult
 from .solvers import make_solver, solver_threshold
 from .solvers.refine import kabsch_refine
 from .threads import ThreadPolicy
+from .verification import TargetSurface, Verification, aligned_overlap, strided_sample, verify_pose
 
 
 # --------------------------------------------------------------------------- #
@@ -357,17 +359,17 @@ class BufferX:
                     break
 
         assert outcome is not None
-        T_work = outcome.T
+        # local verification of the pose (a short ICP) and the evidence the confidence reads, on the
+        # verified pose; the optional dense refinement (config.refine) polishes it afterwards
+        with timer("verify"):
+            evidence, verified = _final_evidence(outcome, boot, voxel, cfg)
+        T_work = verified.T_target_source if verified is not None and cfg.verify.apply else outcome.T
         T_work, refinement = self._refine(T_work, boot, offset, timer, warnings)  # [hook] config.refine (ICP); no-op when "none"
-        # undo the common offset: x_t - o = R (x_s - o) + t  =>  x_t = R x_s + (t + o - R o)
-        R_final = T_work[:3, :3]
-        T_target_source = make_transform(R_final, T_work[:3, 3] + offset - R_final @ offset)
+        T_target_source = _to_original_frame(T_work, offset)
 
         num_corr = outcome.num_correspondences
         inliers = outcome.num_inliers
         ratio = inliers / num_corr if num_corr else 0.0
-        with timer("confidence"):  # share of the source that lands on the target under the final pose (and the rival)
-            evidence = _final_evidence(outcome, boot, T_work, voxel)
         success, confidence, reason = _judge(outcome, cfg, evidence, warnings)
         timer.seconds["total"] = time.perf_counter() - t_start
         return RegistrationResult(
@@ -395,6 +397,8 @@ class BufferX:
             config=cfg.to_dict(),
             refinement=refinement,
             evidence=evidence.to_dict(),
+            verification=None if verified is None else {
+                **verified.to_dict(), "T_target_source_global": _to_original_frame(outcome.T, offset).tolist()},
         )
 
     # ---- steps --------------------------------------------------------------
@@ -411,8 +415,7 @@ class BufferX:
         with timer("refine"):
             out = refine_icp(boot.source_down, boot.target_down, T_work, boot.voxel_size, refine_cfg)
         warnings += list(out.warnings)
-        R = T_work[:3, :3]  # the global pose in the original frame, as the result reports poses
-        T_global = make_transform(R, T_work[:3, 3] + offset - R @ offset)
+        T_global = _to_original_frame(T_work, offset)  # the pose before refinement, as the result reports poses
         refinement = Refinement(
             method=refine_cfg.method,
             variant=refine_cfg.icp_variant,
@@ -487,8 +490,8 @@ class BufferX:
         rule = self.config.early_exit
         if rule.rule == "inliers" or outcome.evidence is None:
             return outcome.num_inliers >= rule.min_inliers
-        with timer("confidence"):
-            evidence = _final_evidence(outcome, boot, outcome.T, voxel)
+        with timer("verify"):
+            evidence, _ = _final_evidence(outcome, boot, voxel, self.config)
         success, _, _ = _judge(outcome, self.config, evidence)
         return success
 
@@ -545,12 +548,27 @@ class _Outcome:
     T_rival: np.ndarray | None = None  # the best distinct rival pose (confidence.distinct_rival), working frame
 
 
-def _final_evidence(outcome: _Outcome, boot, T_work: np.ndarray, voxel: float) -> Evidence:
-    """The outcome's evidence completed with the overlap of the aligned (downsampled) clouds under the pose
-    T_work (4, 4, working frame) and under the distinct rival pose."""
-    overlap = aligned_overlap(boot.source_down, boot.target_down, T_work, voxel)
-    rival = 0.0 if outcome.T_rival is None else aligned_overlap(boot.source_down, boot.target_down, outcome.T_rival, voxel)
-    return outcome.evidence.with_overlap(overlap, rival)
+def _to_original_frame(T_work: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """A working-frame pose (4, 4) in the original frames: x_t - o = R (x_s - o) + t  =>  x_t = R x_s + (t + o - R o)."""
+    R = T_work[:3, :3]
+    return make_transform(R, T_work[:3, 3] + offset - R @ offset)
+
+
+def _final_evidence(outcome: _Outcome, boot, voxel: float, cfg: BufferXConfig) -> tuple[Evidence, Verification | None]:
+    """The outcome's evidence completed on the downsampled clouds: the local verification of its pose
+    (``config.verify``; None when disabled) and the overlap of the aligned clouds under the verified
+    pose and under the distinct rival pose (verified the same way)."""
+    surface = TargetSurface(boot.target_down, cfg.verify.normal_neighbours)
+    sample = strided_sample(boot.source_down, cfg.verify.max_points)
+    evidence = dataclasses.replace(outcome.evidence, mode=boot.mode)
+    if not cfg.verify.enabled:
+        rival = 0.0 if outcome.T_rival is None else aligned_overlap(sample, surface, outcome.T_rival, voxel)
+        return evidence.with_overlap(aligned_overlap(sample, surface, outcome.T, voxel), rival), None
+    verified = verify_pose(sample, surface, outcome.T, voxel, cfg.verify)
+    rival = 0.0 if outcome.T_rival is None else verify_pose(sample, surface, outcome.T_rival, voxel, cfg.verify).overlap
+    evidence = evidence.with_overlap(verified.overlap, rival).with_verification(
+        verified.rotation_deg, verified.shift_voxels, verified.constraint, boot.mode)
+    return evidence, verified
 
 
 def _judge(

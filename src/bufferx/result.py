@@ -72,6 +72,9 @@ class RegistrationResult:
     # what success / confidence were judged on (bufferx.confidence.Evidence.to_dict()): inlier counts and
     # ratios, consensus margin, agreement across scales, overlap of the aligned clouds
     evidence: dict[str, Any] = field(default_factory=dict)
+    # the local verification of the global pose (bufferx.verification.Verification.to_dict(): accepted,
+    # rotation_deg, shift_voxels, overlap, constraint, iterations); None when config.verify is off
+    verification: dict[str, Any] | None = None
 
     @property
     def rotation(self) -> np.ndarray:
@@ -103,6 +106,7 @@ class RegistrationResult:
         }
         out["refinement"] = self.refinement.to_dict() if self.refinement is not None else None
         out["evidence"] = dict(self.evidence)
+        out["verification"] = None if self.verification is None else dict(self.verification)
         if include_config:
             out["config"] = self.config
         return out

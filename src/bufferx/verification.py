@@ -1,0 +1,223 @@
+"""[ours] Local verification of a global pose: a fast robust point-to-plane ICP and what it shows.
+
+The global pose from the consensus / solver is typically ~1 degree off (sparse keypoint matches,
+a few-voxel inlier threshold). This stage runs a short coarse-to-fine point-to-plane ICP from it
+on an evenly strided sample of the (downsampled) source against the whole (downsampled) target,
+then measures the refined alignment:
+
+- ``rotation_deg`` / ``shift_voxels``: how far the ICP had to move the pose. A right global pose
+  sits in the basin of a fine alignment a degree or so away; a wrong one is dragged several
+  degrees into whatever local fit it finds (measured: median 0.9 deg vs 4.7 deg on simulated pairs).
+- ``overlap``: share of the sample with a target point within ``OVERLAP_RADIUS_VOXELS`` voxels.
+- ``constraint``: how well the overlapping surfaces pin the pose, as the 3rd-smallest eigenvalue of
+  the point-to-plane information matrix of the overlapping pairs (rotations taken about their
+  centroid and scaled by their RMS radius, so it is unit-free, divided by the sample size). Aligning
+  one plane only (a floor, a wall) leaves three directions free and this near 0.
+
+The refined pose is used (``verify.apply``) unless the ICP lost overlap (``verify.min_overlap_ratio``):
+measured on 376 simulated and 34 real registrations it never turned a right pose wrong, turned 17
+wrong ones right and cut the median rotation error of right poses from 1.2 to 0.05 deg
+(BENCHMARKS.md "Verification"). Pure NumPy + SciPy (``cKDTree``): ~50-150 ms on a laptop core,
+no Open3D needed (``refine="icp"`` is the heavier optional dense refinement, run after this).
+No randomness: the pipeline's random stream is untouched.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .config import VerificationConfig
+
+__all__ = ["OVERLAP_RADIUS_VOXELS", "TargetSurface", "Verification", "aligned_overlap", "strided_sample", "verify_pose"]
+
+OVERLAP_RADIUS_VOXELS = 2.5  # a source point overlaps when a target point lies within this many voxels
+OVERLAP_MAX_POINTS = 3000  # source points (evenly strided) in aligned_overlap
+CONSTRAINT_RADIUS_VOXELS = 1.5  # pairs closer than this enter the information matrix
+CONSTRAINT_FLOOR = 1e-6  # eigenvalues are reported at least this (log-friendly)
+
+
+@dataclass(frozen=True)
+class Verification:
+    """The locally refined pose and what it shows (see the module docstring).
+
+    T_target_source (4, 4): the refined pose when ``accepted``, else the input pose; T_input (4, 4):
+    the pose it started from. rotation_deg / shift_voxels: refined vs input pose (0 when not accepted
+    is NOT implied: they describe the ICP's move even when it was rejected). overlap / constraint:
+    measured at ``T_target_source``. iterations: ICP iterations run.
+    """
+
+    T_target_source: np.ndarray
+    T_input: np.ndarray
+    accepted: bool
+    rotation_deg: float
+    shift_voxels: float
+    overlap: float
+    constraint: float
+    iterations: int
+
+    def to_dict(self) -> dict:
+        return {
+            "accepted": bool(self.accepted),
+            "rotation_deg": float(self.rotation_deg),
+            "shift_voxels": float(self.shift_voxels),
+            "overlap": float(self.overlap),
+            "constraint": float(self.constraint),
+            "iterations": int(self.iterations),
+        }
+
+
+def strided_sample(points: np.ndarray, max_points: int) -> np.ndarray:
+    """At most ``max_points`` evenly strided rows of points (N, 3): deterministic, spread over the cloud's
+    storage order (voxel order after downsampling)."""
+    if len(points) <= max_points:
+        return points
+    index = np.unique(np.linspace(0, len(points) - 1, max_points).astype(np.int64))
+    return points[index]
+
+
+class TargetSurface:
+    """The target (M, 3) as a k-d tree with per-point normals computed on demand (PCA of the
+    ``neighbours`` nearest target points), shared by every pose verified against it."""
+
+    def __init__(self, points: np.ndarray, neighbours: int = 10) -> None:
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        self.tree = cKDTree(self.points, balanced_tree=False, compact_nodes=False)
+        self.neighbours = max(3, min(int(neighbours), len(self.points)))
+        self._normals = np.full((len(self.points), 3), np.nan)
+
+    def normals(self, index: np.ndarray) -> np.ndarray:
+        """(len(index), 3) unit normals of the target points ``index`` (sign arbitrary)."""
+        missing = np.unique(index[np.isnan(self._normals[index, 0])])
+        if len(missing):
+            _, nb = self.tree.query(self.points[missing], k=self.neighbours)
+            local = self.points[nb] - self.points[nb].mean(axis=1, keepdims=True)
+            _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+            self._normals[missing] = vectors[:, :, 0]  # smallest eigenvalue's vector
+        return self._normals[index]
+
+
+def verify_pose(
+    source_sample: np.ndarray,
+    target: TargetSurface,
+    T_target_source: np.ndarray,
+    voxel: float,
+    cfg: VerificationConfig,
+) -> Verification:
+    """Refine T (4, 4) by robust point-to-plane ICP of source_sample (S, 3) onto the target, and measure.
+
+    Coarse to fine: for each distance d in ``cfg.distances_voxels`` (multiples of the voxel), up to
+    ``cfg.iterations`` Gauss-Newton steps on pairs closer than d with Cauchy weights of scale d / 2
+    (so a pair at the cut-off counts a fifth of a perfect one); a stage ends early when a step moves
+    less than 1e-3 voxels and 1e-3 degrees.
+    """
+    T_input = np.asarray(T_target_source, dtype=np.float64)
+    T = T_input.copy()
+    iterations = 0
+    for distance_voxels in cfg.distances_voxels:
+        cutoff = float(distance_voxels) * voxel
+        for _ in range(cfg.iterations):
+            mapped = source_sample @ T[:3, :3].T + T[:3, 3]
+            distance, index = target.tree.query(mapped, k=1, distance_upper_bound=cutoff)
+            near = np.isfinite(distance)
+            if near.sum() < 6:
+                break
+            p, j = mapped[near], index[near]
+            q, n = target.points[j], target.normals(j)
+            residual = np.einsum("ni,ni->n", p - q, n)
+            weight = 1.0 / (1.0 + (residual / (0.5 * cutoff)) ** 2)
+            step = _point_to_plane_step(p, q, n, weight)
+            T = step @ T
+            iterations += 1
+            moved = np.linalg.norm(step[:3, 3]) / voxel
+            if moved < 1e-3 and _angle_deg(step[:3, :3]) < 1e-3:
+                break
+    overlap_before = _overlap(source_sample, target, T_input, voxel)
+    overlap_after = _overlap(source_sample, target, T, voxel)
+    accepted = overlap_after >= cfg.min_overlap_ratio * overlap_before
+    T_out = T if accepted else T_input
+    rotation = _angle_deg(T[:3, :3] @ T_input[:3, :3].T)
+    shift = float(np.median(np.linalg.norm(source_sample @ (T[:3, :3] - T_input[:3, :3]).T
+                                           + (T[:3, 3] - T_input[:3, 3]), axis=1)) / voxel) if len(source_sample) else 0.0
+    return Verification(
+        T_target_source=T_out,
+        T_input=T_input,
+        accepted=bool(accepted),
+        rotation_deg=rotation,
+        shift_voxels=shift,
+        overlap=overlap_after if accepted else overlap_before,
+        constraint=_constraint(source_sample, target, T_out, voxel),
+        iterations=iterations,
+    )
+
+
+def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """One weighted Gauss-Newton step (4, 4) minimising sum w ((R p + t - q) . n)^2, linearised about the
+    pairs' centroid (better conditioned than about the origin for far-from-origin clouds)."""
+    c = p.mean(axis=0)
+    pc, qc = p - c, q - c
+    A = np.concatenate([np.cross(pc, n), n], axis=1)  # (K, 6): d residual / d (rotation vector, translation)
+    b = -np.einsum("ni,ni->n", pc - qc, n)
+    Aw = A * w[:, None]
+    H = Aw.T @ A + 1e-9 * np.trace(Aw.T @ A) * np.eye(6) / 6.0
+    x = np.linalg.solve(H, Aw.T @ b)
+    R = _rotation_from_vector(x[:3])
+    step = np.eye(4)
+    step[:3, :3] = R
+    step[:3, 3] = c + x[3:] - R @ c  # rotate about c, then translate
+    return step
+
+
+def _rotation_from_vector(w: np.ndarray) -> np.ndarray:
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = w / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def aligned_overlap(
+    source_down: np.ndarray,
+    target: "TargetSurface | np.ndarray",
+    T: np.ndarray,
+    voxel: float,
+    max_points: int = OVERLAP_MAX_POINTS,
+) -> float:
+    """Share of (at most ``max_points`` evenly strided) source points (N, 3) with a target point within
+    ``OVERLAP_RADIUS_VOXELS * voxel`` after mapping them by T (4, 4). target: a TargetSurface or (M, 3)."""
+    if len(source_down) == 0 or len(target.points if isinstance(target, TargetSurface) else target) == 0:
+        return 0.0
+    surface = target if isinstance(target, TargetSurface) else TargetSurface(target)
+    return _overlap(strided_sample(source_down, max_points), surface, T, voxel)
+
+
+def _overlap(source_sample: np.ndarray, target: TargetSurface, T: np.ndarray, voxel: float) -> float:
+    if len(source_sample) == 0:
+        return 0.0
+    mapped = source_sample @ T[:3, :3].T + T[:3, 3]
+    distance, _ = target.tree.query(mapped, k=1, distance_upper_bound=OVERLAP_RADIUS_VOXELS * voxel)
+    return float(np.mean(np.isfinite(distance)))
+
+
+def _constraint(source_sample: np.ndarray, target: TargetSurface, T: np.ndarray, voxel: float) -> float:
+    """3rd-smallest eigenvalue of the unit-free point-to-plane information matrix (see module docstring)."""
+    if len(source_sample) == 0:
+        return CONSTRAINT_FLOOR
+    mapped = source_sample @ T[:3, :3].T + T[:3, 3]
+    distance, index = target.tree.query(mapped, k=1, distance_upper_bound=CONSTRAINT_RADIUS_VOXELS * voxel)
+    near = np.isfinite(distance)
+    if near.sum() < 6:
+        return CONSTRAINT_FLOOR
+    p, n = mapped[near], target.normals(index[near])
+    centred = p - p.mean(axis=0)
+    radius = math.sqrt(float(np.mean(np.einsum("ni,ni->n", centred, centred)))) or 1.0
+    J = np.concatenate([n, np.cross(centred / radius, n)], axis=1)
+    eigenvalues = np.linalg.eigvalsh(J.T @ J / len(source_sample))
+    return float(max(eigenvalues[2], CONSTRAINT_FLOOR))

@@ -1,0 +1,137 @@
+"""The local verification of a global pose (bufferx.verification)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bufferx.config import BufferXConfig, VerificationConfig
+from bufferx.errors import ConfigError
+from bufferx.geometry import make_transform, rotation_z, transform_errors
+from bufferx.verification import TargetSurface, aligned_overlap, strided_sample, verify_pose
+
+
+def _room(seed: int = 0, n: int = 6000) -> np.ndarray:
+    """Floor, two walls and a box: every pose direction is pinned."""
+    rng = np.random.default_rng(seed)
+    k = n // 4
+    floor = np.c_[rng.uniform(0, 4, k), rng.uniform(0, 3, k), np.zeros(k)]
+    wall_x = np.c_[np.zeros(k), rng.uniform(0, 3, k), rng.uniform(0, 2.5, k)]
+    wall_y = np.c_[rng.uniform(0, 4, k), np.zeros(k), rng.uniform(0, 2.5, k)]
+    box = np.c_[rng.uniform(1.5, 2.0, k), rng.uniform(1.0, 1.5, k), rng.uniform(0, 0.8, k)]
+    return np.concatenate([floor, wall_x, wall_y, box]) + rng.normal(0, 0.002, (n, 3))
+
+
+def _rot_x(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+
+def test_a_pose_one_degree_off_is_refined_and_reported():
+    target = _room(0)
+    source = _room(1)  # another sampling of the same room, so no point pairs are exact
+    T_true = np.eye(4)
+    T_off = make_transform(rotation_z(np.radians(1.2)) @ _rot_x(0.8), np.array([0.04, -0.03, 0.02]))
+    voxel = 0.03
+    out = verify_pose(strided_sample(source, 3000), TargetSurface(target), T_off, voxel, VerificationConfig())
+    rte_before, rre_before = transform_errors(T_off, T_true)
+    rte, rre = transform_errors(out.T_target_source, T_true)
+    assert out.accepted
+    assert rre < 0.2 * rre_before and rte < 0.2 * rte_before
+    assert out.rotation_deg == pytest.approx(rre_before, abs=0.3)
+    assert out.overlap > 0.9
+    assert out.constraint > 1e-3
+    np.testing.assert_array_equal(out.T_input, T_off)
+
+
+def test_a_single_plane_pins_few_directions():
+    rng = np.random.default_rng(2)
+    plane = np.c_[rng.uniform(0, 5, 4000), rng.uniform(0, 5, 4000), rng.normal(0, 0.001, 4000)]
+    room = _room(3)
+    voxel = 0.03
+    flat = verify_pose(strided_sample(plane, 3000), TargetSurface(plane), np.eye(4), voxel, VerificationConfig())
+    full = verify_pose(strided_sample(room, 3000), TargetSurface(room), np.eye(4), voxel, VerificationConfig())
+    assert flat.constraint < 1e-4 < full.constraint
+
+
+def test_the_guard_keeps_the_input_pose_when_the_refinement_loses_overlap():
+    target = _room(4)
+    source = _room(5)
+    voxel = 0.03
+    # min_overlap_ratio above any reachable ratio: the refined pose is never kept
+    cfg = VerificationConfig(min_overlap_ratio=1e9)
+    T_off = make_transform(rotation_z(np.radians(1.0)), np.array([0.03, 0.0, 0.0]))
+    out = verify_pose(strided_sample(source, 3000), TargetSurface(target), T_off, voxel, cfg)
+    assert not out.accepted
+    np.testing.assert_array_equal(out.T_target_source, T_off)
+    assert out.rotation_deg > 0.5  # what the ICP would have done is still reported
+
+
+def test_deterministic_and_independent_of_a_far_offset():
+    target, source = _room(6), _room(7)
+    voxel = 0.03
+    T_off = make_transform(rotation_z(np.radians(1.5)), np.array([0.05, 0.02, -0.01]))
+    a = verify_pose(strided_sample(source, 3000), TargetSurface(target), T_off, voxel, VerificationConfig())
+    b = verify_pose(strided_sample(source, 3000), TargetSurface(target), T_off, voxel, VerificationConfig())
+    np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
+    # the same problem 5 km away: the pose moves with the frame, the evidence does not change
+    o = np.array([4.5e3, -2.0e3, 300.0])
+    shift = make_transform(np.eye(3), o)
+    T_far = shift @ T_off @ np.linalg.inv(shift)
+    c = verify_pose(strided_sample(source + o, 3000), TargetSurface(target + o), T_far, voxel, VerificationConfig())
+    back = np.linalg.inv(shift) @ c.T_target_source @ shift
+    rte, rre = transform_errors(back, a.T_target_source)
+    assert rte < 1e-3 and rre < 0.01
+    assert c.overlap == pytest.approx(a.overlap, abs=0.01)
+
+
+def test_aligned_overlap_takes_a_surface_or_points_and_empty_clouds():
+    cloud = _room(8, 2000)
+    assert aligned_overlap(cloud, cloud, np.eye(4), 0.05) == 1.0
+    assert aligned_overlap(cloud, TargetSurface(cloud), np.eye(4), 0.05) == 1.0
+    assert aligned_overlap(cloud[:0], cloud, np.eye(4), 0.05) == 0.0
+    assert aligned_overlap(cloud, cloud[:0], np.eye(4), 0.05) == 0.0
+
+
+def test_too_little_overlap_leaves_the_pose_alone():
+    target = _room(9)
+    far = make_transform(np.eye(3), np.array([100.0, 0.0, 0.0]))
+    out = verify_pose(strided_sample(_room(10), 3000), TargetSurface(target), far, 0.03, VerificationConfig())
+    np.testing.assert_array_equal(out.T_target_source, far)
+    assert out.overlap == 0.0 and out.iterations == 0
+
+
+@pytest.mark.parametrize("bad", [{"distances_voxels": ()}, {"distances_voxels": (3.0, -1.0)}, {"max_points": 2},
+                                 {"iterations": 0}, {"normal_neighbours": 1}, {"min_overlap_ratio": -0.5}])
+def test_bad_verification_config_is_refused(bad):
+    with pytest.raises(ConfigError):
+        BufferXConfig().replace(verify=bad)
+
+
+def test_the_pipeline_returns_the_verified_pose_and_reports_the_verification():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_pipeline import _oracle_pipeline
+
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind="outdoor_lidar")
+    base = BufferXConfig().replace(keypoints={"num_keypoints": 300})
+    runs = {name: _oracle_pipeline(pair, base.replace(verify=v)).register(pair.source, pair.target, seed=0)
+            for name, v in (("on", {}), ("measure", {"apply": False}), ("off", {"enabled": False}))}
+    on, measure, off = runs["on"], runs["measure"], runs["off"]
+    assert set(on.verification) == {"accepted", "rotation_deg", "shift_voxels", "overlap", "constraint", "iterations",
+                                    "T_target_source_global"}
+    np.testing.assert_allclose(on.verification["T_target_source_global"], off.T_target_source, atol=1e-12)
+    assert "verify" in on.timings and on.evidence["constraint"] is not None and on.evidence["mode"] == "gravity"
+    # measuring only returns the global pose, which is what the disabled stage returns too
+    np.testing.assert_array_equal(measure.T_target_source, off.T_target_source)
+    assert measure.verification == on.verification and off.verification is None
+    assert off.evidence["refine_rotation_deg"] is None and off.evidence["overlap"] is not None
+    # the oracle's global pose is near exact (0.2 deg); the verified one stays within the ICP's accuracy on
+    # ring-structured LiDAR scans (its effect from real global poses: benchmarks/verification.py)
+    _, rre_on = transform_errors(on.T_target_source, pair.T_target_source)
+    assert rre_on < 1.0
+    assert not np.array_equal(on.T_target_source, off.T_target_source)
+    assert on.to_dict()["verification"] == on.verification
