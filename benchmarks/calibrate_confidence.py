@@ -78,8 +78,9 @@ FEATURE_SIGNS = {
     "log_constraint": +1,
     "lrf_mode": 0,
 }
-# inlier_ratio, consensus_ratio and single_scale fit to ~0 and do not change the operating point (measured)
-DEFAULT_FEATURES = ("log_consensus", "margin", "overlap", "agreement", "rival_support", "rival_overlap",
+# inlier_ratio, consensus_ratio, single_scale and (since the verification) margin and log_inliers fit to ~0
+# and do not change the operating point; interactions with lrf_mode and squares did not either (measured)
+DEFAULT_FEATURES = ("log_consensus", "overlap", "agreement", "rival_support", "rival_overlap",
                     "log_refine_rotation", "log_constraint", "lrf_mode")
 AGREEMENT_ROTATION_GRID = (3.0, 5.0, 10.0, 15.0, 25.0)  # degrees
 AGREEMENT_SHIFT_GRID = (3.0, 5.0, 10.0, 20.0, 40.0)  # voxels

@@ -129,6 +129,12 @@ def _print_result(result) -> None:
         f"mode {result.mode}  scales {','.join(result.scales_used)}  solver {result.solver}  "
         f"{result.timings.get('total', 0.0):.2f} s"
     )
+    if result.verification is not None:
+        ver = result.verification
+        console.print(
+            f"confidence {result.confidence:.3f}  verified: ICP moved the pose {ver['rotation_deg']:.2f} deg, "
+            f"overlap {ver['overlap']:.2f}{'' if ver['accepted'] else '  [rejected: global pose kept]'}"
+        )
     if result.refinement is not None:
         ref = result.refinement
         console.print(

@@ -7,18 +7,21 @@ then measures the refined alignment:
 
 - ``rotation_deg`` / ``shift_voxels``: how far the ICP had to move the pose. A right global pose
   sits in the basin of a fine alignment a degree or so away; a wrong one is dragged several
-  degrees into whatever local fit it finds (measured: median 0.9 deg vs 4.7 deg on simulated pairs).
+  degrees into whatever local fit it finds.
 - ``overlap``: share of the sample with a target point within ``OVERLAP_RADIUS_VOXELS`` voxels.
 - ``constraint``: how well the overlapping surfaces pin the pose, as the 3rd-smallest eigenvalue of
   the point-to-plane information matrix of the overlapping pairs (rotations taken about their
   centroid and scaled by their RMS radius, so it is unit-free, divided by the sample size). Aligning
   one plane only (a floor, a wall) leaves three directions free and this near 0.
 
-The refined pose is used (``verify.apply``) unless the ICP lost overlap (``verify.min_overlap_ratio``):
-measured on 376 simulated and 34 real registrations it never turned a right pose wrong, turned 17
-wrong ones right and cut the median rotation error of right poses from 1.2 to 0.05 deg
-(BENCHMARKS.md "Verification"). Pure NumPy + SciPy (``cKDTree``): ~50-150 ms on a laptop core,
-no Open3D needed (``refine="icp"`` is the heavier optional dense refinement, run after this).
+The refined pose is used (``verify.apply``) unless the ICP lost overlap (``verify.min_overlap_ratio``).
+Its effect on the returned pose, against the global pose of the same runs, and the schedules it was
+chosen against: ``benchmarks/verification.py``, BENCHMARKS.md "Verification". Pure NumPy + SciPy
+(``cKDTree``), a few tens of milliseconds. Why not Open3D's ICP: Open3D is an optional extra of this
+package (the core install is NumPy / SciPy / PyTorch / numba) and this stage runs on every
+registration; its point-to-plane variant also diverged on simulated spinning-LiDAR scans (see
+``RefineConfig``), which the Cauchy-weighted, few-step version here on a 3,000-point sample did not.
+``refine="icp"`` (Open3D GICP) stays the heavier optional dense refinement, run after this.
 No randomness: the pipeline's random stream is untouched.
 """
 from __future__ import annotations
