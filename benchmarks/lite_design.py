@@ -24,6 +24,7 @@ from bufferx import pipeline as pl
 from bufferx.bench.datasets import get_dataset, load_cloud
 from bufferx.bench.metrics import is_success, registration_errors
 from bufferx.config import get_preset
+from bufferx.geometry import translate_frames
 
 
 def run_one(pair, keypoints: int, first: str) -> dict:
@@ -50,10 +51,7 @@ def run_one(pair, keypoints: int, first: str) -> dict:
     offset = target.mean(axis=0)
     record = {"case_id": pair.case_id, "domain": pair.domain, "keypoints": keypoints, "first": first, "stages": []}
     for stage in stages:
-        T_work = np.asarray(stage.pop("T_work"))
-        R = T_work[:3, :3]
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, T_work[:3, 3] + offset - R @ offset
+        T = translate_frames(np.asarray(stage.pop("T_work")), offset)
         rte, rre = registration_errors(T, pair.T_target_source_gt)
         stage.update(rte=rte, rre=rre, success=bool(is_success(rte, rre, pair.thresholds)))
         record["stages"].append(stage)

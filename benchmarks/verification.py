@@ -25,6 +25,7 @@ import bufferx
 from bufferx.bench.datasets import get_dataset, load_cloud
 from bufferx.bench.metrics import is_success, registration_errors
 from bufferx.config import VerificationConfig
+from bufferx.geometry import translate_frames
 from bufferx.io import atomic_write
 from bufferx.sampling import voxel_downsample
 from bufferx.verification import TargetSurface, strided_sample, verify_pose
@@ -53,17 +54,14 @@ def run_one(pair, preset: str, pipelines: dict) -> dict:
     offset = target.mean(axis=0)
     voxel = result.voxel_size
     surface = TargetSurface(voxel_downsample(target - offset, voxel))
-    T = result.T_target_source
-    T_work = T.copy()
-    T_work[:3, 3] = T[:3, 3] - offset + T[:3, :3] @ offset
+    T_work = translate_frames(result.T_target_source, -offset)
     for name, cfg in VARIANTS.items():
         sample = strided_sample(voxel_downsample(source - offset, voxel), cfg.max_points)
         start = time.perf_counter()
         out = verify_pose(sample, surface, T_work, voxel, cfg)
         seconds = time.perf_counter() - start
-        T_out = out.T_target_source.copy()
-        T_out[:3, 3] = T_out[:3, 3] + offset - T_out[:3, :3] @ offset
-        record[name] = {**_score(T_out, pair), "seconds": seconds, "accepted": out.accepted}
+        record[name] = {**_score(translate_frames(out.T_target_source, offset), pair), "seconds": seconds,
+                        "accepted": out.accepted}
     return record
 
 

@@ -135,3 +135,18 @@ def test_the_pipeline_returns_the_verified_pose_and_reports_the_verification():
     assert rre_on < 1.0
     assert not np.array_equal(on.T_target_source, off.T_target_source)
     assert on.to_dict()["verification"] == on.verification
+
+
+def test_translate_frames_and_median_displacement():
+    from bufferx.geometry import median_displacement, transform_points, translate_frames
+
+    rng = np.random.default_rng(11)
+    T = make_transform(rotation_z(0.7) @ _rot_x(20.0), np.array([1.0, -2.0, 0.5]))
+    d = np.array([4.5e3, -2.0e3, 300.0])
+    p = rng.normal(size=(50, 3))
+    # the same motion with every coordinate moved by d
+    np.testing.assert_allclose(transform_points(translate_frames(T, d), p + d), transform_points(T, p) + d, atol=1e-9)
+    np.testing.assert_allclose(translate_frames(translate_frames(T, d), -d), T, atol=1e-9)
+    shifted = make_transform(np.eye(3), np.array([0.0, 0.3, 0.4])) @ T
+    assert median_displacement(p, shifted, T) == pytest.approx(0.5)
+    assert median_displacement(p[:0], shifted, T) == 0.0

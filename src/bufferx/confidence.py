@@ -117,9 +117,9 @@ class Evidence:
     def with_overlap(self, overlap: float, rival_overlap: float = 0.0) -> "Evidence":
         return dataclasses.replace(self, overlap=float(overlap), rival_overlap=float(rival_overlap))
 
-    def with_verification(self, rotation_deg: float, shift_voxels: float, constraint: float, mode: str | None) -> "Evidence":
+    def with_verification(self, rotation_deg: float, shift_voxels: float, constraint: float) -> "Evidence":
         return dataclasses.replace(self, refine_rotation_deg=float(rotation_deg), refine_shift_voxels=float(shift_voxels),
-                                   constraint=float(constraint), mode=mode)
+                                   constraint=float(constraint))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (strict JSON: no NaN / inf), derived ratios included."""
@@ -155,7 +155,7 @@ class Evidence:
             margin=float(data["margin"]),
             scale_rotation_deg=tuple(None if v is None else float(v) for v in data.get("scale_rotation_deg", ())),
             scale_shift_voxels=tuple(None if v is None else float(v) for v in data.get("scale_shift_voxels", ())),
-            overlap=None if data.get("overlap") is None else float(data["overlap"]),
+            overlap=_optional_float(data.get("overlap")),
             rival_support=float(data.get("rival_support") or 0.0),
             rival_overlap=_optional_float(data.get("rival_overlap")),
             refine_rotation_deg=_optional_float(data.get("refine_rotation_deg")),
@@ -200,11 +200,11 @@ def scale_agreement_evidence(
     per scale; None for a scale without matches.
     """
     from .consensus import best_hypothesis
+    from .geometry import make_transform, median_displacement, rotation_error_deg
 
     rotations: list[float | None] = []
     shifts: list[float | None] = []
     start = 0
-    R_final, t_final = T[:3, :3], T[:3, 3]
     for p, q, R, t in scales:
         n = len(p)
         eps_k = eps[start : start + n]
@@ -214,12 +214,10 @@ def scale_agreement_evidence(
             shifts.append(None)
             continue
         best, mask, _ = best_hypothesis(R, t, p, q, eps_k, chunk_size)
-        R_k, t_k = R[best], t[best]
-        cos = (np.trace(R_final.T @ R_k) - 1.0) / 2.0
-        rotations.append(float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))))
+        T_k = make_transform(R[best], t[best])
+        rotations.append(rotation_error_deg(T_k[:3, :3], T[:3, :3]))
         support = p[mask] if mask.any() else p[best : best + 1]
-        moved = support @ (R_k - R_final).T + (t_k - t_final)
-        shifts.append(float(np.median(np.linalg.norm(moved, axis=1)) / voxel))
+        shifts.append(median_displacement(support, T_k, T) / voxel)
     return tuple(rotations), tuple(shifts)
 
 

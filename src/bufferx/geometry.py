@@ -28,6 +28,23 @@ def invert_transform(T: np.ndarray) -> np.ndarray:
     return make_transform(R.T, -R.T @ T[:3, 3])
 
 
+def translate_frames(T: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """The pose (4, 4) between the same two frames with every coordinate moved by ``shift`` (3,):
+    x' = x + d in both frames, so x_t - d = R (x_s - d) + t  =>  x_t' = R x_s' + (t + d - R d).
+    ``translate_frames(T, -o)`` takes a pose into frames centred at o, ``translate_frames(T, o)`` back."""
+    R = T[:3, :3]
+    d = np.asarray(shift, dtype=np.float64).reshape(3)
+    return make_transform(R, T[:3, 3] + d - R @ d)
+
+
+def median_displacement(points: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Median over points (N, 3) of |T_a p - T_b p| (cloud units); 0 for no points."""
+    if len(points) == 0:
+        return 0.0
+    moved = points @ (T_a[:3, :3] - T_b[:3, :3]).T + (T_a[:3, 3] - T_b[:3, 3])
+    return float(np.median(np.linalg.norm(moved, axis=1)))
+
+
 def rotation_z(theta: float | np.ndarray) -> np.ndarray:
     """Rotation(s) about +z by ``theta`` radians: scalar -> (3, 3), (B,) -> (B, 3, 3)."""
     theta = np.asarray(theta, dtype=np.float64)

@@ -24,7 +24,7 @@ from .confidence import MODEL_PATH as CONFIDENCE_MODEL_PATH
 from .confidence import Evidence, distinct_rival, scale_agreement_evidence
 from .confidence import load_model as load_confidence_model
 from .errors import ConfigError
-from .geometry import make_transform
+from .geometry import make_transform, translate_frames
 from .io import as_points
 from .result import Refinement, RegistrationResult
 from .solvers import make_solver, solver_threshold
@@ -365,7 +365,7 @@ class BufferX:
             evidence, verified = _final_evidence(outcome, boot, voxel, cfg)
         T_work = verified.T_target_source if verified is not None and cfg.verify.apply else outcome.T
         T_work, refinement = self._refine(T_work, boot, offset, timer, warnings)  # [hook] config.refine (ICP); no-op when "none"
-        T_target_source = _to_original_frame(T_work, offset)
+        T_target_source = translate_frames(T_work, offset)  # undo the common offset
 
         num_corr = outcome.num_correspondences
         inliers = outcome.num_inliers
@@ -398,7 +398,7 @@ class BufferX:
             refinement=refinement,
             evidence=evidence.to_dict(),
             verification=None if verified is None else {
-                **verified.to_dict(), "T_target_source_global": _to_original_frame(outcome.T, offset).tolist()},
+                **verified.to_dict(), "T_target_source_global": translate_frames(outcome.T, offset).tolist()},
         )
 
     # ---- steps --------------------------------------------------------------
@@ -415,7 +415,7 @@ class BufferX:
         with timer("refine"):
             out = refine_icp(boot.source_down, boot.target_down, T_work, boot.voxel_size, refine_cfg)
         warnings += list(out.warnings)
-        T_global = _to_original_frame(T_work, offset)  # the pose before refinement, as the result reports poses
+        T_global = translate_frames(T_work, offset)  # the pose before refinement, as the result reports poses
         refinement = Refinement(
             method=refine_cfg.method,
             variant=refine_cfg.icp_variant,
@@ -548,12 +548,6 @@ class _Outcome:
     T_rival: np.ndarray | None = None  # the best distinct rival pose (confidence.distinct_rival), working frame
 
 
-def _to_original_frame(T_work: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    """A working-frame pose (4, 4) in the original frames: x_t - o = R (x_s - o) + t  =>  x_t = R x_s + (t + o - R o)."""
-    R = T_work[:3, :3]
-    return make_transform(R, T_work[:3, 3] + offset - R @ offset)
-
-
 def _final_evidence(outcome: _Outcome, boot, voxel: float, cfg: BufferXConfig) -> tuple[Evidence, Verification | None]:
     """The outcome's evidence completed on the downsampled clouds: the local verification of its pose
     (``config.verify``; None when disabled) and the overlap of the aligned clouds under the verified
@@ -567,7 +561,7 @@ def _final_evidence(outcome: _Outcome, boot, voxel: float, cfg: BufferXConfig) -
     verified = verify_pose(sample, surface, outcome.T, voxel, cfg.verify)
     rival = 0.0 if outcome.T_rival is None else verify_pose(sample, surface, outcome.T_rival, voxel, cfg.verify).overlap
     evidence = evidence.with_overlap(verified.overlap, rival).with_verification(
-        verified.rotation_deg, verified.shift_voxels, verified.constraint, boot.mode)
+        verified.rotation_deg, verified.shift_voxels, verified.constraint)
     return evidence, verified
 
 

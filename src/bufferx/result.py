@@ -73,7 +73,8 @@ class RegistrationResult:
     # ratios, consensus margin, agreement across scales, overlap of the aligned clouds
     evidence: dict[str, Any] = field(default_factory=dict)
     # the local verification of the global pose (bufferx.verification.Verification.to_dict(): accepted,
-    # rotation_deg, shift_voxels, overlap, constraint, iterations); None when config.verify is off
+    # rotation_deg, shift_voxels, overlap, constraint, iterations; and T_target_source_global, the pose
+    # before it, in the original frames); None when config.verify is off
     verification: dict[str, Any] | None = None
 
     @property

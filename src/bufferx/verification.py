@@ -31,8 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from .config import VerificationConfig
+from .geometry import median_displacement, rotation_error_deg
 
 __all__ = ["OVERLAP_RADIUS_VOXELS", "TargetSurface", "Verification", "aligned_overlap", "strided_sample", "verify_pose"]
 
@@ -135,15 +137,14 @@ def verify_pose(
             T = step @ T
             iterations += 1
             moved = np.linalg.norm(step[:3, 3]) / voxel
-            if moved < 1e-3 and _angle_deg(step[:3, :3]) < 1e-3:
+            if moved < 1e-3 and rotation_error_deg(step[:3, :3], np.eye(3)) < 1e-3:
                 break
     overlap_before = _overlap(source_sample, target, T_input, voxel)
     overlap_after = _overlap(source_sample, target, T, voxel)
     accepted = overlap_after >= cfg.min_overlap_ratio * overlap_before
     T_out = T if accepted else T_input
-    rotation = _angle_deg(T[:3, :3] @ T_input[:3, :3].T)
-    shift = float(np.median(np.linalg.norm(source_sample @ (T[:3, :3] - T_input[:3, :3]).T
-                                           + (T[:3, 3] - T_input[:3, 3]), axis=1)) / voxel) if len(source_sample) else 0.0
+    rotation = rotation_error_deg(T[:3, :3], T_input[:3, :3])
+    shift = median_displacement(source_sample, T, T_input) / voxel
     return Verification(
         T_target_source=T_out,
         T_input=T_input,
@@ -166,24 +167,11 @@ def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, w: np.ndar
     Aw = A * w[:, None]
     H = Aw.T @ A + 1e-9 * np.trace(Aw.T @ A) * np.eye(6) / 6.0
     x = np.linalg.solve(H, Aw.T @ b)
-    R = _rotation_from_vector(x[:3])
+    R = Rotation.from_rotvec(x[:3]).as_matrix()
     step = np.eye(4)
     step[:3, :3] = R
     step[:3, 3] = c + x[3:] - R @ c  # rotate about c, then translate
     return step
-
-
-def _rotation_from_vector(w: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = w / angle
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
-
-
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def aligned_overlap(
