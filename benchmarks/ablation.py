@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from bufferx.bench.datasets import get_dataset, load_cloud
+from bufferx.datasets import get_dataset, load_cloud
 from bufferx.bench.metrics import is_success, registration_errors
 from bufferx.config import get_preset
 from bufferx.pipeline import BufferX

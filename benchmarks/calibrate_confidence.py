@@ -74,14 +74,14 @@ FEATURE_SIGNS = {
     "single_scale": 0,
     "rival_support": -1,
     "rival_overlap": -1,
-    "log_refine_rotation": -1,
+    "log_verify_rotation": -1,
     "log_constraint": +1,
     "lrf_mode": 0,
 }
 # inlier_ratio, consensus_ratio, single_scale and (since the verification) margin and log_inliers fit to ~0
 # and do not change the operating point; interactions with lrf_mode and squares did not either (measured)
 DEFAULT_FEATURES = ("log_consensus", "overlap", "agreement", "rival_support", "rival_overlap",
-                    "log_refine_rotation", "log_constraint", "lrf_mode")
+                    "log_verify_rotation", "log_constraint", "lrf_mode")
 AGREEMENT_ROTATION_GRID = (3.0, 5.0, 10.0, 15.0, 25.0)  # degrees
 AGREEMENT_SHIFT_GRID = (3.0, 5.0, 10.0, 20.0, 40.0)  # voxels
 L2 = 1e-2  # ridge on the standardised coefficients (mean loss + L2 / 2 |w|^2)
@@ -228,7 +228,7 @@ def run_synthetic_case(case: Case, presets: list[str]) -> list[dict]:
 
 
 def run_shared_pair(pair, presets: list[str]) -> list[dict]:
-    from bufferx.bench.datasets import load_cloud
+    from bufferx.datasets import load_cloud
 
     source, target = load_cloud(pair.source), load_cloud(pair.target)
     base = {"split": "shared", "case_id": pair.case_id, "kind": pair.domain, "negative": None}
@@ -250,7 +250,7 @@ def shared_negatives(dataset) -> list[tuple[Any, Any]]:
 
 
 def run_shared_negative(item, presets: list[str]) -> list[dict]:
-    from bufferx.bench.datasets import load_cloud
+    from bufferx.datasets import load_cloud
 
     a, b = item
     source, target = load_cloud(a.source), load_cloud(b.target)
@@ -307,7 +307,7 @@ def collect(args, records_path: Path) -> None:
             if missing:
                 jobs.append(("synthetic", case, missing))
     if args.shared and Path(args.shared).exists():
-        from bufferx.bench.datasets import get_dataset
+        from bufferx.datasets import get_dataset
 
         dataset = get_dataset("pairs", root=str(args.shared))
         for i in range(len(dataset)):

@@ -23,7 +23,7 @@ def main() -> None:
     parser.add_argument("--method", default="bufferx-icp")
     args = parser.parse_args()
 
-    from bufferx.batch import read_pairs_csv
+    from bufferx.tools.batch import read_pairs_csv
     from bufferx.geometry import transform_errors
 
     truth = {p.case_id: p for p in read_pairs_csv(args.pairs)}

@@ -8,7 +8,7 @@ import csv
 import sys
 from pathlib import Path
 
-from bufferx.inspection import inspect_pair
+from bufferx.tools.inspection import inspect_pair
 
 
 def main(csv_path: str) -> None:

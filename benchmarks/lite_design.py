@@ -21,7 +21,7 @@ import numpy as np
 
 import bufferx
 from bufferx import pipeline as pl
-from bufferx.bench.datasets import get_dataset, load_cloud
+from bufferx.datasets import get_dataset, load_cloud
 from bufferx.bench.metrics import is_success, registration_errors
 from bufferx.config import get_preset
 from bufferx.geometry import translate_frames

@@ -34,10 +34,10 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=None, help="also write the figures as JSON (atomic)")
     args = parser.parse_args()
 
-    from bufferx.batch import read_pairs_csv
+    from bufferx.tools.batch import read_pairs_csv
     from bufferx.geometry import transform_errors, transform_points
     from bufferx.io import atomic_write, read_points
-    from bufferx.localize import localize
+    from bufferx.tools.localize import localize
 
     pairs = {p.case_id: p for p in read_pairs_csv(args.data / "pairs.csv")}
     p10 = pairs["outdoor_lidar_kitti00_000010_to_000000"]

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bufferx.bench.datasets import get_dataset, load_cloud
+from bufferx.datasets import get_dataset, load_cloud
 from bufferx.bench.methods import get_method, resolve_peer_voxel
 from bufferx.bench.metrics import is_success, registration_errors
 

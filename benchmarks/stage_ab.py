@@ -19,7 +19,7 @@ import torch
 
 import bufferx  # noqa: F401  (sets the OpenMP wait policy before torch's runtime starts)
 from bufferx import bootstrap, patches, sampling
-from bufferx.bench.datasets import get_dataset, load_cloud
+from bufferx.datasets import get_dataset, load_cloud
 from bufferx.config import BootstrapConfig
 from bufferx.nn.inference import InferenceSpinNet
 from bufferx.nn.weights import load_networks

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 import bufferx
-from bufferx.bench.datasets import get_dataset, load_cloud
+from bufferx.datasets import get_dataset, load_cloud
 from bufferx.bench.metrics import is_success, registration_errors
 from bufferx.config import VerificationConfig
 from bufferx.geometry import translate_frames

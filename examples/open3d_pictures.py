@@ -12,11 +12,11 @@ import argparse
 from pathlib import Path
 
 import bufferx
-from bufferx.demo import demo_pair
+from bufferx.tools.demo import demo_pair
 from bufferx.geometry import transform_points
 from bufferx.io import from_open3d, read_transform, to_open3d
-from bufferx.viewer import write_registration_viewer
-from bufferx.viz import plot_registration
+from bufferx.tools.viewer import write_registration_viewer
+from bufferx.tools.viz import plot_registration
 
 try:
     import open3d as o3d

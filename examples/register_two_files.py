@@ -13,7 +13,7 @@ import argparse
 import numpy as np
 
 import bufferx
-from bufferx.demo import demo_pair
+from bufferx.tools.demo import demo_pair
 from bufferx.io import write_transform
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bufferx import BufferXConfig, InputFileError
-from bufferx.batch import RESULT_COLUMNS, CloudCache, read_pairs_csv, register_many
+from bufferx.tools.batch import RESULT_COLUMNS, CloudCache, read_pairs_csv, register_many
 from bufferx.geometry import make_transform, transform_points
 
 SHARED_PAIRS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "pairs.csv"
@@ -24,7 +24,8 @@ def test_reads_the_shared_pairs_format_with_ground_truth():
     if not SHARED_PAIRS.is_file():
         pytest.skip("../shared/data/pairs.csv is not here")
     pairs = read_pairs_csv(SHARED_PAIRS)
-    assert len(pairs) == 17
+    with SHARED_PAIRS.open(newline="") as handle:
+        assert len(pairs) == sum(1 for _ in csv.DictReader(handle)) >= 17
     kitti = next(p for p in pairs if p.case_id == "outdoor_lidar_kitti00_000010_to_000000")
     assert kitti.source == SHARED_PAIRS.parent / "clouds/kitti00_mulls/000010.bin" and kitti.source.is_file()
     assert kitti.T_target_source_gt.shape == (4, 4) and kitti.T_target_source_gt[0, 3] == pytest.approx(7.49046455)
@@ -96,7 +97,7 @@ def _oracle_pipeline(pair):
 
 
 def test_two_pairs_two_rows_then_resume_redoes_nothing(shared_target_pairs, monkeypatch):
-    import bufferx.batch
+    import bufferx.tools.batch
 
     folder, pair = shared_target_pairs
     out = folder / "results.csv"
@@ -118,7 +119,7 @@ def test_two_pairs_two_rows_then_resume_redoes_nothing(shared_target_pairs, monk
     def no_pipeline(*args, **kwargs):
         raise AssertionError("a resumed run with nothing left must not build a pipeline")
 
-    monkeypatch.setattr(bufferx.batch, "_build_pipeline", no_pipeline)
+    monkeypatch.setattr(bufferx.tools.batch, "_build_pipeline", no_pipeline)
     again = register_many(folder / "pairs.csv", out)
     assert again.ran == 0 and again.skipped == 2 and again.gt_successes == 2
     assert (out.read_bytes(), out.stat().st_mtime_ns) == before  # not even rewritten
@@ -157,7 +158,7 @@ def test_refuses_to_overwrite_an_input_or_a_foreign_file(shared_target_pairs, tm
 # --------------------------------------------------------------------------- #
 def test_register_many_command_writes_two_rows_and_resumes(tmp_path, capsys):
     pytest.importorskip("open3d")
-    from bufferx.cli import main
+    from bufferx.tools.cli import main
     from scenes import box_scene
 
     target = box_scene(np.random.default_rng(0), n=3000)

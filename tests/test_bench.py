@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bufferx.bench import Pair, get_dataset, get_method, load_cloud, register_dataset, run_benchmark
-from bufferx.bench.datasets import CloudFile, distance_range_pairs, fcgf_pairs, read_log
+from bufferx.datasets import CloudFile, distance_range_pairs, fcgf_pairs, read_log
 from bufferx.bench.methods import FALLBACK_VOXEL_SHARE, PEER_VOXEL_BY_DOMAIN, MethodOutput, resolve_peer_voxel
 from bufferx.bench.metrics import is_success, registration_errors, rmse_error, rmse_recall
 from bufferx.bench.runner import CSV_COLUMNS, read_results_csv
@@ -151,7 +151,8 @@ def test_pairs_csv_on_shared_data():
     if not csv_path.is_file():
         pytest.skip("../shared/data is absent")
     data = get_dataset("pairs", root=csv_path)
-    assert len(data) == 17
+    with csv_path.open(newline="") as handle:
+        assert len(data) == sum(1 for _ in csv.DictReader(handle)) >= 17
     first = data[0]
     assert first.case_id == "obj_stanford_bun000_to_bun045" and first.domain == "object_scan"
     assert first.thresholds == (0.0127, 15.0)
@@ -619,7 +620,7 @@ def test_benchmark_command_through_typer(tmp_path):
     import typer
     from typer.testing import CliRunner
 
-    from bufferx.bench.command import benchmark_command, main
+    from bufferx.tools.commands.benchmark import benchmark_command, main
 
     source = box_scene(np.random.default_rng(0))
     T = make_transform(rotation_z(0.4), [0.2, 0.1, 0.0])

@@ -15,7 +15,7 @@ DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 
 def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     exe = shutil.which("bufferx")
-    cmd = [exe, *args] if exe else [sys.executable, "-m", "bufferx.cli", *args]
+    cmd = [exe, *args] if exe else [sys.executable, "-m", "bufferx.tools.cli", *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 

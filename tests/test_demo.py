@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import csv
 
-from bufferx.cli import main
-from bufferx.demo import demo_pair
+from bufferx.tools.cli import main
+from bufferx.tools.demo import demo_pair
 
 
 def test_demo_pair_is_shipped_and_simulated():

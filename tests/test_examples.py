@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bufferx.demo import demo_pair
+from bufferx.tools.demo import demo_pair
 from bufferx.geometry import transform_errors, transform_points
 from bufferx.io import read_points, read_transform, write_points
 

@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 
 import bufferx
-from bufferx.demo import demo_pair
+from bufferx.tools.demo import demo_pair
 from bufferx.errors import PointCloudError
 from bufferx.geometry import transform_errors
-from bufferx.io import as_points, from_open3d, to_open3d
+from bufferx.inputs import as_points
+from bufferx.io import from_open3d, to_open3d
 
 o3d = pytest.importorskip("open3d")
 

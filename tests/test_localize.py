@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from bufferx.geometry import invert_transform, make_transform, rotation_z, transform_errors, transform_points
-from bufferx.localize import localize, plan_tiles, submap_diameter, tile_mask
+from bufferx.tools.localize import localize, plan_tiles, submap_diameter, tile_mask
 from bufferx.result import RegistrationResult
 
 
@@ -152,7 +152,7 @@ def test_localize_pose_is_in_the_map_frame_and_icp_sharpens_it(town_localization
 
 def test_localize_command_with_the_shipped_networks(tmp_path, capsys):
     """The real entry point and the real pipeline (shipped weights, 150 keypoints, one scale) on a small map."""
-    from bufferx.cli import main
+    from bufferx.tools.cli import main
 
     map_points, submap, T_map_submap = _small_town()
     np.save(tmp_path / "map.npy", map_points)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 import bufferx.pipeline
-from bufferx.cli import main
-from bufferx.demo import demo_pair
+from bufferx.tools.cli import main
+from bufferx.tools.demo import demo_pair
 from bufferx.io import read_transform, write_points
 from bufferx.result import RegistrationResult
-from bufferx.viz import plot_registration, registration_title
+from bufferx.tools.viz import plot_registration, registration_title
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -33,7 +33,7 @@ def box_pair():
 
 
 def test_icp_pulls_a_few_voxel_error_back_and_leaves_inputs_alone(box_pair):
-    from bufferx.solvers.icp import refine_icp
+    from bufferx.refinement import refine_icp
 
     source, target, T_gt = box_pair
     voxel = 0.05
@@ -54,7 +54,7 @@ def test_icp_pulls_a_few_voxel_error_back_and_leaves_inputs_alone(box_pair):
 
 @pytest.mark.parametrize("variant", ["point_to_plane", "point_to_point"])
 def test_other_icp_variants_run(box_pair, variant):
-    from bufferx.solvers.icp import refine_icp
+    from bufferx.refinement import refine_icp
 
     source, target, T_gt = box_pair
     T_init = T_gt.copy()
@@ -65,7 +65,7 @@ def test_other_icp_variants_run(box_pair, variant):
 
 def test_divergence_guard_keeps_the_global_pose(box_pair):
     """A pose ICP cannot improve on its fitness within the guard comes back unchanged, flagged."""
-    from bufferx.solvers.icp import refine_icp
+    from bufferx.refinement import refine_icp
 
     source, target, T_gt = box_pair
     # min_fitness_ratio above any reachable gain forces the rejection path
@@ -77,7 +77,7 @@ def test_divergence_guard_keeps_the_global_pose(box_pair):
 
 
 def test_stage_schedule_from_the_voxel_and_from_a_given_distance():
-    from bufferx.solvers.icp import stage_schedule
+    from bufferx.refinement import stage_schedule
 
     stages = stage_schedule(0.1, RefineConfig())
     assert np.allclose(stages, [(0.2, 0.4), (0.1, 0.15)])
@@ -120,7 +120,7 @@ def test_missing_open3d_is_a_clear_error(monkeypatch):
     import sys
 
     from bufferx.errors import MissingDependencyError
-    from bufferx.solvers.icp import refine_icp
+    from bufferx.refinement import refine_icp
 
     monkeypatch.setitem(sys.modules, "open3d", None)  # makes "import open3d" fail as if not installed
     with pytest.raises(MissingDependencyError, match=r"pip install 'bufferx\[open3d\]'"):
@@ -128,7 +128,7 @@ def test_missing_open3d_is_a_clear_error(monkeypatch):
 
 
 def test_register_command_refuses_an_unknown_refine_method(tmp_path, capsys):
-    from bufferx.cli import main
+    from bufferx.tools.cli import main
 
     cloud = tmp_path / "cloud.xyz"
     np.savetxt(cloud, box_scene(np.random.default_rng(0), n=500))

@@ -30,10 +30,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from bufferx import BufferXConfig, get_preset
-from bufferx.cli import main as cli_main
+from bufferx.tools.cli import main as cli_main
 from bufferx.errors import BufferXError, PointCloudError
 from bufferx.geometry import make_transform, random_rotation, transform_errors, transform_points
-from bufferx.io import as_points, read_points, read_transform, write_points
+from bufferx.inputs import as_points
+from bufferx.io import read_points, read_transform, write_points
 from bufferx.pipeline import BufferX, CorrelationYaw
 from scenes import box_scene  # noqa: E402 - tests/ is on sys.path under pytest
 
@@ -98,7 +99,7 @@ def assert_sane_result(result) -> None:
 
 
 def run_cli_in_process(*args: str) -> tuple[int, str, str]:
-    """``bufferx.cli.main`` with stdout / stderr captured -> (exit code, stdout, stderr)."""
+    """``bufferx.tools.cli.main`` with stdout / stderr captured -> (exit code, stdout, stderr)."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = cli_main(list(args))
@@ -504,7 +505,7 @@ class RealPairRuns:
             env = {**os.environ, **{var: str(threads) for var in THREAD_ENV_VARS}}
             args = ["register", str(source), str(target), "--json", "--seed", "7",
                     "--config", str(self.config_file(threads)), "-o", str(self.folder / f"{key}.txt"), *extra]
-            proc = subprocess.run([sys.executable, "-m", "bufferx.cli", *args], capture_output=True, text=True,
+            proc = subprocess.run([sys.executable, "-m", "bufferx.tools.cli", *args], capture_output=True, text=True,
                                   timeout=900, env=env, cwd=self.folder)
             assert proc.returncode in (0, 1), proc.stderr[-3000:]
             self._done[key] = (proc, json.loads(proc.stdout))
@@ -630,8 +631,8 @@ def _writers(tmp_path):
     from bufferx.nn.costnet import CostNet
     from bufferx.nn.spinnet import MiniSpinNet
     from bufferx.nn.weights import save_networks
-    from bufferx.viewer import write_registration_viewer
-    from bufferx.viz import plot_registration
+    from bufferx.tools.viewer import write_registration_viewer
+    from bufferx.tools.viz import plot_registration
 
     cloud = np.random.default_rng(0).uniform(-1, 1, (200, 3))
     summary_paths = {k: tmp_path / f"bench.{k}" for k in ("summary_json", "summary_md", "plot_success", "plot_time")}

@@ -4,7 +4,7 @@ import pytest
 from bufferx.config import SolverConfig
 from bufferx.errors import ConfigError, PointCloudError
 from bufferx.geometry import make_transform, random_rotation, transform_errors, transform_points
-from bufferx.solvers import KissSolver, RansacSolver, Solver, kabsch_refine, make_solver
+from bufferx.solvers import KissSolver, RansacSolver, Solver, kabsch_refit, make_solver
 from bufferx.solvers import ransac as ransac_module
 from scipy.spatial.transform import Rotation
 
@@ -154,11 +154,11 @@ def perturbed(T):
     return delta @ T
 
 
-def test_kabsch_refine_converges_from_a_perturbed_transform():
+def test_kabsch_refit_converges_from_a_perturbed_transform():
     p, q, T, truth = correspondences(9, inlier_share=0.5)
     T0 = perturbed(T)
     rte0, rre0 = transform_errors(T0, T)
-    T1, w = kabsch_refine(T0, p, q, tau=0.05)
+    T1, w = kabsch_refit(T0, p, q, tau=0.05)
     rte1, rre1 = transform_errors(T1, T)
     assert rte0 > 0.05 and rre0 > 0.5
     assert rte1 < 0.005 and rre1 < 0.05
@@ -167,20 +167,20 @@ def test_kabsch_refine_converges_from_a_perturbed_transform():
     assert w[truth].mean() > 0.8 and w[~truth].mean() < 0.01
 
 
-def test_kabsch_refine_inliers_only_is_exact_on_noise_free_inliers():
+def test_kabsch_refit_inliers_only_is_exact_on_noise_free_inliers():
     p, q, T, truth = correspondences(10, inlier_share=0.5, noise=0.0)
-    T1, w = kabsch_refine(perturbed(T), p, q, tau=0.05, inliers_only=True)
+    T1, w = kabsch_refit(perturbed(T), p, q, tau=0.05, inliers_only=True)
     np.testing.assert_allclose(T1, T, atol=1e-9)
     np.testing.assert_array_equal(w > 0, truth)
 
 
-def test_kabsch_refine_zero_iterations_returns_the_input():
+def test_kabsch_refit_zero_iterations_returns_the_input():
     p, q, T, _ = correspondences(11, n=50)
     T0 = perturbed(T)
-    T1, _ = kabsch_refine(T0, p, q, tau=0.05, iterations=0)
+    T1, _ = kabsch_refit(T0, p, q, tau=0.05, iterations=0)
     np.testing.assert_array_equal(T1, T0)
     with pytest.raises(ConfigError, match="tau"):
-        kabsch_refine(T0, p, q, tau=0.0)
+        kabsch_refit(T0, p, q, tau=0.0)
 
 
 # ---- factory ------------------------------------------------------------------

@@ -69,7 +69,7 @@ def test_samples_from_a_simulated_pair(kind):
 
 
 def test_train_command_smoke_run_writes_loadable_weights_and_resumes(tmp_path):
-    from bufferx.cli import main
+    from bufferx.tools.cli import main
     from bufferx.nn.weights import load_networks
 
     out = tmp_path / "w.pt"
@@ -89,7 +89,7 @@ def test_train_command_smoke_run_writes_loadable_weights_and_resumes(tmp_path):
 
 def test_train_on_a_dataset_in_a_public_layout(tmp_path):
     """--data NAME:ROOT trains on any benchmark loader's pairs (here a pairs CSV of simulated scans)."""
-    from bufferx.cli import main
+    from bufferx.tools.cli import main
     from bufferx.synth.pairs import write_pairs
 
     csv_path = write_pairs(tmp_path / "sim", 2, seed=5, kinds=["object"], progress=False)

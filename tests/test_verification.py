@@ -128,7 +128,7 @@ def test_the_pipeline_returns_the_verified_pose_and_reports_the_verification():
     # measuring only returns the global pose, which is what the disabled stage returns too
     np.testing.assert_array_equal(measure.T_target_source, off.T_target_source)
     assert measure.verification == on.verification and off.verification is None
-    assert off.evidence["refine_rotation_deg"] is None and off.evidence["overlap"] is not None
+    assert off.evidence["verify_rotation_deg"] is None and off.evidence["overlap"] is not None
     # the oracle's global pose is near exact (0.2 deg); the verified one stays within the ICP's accuracy on
     # ring-structured LiDAR scans (its effect from real global poses: benchmarks/verification.py)
     _, rre_on = transform_errors(on.T_target_source, pair.T_target_source)

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bufferx.demo import demo_pair
+from bufferx.tools.demo import demo_pair
 from bufferx.errors import PointCloudError
 from bufferx.geometry import make_transform, rotation_z, transform_points
-from bufferx.viewer import DEFAULT_MAX_POINTS_PER_CLOUD, viewer_html, write_registration_viewer
-from bufferx.viz import CLOUD_COLOURS_RGB
+from bufferx.tools.viewer import DEFAULT_MAX_POINTS_PER_CLOUD, viewer_html, write_registration_viewer
+from bufferx.tools.viz import CLOUD_COLOURS_RGB
 
 WINDOW = (900, 650)
 # A cloud "was drawn" above DRAWN_PIXELS pixels of its colour; the legend swatches (10 x 10) stay below BLANK_PIXELS.

@@ -55,11 +55,11 @@ def __getattr__(name: str) -> Any:
 
         return getattr(pipeline, name)
     if name == "register_many":  # layers on top of the pipeline, imported on first use
-        from .batch import register_many
+        from .tools.batch import register_many
 
         return register_many
     if name == "localize":
-        from .localize import localize
+        from .tools.localize import localize
 
         return localize
     raise AttributeError(f"module 'bufferx' has no attribute {name!r}")

@@ -41,7 +41,7 @@ MODEL_PATH = Path(__file__).parent / "data" / "confidence.json"
 MODEL_FORMAT = "bufferx-confidence-v1"
 # log(offset + rotation): right poses move ~0.3-2 deg under the local refinement, wrong ones several;
 # the offset keeps sub-0.1-deg moves (already converged) from dominating the feature
-REFINE_ROTATION_OFFSET_DEG = 0.25
+VERIFY_ROTATION_OFFSET_DEG = 0.25
 # a scale "agrees" when its own best hypothesis is within these of the final (global) pose
 AGREEMENT_MAX_ROTATION_DEG = 10.0
 AGREEMENT_MAX_SHIFT_VOXELS = 5.0  # median displacement over that hypothesis' own inlier matches
@@ -65,7 +65,7 @@ class Evidence:
     best-supported hypothesis far from the final pose, refined on its own inliers and verified like
     the winner), its support as a share of the winner's and its overlap; high values mean an
     ambiguous answer (a symmetric object, a box-like room, repeated structure). 0 when there is no
-    rival. refine_rotation_deg / refine_shift_voxels / constraint: what the local verification
+    rival. verify_rotation_deg / verify_shift_voxels / constraint: what the local verification
     (verification.py) showed: how far its ICP moved the pose and how well the overlap pins it (None
     when it did not run). mode: "gravity" or "lrf" (bootstrap), None when unknown.
     """
@@ -80,8 +80,8 @@ class Evidence:
     overlap: float | None = None
     rival_support: float = 0.0
     rival_overlap: float | None = None
-    refine_rotation_deg: float | None = None
-    refine_shift_voxels: float | None = None
+    verify_rotation_deg: float | None = None
+    verify_shift_voxels: float | None = None
     constraint: float | None = None
     mode: str | None = None
 
@@ -118,7 +118,7 @@ class Evidence:
         return dataclasses.replace(self, overlap=float(overlap), rival_overlap=float(rival_overlap))
 
     def with_verification(self, rotation_deg: float, shift_voxels: float, constraint: float) -> "Evidence":
-        return dataclasses.replace(self, refine_rotation_deg=float(rotation_deg), refine_shift_voxels=float(shift_voxels),
+        return dataclasses.replace(self, verify_rotation_deg=float(rotation_deg), verify_shift_voxels=float(shift_voxels),
                                    constraint=float(constraint))
 
     def to_dict(self) -> dict[str, Any]:
@@ -139,8 +139,8 @@ class Evidence:
             "overlap": _finite(self.overlap),
             "rival_support": _finite(self.rival_support),
             "rival_overlap": _finite(self.rival_overlap),
-            "refine_rotation_deg": _finite(self.refine_rotation_deg),
-            "refine_shift_voxels": _finite(self.refine_shift_voxels),
+            "verify_rotation_deg": _finite(self.verify_rotation_deg),
+            "verify_shift_voxels": _finite(self.verify_shift_voxels),
             "constraint": _finite(self.constraint),
             "mode": self.mode,
         }
@@ -158,8 +158,8 @@ class Evidence:
             overlap=_optional_float(data.get("overlap")),
             rival_support=float(data.get("rival_support") or 0.0),
             rival_overlap=_optional_float(data.get("rival_overlap")),
-            refine_rotation_deg=_optional_float(data.get("refine_rotation_deg")),
-            refine_shift_voxels=_optional_float(data.get("refine_shift_voxels")),
+            verify_rotation_deg=_optional_float(data.get("verify_rotation_deg")),
+            verify_shift_voxels=_optional_float(data.get("verify_shift_voxels")),
             constraint=_optional_float(data.get("constraint")),
             mode=data.get("mode"),
         )
@@ -245,7 +245,7 @@ def distinct_rival(
     Returns (T_rival (4, 4) or None when there is none, its support / the best support).
     """
     from .geometry import make_transform
-    from .solvers.refine import kabsch_refine
+    from .solvers.refit import kabsch_refit
 
     if len(counts) == 0 or counts.max() <= 0:
         return None, 0.0
@@ -271,7 +271,7 @@ def distinct_rival(
             continue
         T_rival = make_transform(R[index], t[index])
         if own.sum() >= 3:
-            T_rival, _ = kabsch_refine(T_rival, p[own], q[own], tau=float(np.median(eps)), iterations=10, inliers_only=True)
+            T_rival, _ = kabsch_refit(T_rival, p[own], q[own], tau=float(np.median(eps)), iterations=10, inliers_only=True)
             if not different(T_rival[None, :3, :3], T_rival[None, :3, 3])[0]:
                 continue
         return T_rival, float(counts[index] / counts.max())
@@ -335,9 +335,9 @@ FEATURES: dict[str, tuple[Callable[[Evidence, dict], float | None], Callable[[Ev
         lambda e, _: f"ambiguous: a different pose also overlaps {e.rival_overlap or 0.0:.2f} of the aligned clouds",
     ),
     # the local verification (verification.py); None (imputed) when it did not run
-    "log_refine_rotation": (
-        lambda e, _: None if e.refine_rotation_deg is None else math.log(REFINE_ROTATION_OFFSET_DEG + e.refine_rotation_deg),
-        lambda e, _: f"the local refinement had to rotate the pose by {e.refine_rotation_deg or 0.0:.1f} deg",
+    "log_verify_rotation": (
+        lambda e, _: None if e.verify_rotation_deg is None else math.log(VERIFY_ROTATION_OFFSET_DEG + e.verify_rotation_deg),
+        lambda e, _: f"the local refinement had to rotate the pose by {e.verify_rotation_deg or 0.0:.1f} deg",
     ),
     "log_constraint": (
         lambda e, _: None if e.constraint is None else math.log(max(e.constraint, 1e-6)),

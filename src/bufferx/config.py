@@ -100,15 +100,17 @@ class SolverConfig:
     ransac_distance_voxels: float = 4.0
     ransac_edge_ratio: float = 0.9
     kiss_noise_bound_voxels: float = 1.5  # beta = 1.5 v
-    refine: Literal["none", "kabsch"] = "none"
-    refine_iterations: int = 20
+    # [ours] least-squares re-fit of the solver pose on the matches within its threshold (Kabsch,
+    # iterated); "refit" so it is not confused with config.refine (dense ICP) or the verification
+    refit: Literal["none", "kabsch"] = "none"
+    refit_iterations: int = 20
 
 
 @dataclass(frozen=True)
 class RefineConfig:
     """Dense refinement of the global pose on the two downsampled clouds (Open3D ICP, ``bufferx[open3d]``).
 
-    Not to be confused with ``solver.refine`` ("kabsch"), which polishes the pose on the sparse
+    Not to be confused with ``solver.refit`` ("kabsch"), which polishes the pose on the sparse
     keypoint matches inside the solver. Distances are multiples of the voxel size v.
     """
 
@@ -256,6 +258,10 @@ def _deep_merge(base: dict, update: dict) -> dict:
     return out
 
 
+# Keys renamed since a release, so an old config file gets told the new name.
+RENAMED_KEYS = {("config.solver", "refine"): "refit", ("config.solver", "refine_iterations"): "refit_iterations"}
+
+
 def _build(cls: type, data: Any, where: str):
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
@@ -263,7 +269,10 @@ def _build(cls: type, data: Any, where: str):
     known = {f.name for f in fields(cls)}
     unknown = set(data) - known
     if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+        renamed = [f"{where}.{key} is now {where}.{RENAMED_KEYS[(where, key)]}" for key in sorted(unknown)
+                   if (where, key) in RENAMED_KEYS]
+        hint = f" ({'; '.join(renamed)})" if renamed else ""
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}{hint}; known: {sorted(known)}")
     kwargs = {}
     for key, value in data.items():
         kwargs[key] = _coerce(hints[key], value, f"{where}.{key}")

@@ -19,16 +19,16 @@ import torch
 
 from . import bootstrap as bootstrap_stage
 from . import consensus, matching, patches, sampling
-from .config import BufferXConfig, InputConfig, resolve_config
+from .config import BufferXConfig, resolve_config
 from .confidence import MODEL_PATH as CONFIDENCE_MODEL_PATH
 from .confidence import Evidence, distinct_rival, scale_agreement_evidence
 from .confidence import load_model as load_confidence_model
 from .errors import ConfigError
 from .geometry import make_transform, translate_frames
-from .io import as_points
+from .inputs import prepare_pair
 from .result import Refinement, RegistrationResult
 from .solvers import make_solver, solver_threshold
-from .solvers.refine import kabsch_refine
+from .solvers.refit import kabsch_refit
 from .threads import ThreadPolicy
 from .verification import TargetSurface, Verification, aligned_overlap, strided_sample, verify_pose
 
@@ -128,42 +128,6 @@ class ScaleFeatures:
     frames: np.ndarray  # (M, 3, 3)
     descriptors: np.ndarray  # (M, D)
     equivariant: torch.Tensor  # (M, 32, 7, 20)
-
-
-@dataclass(frozen=True)
-class PreparedPair:
-    """Validated clouds in the working frame: the original frame minus ``offset`` (3,).
-
-    source (N, 3), target (M, 3); num_points: finite points of each before any cap.
-    """
-
-    source: np.ndarray
-    target: np.ndarray
-    offset: np.ndarray
-    num_points: tuple[int, int]
-    warnings: tuple[str, ...]
-
-    @property
-    def sensor_origin(self) -> np.ndarray:
-        """Both sensors sit at their own frame's origin, i.e. at -offset in the working frame."""
-        return -self.offset
-
-
-def prepare_pair(
-    source: Any, target: Any, cfg: InputConfig, rng: np.random.Generator, *, target_is_source: bool = False
-) -> PreparedPair:
-    """ALGORITHM 0: finite rows, point caps, a common offset for far-from-origin frames.
-
-    ``target_is_source``: the source stands in for both sides (``bufferx inspect`` of one
-    cloud); ``target`` is then ignored and the file is read once.
-    """
-    src_in = as_points(source, name="source", min_points=cfg.min_points)
-    tgt_in = src_in if target_is_source else as_points(target, name="target", min_points=cfg.min_points)
-    warnings = [*src_in.warnings, *([] if target_is_source else tgt_in.warnings)]
-    src = _cap_points(src_in.points, cfg.max_points, "source", rng, warnings)
-    tgt = src if target_is_source else _cap_points(tgt_in.points, cfg.max_points, "target", rng, warnings)
-    offset = tgt.mean(axis=0) if cfg.subtract_offset else np.zeros(3)
-    return PreparedPair(src - offset, tgt - offset, offset, (len(src_in.points), len(tgt_in.points)), tuple(warnings))
 
 
 class _Timer:
@@ -410,7 +374,7 @@ class BufferX:
         refine_cfg = self.config.refine
         if refine_cfg.method == "none":
             return T_work, None
-        from .solvers.icp import refine_icp
+        from .refinement import refine_icp
 
         with timer("refine"):
             out = refine_icp(boot.source_down, boot.target_down, T_work, boot.voxel_size, refine_cfg)
@@ -522,8 +486,8 @@ class BufferX:
             if not out.valid:
                 # the winning hypothesis itself is the best answer the evidence gives
                 T = make_transform(R[best], t[best])
-            if cfg.solver.refine == "kabsch":
-                T, _ = kabsch_refine(T, p, q, tau=solver_threshold(cfg.solver, voxel), iterations=cfg.solver.refine_iterations)
+            if cfg.solver.refit == "kabsch":
+                T, _ = kabsch_refit(T, p, q, tau=solver_threshold(cfg.solver, voxel), iterations=cfg.solver.refit_iterations)
         reason = None if out.valid else f"the {solver.name} solver found no valid solution on {int(mask.sum())} consensus inliers"
         num_inliers = out.num_inliers if out.valid else 0
         with timer("confidence"):  # do the scales agree on the pose; is there a distinct rival pose?
@@ -608,14 +572,6 @@ def _scale_order(cfg: BufferXConfig) -> list[str]:
         order.remove(first)
         order.insert(0, first)
     return order
-
-
-def _cap_points(points: np.ndarray, cap: int, name: str, rng: np.random.Generator, warnings: list[str]) -> np.ndarray:
-    if len(points) <= cap:
-        return points
-    keep = np.sort(rng.choice(len(points), size=cap, replace=False))
-    warnings.append(f"{name}: randomly kept {cap:,} of {len(points):,} points (input.max_points cap)")
-    return points[keep]
 
 
 def register(

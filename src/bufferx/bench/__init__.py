@@ -5,13 +5,13 @@
     outcome = run_benchmark(dataset, ["fpfh-ransac", "kiss-matcher"], out_dir="results")
 
 The command line is ``bufferx benchmark DATASET ROOT --methods ... --out DIR``
-(``bufferx.bench.command.benchmark_command``). Every loader and method is found
+(``bufferx.tools.commands.benchmark.benchmark_command``). Every loader and method is found
 by name in a registry, so plug-ins add their own with ``register_dataset`` /
 ``register_method``. Nothing here is imported by the algorithm.
 """
 from __future__ import annotations
 
-from .datasets import CloudFile, Pair, dataset_names, get_dataset, load_cloud, register_dataset
+from ..datasets import CloudFile, Pair, dataset_names, get_dataset, load_cloud, register_dataset
 from .methods import MethodOutput, get_method, method_names, register_method
 from .runner import BenchmarkOutcome, run_benchmark
 

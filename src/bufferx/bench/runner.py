@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from ..errors import BufferXError, ConfigError, require
 from ..io import atomic_write
-from .datasets import Pair, load_cloud
+from ..datasets import Pair, load_cloud
 from .methods import PEER_VOXEL_BY_DOMAIN, Method, get_method, method_names, resolve_peer_voxel
 
 __all__ = [

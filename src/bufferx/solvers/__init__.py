@@ -6,9 +6,9 @@ from ..errors import ConfigError
 from .base import Solver, SolverOutput
 from .kiss import KissSolver
 from .ransac import RansacSolver
-from .refine import kabsch_refine
+from .refit import kabsch_refit
 
-__all__ = ["Solver", "SolverOutput", "RansacSolver", "KissSolver", "kabsch_refine", "make_solver", "solver_threshold"]
+__all__ = ["Solver", "SolverOutput", "RansacSolver", "KissSolver", "kabsch_refit", "make_solver", "solver_threshold"]
 
 
 def solver_threshold(cfg: SolverConfig, voxel_size: float) -> float:

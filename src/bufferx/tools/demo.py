@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import transform_errors
+from ..geometry import transform_errors
 
 
 def demo_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -21,7 +21,7 @@ def demo_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
 def run_demo(plot: Path, *, preset: str = "default", seed: int = 0) -> dict:
     from rich.console import Console
 
-    from .pipeline import register
+    from ..pipeline import register
     from .viz import plot_registration
 
     console = Console()

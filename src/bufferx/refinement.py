@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import RefineConfig
-from ..errors import PointCloudError, require
+from .config import RefineConfig
+from .errors import PointCloudError, require
 
 __all__ = ["IcpOutput", "refine_icp", "stage_schedule"]
 

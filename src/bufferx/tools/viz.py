@@ -1,6 +1,6 @@
 """Pictures that need no display: a before/after PNG (matplotlib, Agg backend).
 
-The interactive 3D page lives in ``bufferx.viewer``; both use the colours and the
+The interactive 3D page lives in ``bufferx.tools.viewer``; both use the colours and the
 subsampling defined here so a cloud looks the same in the PNG and in the page.
 """
 from __future__ import annotations
@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import require
-from .geometry import transform_points
+from ..errors import require
+from ..geometry import transform_points
 
 # One colour per role, shared by the PNG and the HTML viewer (matplotlib's tab:blue / tab:orange / tab:green).
 CLOUD_COLOURS_RGB = {
@@ -54,7 +54,7 @@ def plot_registration(
     source (N, 3) in its own frame, target (M, 3); each thinned to ``max_points``.
     Before: the source as given; after: the source moved by T_target_source (orange); target in blue.
     """
-    from .io import atomic_write  # the package's one atomic writer (temp file in the folder, os.replace)
+    from ..io import atomic_write  # the package's one atomic writer (temp file in the folder, os.replace)
 
     matplotlib = require("matplotlib", "viz", "Plotting")
     matplotlib.use("Agg", force=True)  # headless: never ask for a display

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import PointCloudError
+from ..errors import PointCloudError
 from .viz import CLOUD_COLOURS_RGB, thin_points
 
 DEFAULT_MAX_POINTS_PER_CLOUD = 200_000
@@ -128,7 +128,7 @@ def write_registration_viewer(
 
     source (N, 3) in its own frame, target (M, 3), T_target_source (4, 4) maps source into target.
     """
-    from .io import atomic_write  # the package's one atomic writer (temp file in the folder, os.replace)
+    from ..io import atomic_write  # the package's one atomic writer (temp file in the folder, os.replace)
 
     page = viewer_html(source, target, T_target_source, title=title,
                        max_points_per_cloud=max_points_per_cloud, seed=seed).encode("utf-8")

@@ -18,10 +18,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import BufferXConfig, resolve_config
-from .errors import ConfigError, PointCloudError
-from .geometry import make_transform, transform_errors
-from .result import Refinement, RegistrationResult
+from ..config import BufferXConfig, resolve_config
+from ..errors import ConfigError, PointCloudError
+from ..geometry import make_transform, transform_errors
+from ..result import Refinement, RegistrationResult
 
 __all__ = ["LocalizationResult", "TileOutcome", "localize", "plan_tiles", "submap_diameter", "tile_mask"]
 
@@ -180,7 +180,7 @@ def localize(
     ``register(source, target, seed=)``) instead of one built from preset/config/weights/device.
     ``progress(done, total, label)`` is called after each tile.
     """
-    from .io import as_points
+    from ..inputs import as_points
 
     start = time.perf_counter()
     cfg = resolve_config(preset, config, refine=refine)
@@ -265,7 +265,7 @@ def localize(
 
 
 def _build_pipeline(cfg: BufferXConfig, weights: str | None, device: str):
-    from .pipeline import BufferX
+    from ..pipeline import BufferX
 
     return BufferX(resolve_config(config=cfg, weights=weights, device=device)).load()
 
@@ -279,7 +279,7 @@ def _register_tile(pipeline, submap_points, tile_points, index, center, seed, re
     """
     import dataclasses
 
-    from .errors import BufferXError
+    from ..errors import BufferXError
 
     shift = np.array([center[0], center[1], 0.0])
     start = time.perf_counter()
@@ -302,8 +302,8 @@ def _same_place(T_a: np.ndarray, T_b: np.ndarray, tile_size: float) -> bool:
 
 def _refine_winner(submap_points, tile_points, T_map_submap, voxel, cfg: BufferXConfig):
     """ICP of the submap onto the winning tile at the registration's voxel size, in a frame centred on the tile."""
-    from .sampling import voxel_downsample
-    from .solvers.icp import refine_icp
+    from ..sampling import voxel_downsample
+    from ..refinement import refine_icp
 
     center = tile_points.mean(axis=0)  # far-from-origin maps: fit near the origin, report in the map frame
     source = voxel_downsample(submap_points, voxel)

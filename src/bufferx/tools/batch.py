@@ -27,11 +27,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .bench.datasets import explicit_thresholds
-from .config import BufferXConfig, resolve_config
-from .errors import BufferXError, ConfigError, InputFileError
-from .geometry import transform_errors
-from .io import parse_transform_text
+from ..datasets import explicit_thresholds
+from ..config import BufferXConfig, resolve_config
+from ..errors import BufferXError, ConfigError, InputFileError
+from ..geometry import transform_errors
+from ..io import parse_transform_text
 
 __all__ = ["RESULT_COLUMNS", "BatchPair", "BatchSummary", "CloudCache", "read_pairs_csv", "read_results_csv",
            "register_many"]
@@ -155,7 +155,7 @@ def read_results_csv(path: str | os.PathLike) -> list[dict[str, str]]:
 
 
 def _write_results(path: Path, rows: list[dict[str, str]]) -> None:
-    from .io import atomic_write
+    from ..io import atomic_write
 
     buffer = _stringio.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=RESULT_COLUMNS, extrasaction="ignore", lineterminator="\n")
@@ -175,7 +175,7 @@ class CloudCache:
     """
 
     def __init__(self, max_entries: int = 2, reader: Callable[[Path], np.ndarray] | None = None) -> None:
-        from .io import read_points
+        from ..io import read_points
 
         self.max_entries = max(1, int(max_entries))
         self._read = reader or read_points
@@ -284,8 +284,8 @@ def register_many(
 
 def _build_pipeline(preset: str, config: BufferXConfig | None, weights: str | None, device: str, refine: str | None):
     """One ``BufferX`` with its networks loaded now: a weights problem stops the run before the first pair."""
-    from .feature_cache import FeatureCache
-    from .pipeline import BufferX
+    from ..feature_cache import FeatureCache
+    from ..pipeline import BufferX
 
     cfg = resolve_config(preset, config, weights=weights, device=device, refine=refine)
     return BufferX(cfg, feature_cache=FeatureCache()).load()

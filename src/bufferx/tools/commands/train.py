@@ -17,7 +17,7 @@ def _build_part(part: int, parts: int, cache: str, seed: int, num_pairs: int, th
     import torch
 
     torch.set_num_threads(threads)
-    from .data import build_cache, synthetic_pair
+    from ...training.data import build_cache, synthetic_pair
 
     shards = build_cache(
         Path(cache) / f"part_{part}",
@@ -30,12 +30,12 @@ def _build_part(part: int, parts: int, cache: str, seed: int, num_pairs: int, th
 
 def _dataset_pair(name: str, root: str, index: int):
     """The ``index``-th pair of a benchmark-registry dataset as a training ScanPair (needs its GT)."""
-    from ..bench.datasets import load_cloud
-    from .data import ScanPair
+    from ...datasets import load_cloud
+    from ...training.data import ScanPair
 
     pair = _dataset(name, root)[index]
     if pair.T_target_source_gt is None:
-        from ..errors import BufferXError
+        from ...errors import BufferXError
 
         raise BufferXError(f"{name} pair {pair.case_id} has no ground-truth pose; training needs one")
     return ScanPair(load_cloud(pair.source), load_cloud(pair.target), pair.T_target_source_gt, pair.case_id)
@@ -43,14 +43,14 @@ def _dataset_pair(name: str, root: str, index: int):
 
 @functools.lru_cache(maxsize=4)
 def _dataset(name: str, root: str):
-    from ..bench.datasets import get_dataset
+    from ...datasets import get_dataset
 
     return get_dataset(name, root=root)
 
 
 def build_dataset_cache(cache: Path, name: str, root: str, seed: int, log=print) -> list[Path]:
     """Cache samples of a dataset in a public layout (3dmatch, kitti, pairs CSV, ...; see ``bufferx.bench``)."""
-    from .data import build_cache
+    from ...training.data import build_cache
 
     started = time.monotonic()
     count = len(_dataset(name, root))
@@ -98,7 +98,7 @@ def train_command(
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from .trainer import TrainConfig, Trainer
+    from ...training.trainer import TrainConfig, Trainer
 
     console = Console(stderr=True)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -110,7 +110,7 @@ def train_command(
     else:
         shards = sorted(Path(data).glob("**/shard_*.pt"))
     if not shards:
-        from ..errors import BufferXError
+        from ...errors import BufferXError
 
         raise BufferXError(f"no training shards found for --data {data}")
     config = TrainConfig(steps_descriptor=steps_descriptor, steps_yaw=steps_yaw, batch_size=batch_size, lr_halve_every=lr_halve_every,
@@ -130,7 +130,7 @@ def train_command(
             bar.update(tasks[stage], completed=step, figures=text)
 
         state = trainer.run(resume=resume, progress=report, max_minutes=max_minutes)
-    from ..io import atomic_write
+    from ...io import atomic_write
 
     atomic_write(workdir / "history.json", json.dumps(state.history, indent=1))
     finished = state.stage == "yaw" and state.step >= steps_yaw

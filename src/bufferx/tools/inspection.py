@@ -5,9 +5,9 @@ from typing import Any
 
 import numpy as np
 
-from .bootstrap import run_bootstrap
-from .config import BufferXConfig
-from .pipeline import prepare_pair
+from ..bootstrap import run_bootstrap
+from ..config import BufferXConfig
+from ..inputs import prepare_pair
 
 
 def inspect_pair(source: Any, target: Any | None = None, *, config: BufferXConfig | None = None, seed: int = 0) -> dict:

@@ -1,4 +1,4 @@
-"""Optional pose refinement: iteratively re-weighted Kabsch (ALGORITHM 7)."""
+"""Optional least-squares re-fit of a solver pose: iteratively re-weighted Kabsch (ALGORITHM 7; `solver.refit`)."""
 from __future__ import annotations
 
 import math
@@ -12,7 +12,7 @@ from .base import as_correspondences
 _CONVERGED = 1e-12  # change of T (rotation entries; translation relative to tau) that counts as no change
 
 
-def kabsch_refine(
+def kabsch_refit(
     T: np.ndarray,
     p: np.ndarray,
     q: np.ndarray,
@@ -30,9 +30,9 @@ def kabsch_refine(
     (no matches, or none within tau when ``inliers_only``) T comes back unchanged.
     """
     if not (tau > 0 and math.isfinite(tau)):
-        raise ConfigError(f"refinement scale tau must be a positive finite number, got {tau!r}")
+        raise ConfigError(f"re-fit scale tau must be a positive finite number, got {tau!r}")
     if iterations < 0:
-        raise ConfigError(f"solver.refine_iterations must be >= 0, got {iterations!r}")
+        raise ConfigError(f"solver.refit_iterations must be >= 0, got {iterations!r}")
     p, q = as_correspondences(p, q)
     T = np.array(T, dtype=np.float64).reshape(4, 4)
     weights = _weights(T, p, q, tau, inliers_only)

@@ -1,4 +1,4 @@
-"""``bufferx localize``: the Typer command (registered in cli.py). Heavy imports stay inside the body."""
+"""``bufferx localize``: the Typer command (registered in tools/cli.py). Heavy imports stay inside the body."""
 from __future__ import annotations
 
 import json
@@ -29,8 +29,8 @@ def localize_command(
     from rich.console import Console
     from rich.table import Table
 
-    from .config import load_config
-    from .localize import localize
+    from ...config import load_config
+    from ..localize import localize
 
     cfg = load_config(preset, config_file)
     err = Console(stderr=True)
@@ -38,7 +38,7 @@ def localize_command(
     result = localize(submap, map_path, config=cfg, seed=seed, weights=weights, device=device,
                       tile_factor=tile_factor, overlap=overlap, refine=refine, progress=progress)
     if output is not None:
-        from .io import write_transform
+        from ...io import write_transform
 
         write_transform(output, result.T_map_submap)
     if json_output:

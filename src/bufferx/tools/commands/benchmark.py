@@ -1,6 +1,6 @@
-"""``bufferx benchmark``: the Typer command (registered in cli.py as ``app.command("benchmark")``).
+"""``bufferx benchmark``: the Typer command (registered in tools/cli.py).
 
-Also runnable alone: ``python -m bufferx.bench.command pairs ../shared/data/pairs.csv --out DIR``.
+Also runnable alone: ``python -m bufferx.tools.commands.benchmark pairs ../shared/data/pairs.csv --out DIR``.
 Heavy imports happen inside the body so ``bufferx --help`` stays instant.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ DEFAULT_METHODS = "bufferx,bufferx-lite,fpfh-ransac,kiss-matcher"
 
 def parse_dataset_options(options: Optional[List[str]]) -> dict[str, Any]:
     """["gt_root=/x", "min_distance=5"] -> {"gt_root": "/x", "min_distance": 5} (values read as JSON when they parse)."""
-    from ..errors import ConfigError
+    from ...errors import ConfigError
 
     parsed: dict[str, Any] = {}
     for option in options or []:
@@ -53,9 +53,9 @@ def benchmark_command(
     """Run registration methods on a dataset; write CSV, summary (Markdown, JSON) and plots to --out."""
     from rich.console import Console
 
-    from . import get_dataset
-    from .report import print_summary
-    from .runner import run_benchmark
+    from ...bench import get_dataset
+    from ...bench.report import print_summary
+    from ...bench.runner import run_benchmark
 
     loader_kwargs = parse_dataset_options(dataset_option)
     data = get_dataset(dataset, root=root, **loader_kwargs)
@@ -72,7 +72,7 @@ def benchmark_command(
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Stand-alone entry: the command alone in a Typer app; bad input -> one line on stderr, exit 2."""
-    from ..errors import BufferXError
+    from ...errors import BufferXError
 
     app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     app.command()(benchmark_command)

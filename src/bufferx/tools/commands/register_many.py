@@ -1,4 +1,4 @@
-"""``bufferx register-many``: the Typer command (registered in cli.py). Heavy imports stay inside the body."""
+"""``bufferx register-many``: the Typer command (registered in tools/cli.py). Heavy imports stay inside the body."""
 from __future__ import annotations
 
 import json
@@ -30,8 +30,8 @@ def register_many_command(
     """Register every pair of PAIRS with one loaded model; write T_target_source per pair to --out (resumable)."""
     from rich.console import Console
 
-    from .batch import register_many
-    from .config import load_config
+    from ..batch import register_many
+    from ...config import load_config
 
     cfg = load_config(preset, config_file)
     summary = register_many(pairs, out, config=cfg, seed=seed, weights=weights, device=device, refine=refine,

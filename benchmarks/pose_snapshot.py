@@ -1,0 +1,82 @@
+"""Record (or compare) the poses bufferx returns on pairs CSVs: the check for behaviour-preserving changes.
+
+    python benchmarks/pose_snapshot.py --csv ../shared/data/pairs.csv --csv runs/synth_test/pairs.csv \
+        --presets default,lite --out runs/snapshot-before.json
+    python benchmarks/pose_snapshot.py ... --out runs/snapshot-after.json --compare runs/snapshot-before.json
+
+Each registration is written as soon as it ends (the file is rewritten atomically), so a killed run
+resumes where it stopped. The comparison prints, per pair and preset, the largest absolute difference
+of the 4 x 4 pose, whether success and the ground-truth verdict changed, and the totals.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+import bufferx
+from bufferx.datasets import PairsCsv, load_cloud
+from bufferx.bench.metrics import is_success, registration_errors
+from bufferx.io import atomic_write
+
+
+def _key(csv: str, case: str, preset: str) -> str:
+    return f"{Path(csv).parent.name}/{case}/{preset}"
+
+
+def record(csvs: list[str], presets: list[str], out: Path, seed: int) -> dict:
+    done = json.loads(out.read_text()) if out.exists() else {}
+    for csv in csvs:
+        dataset = PairsCsv(csv)
+        for index in range(len(dataset)):
+            pair = dataset[index]
+            for preset in presets:
+                key = _key(csv, pair.case_id, preset)
+                if key in done:
+                    continue
+                result = bufferx.register(load_cloud(pair.source), load_cloud(pair.target), preset=preset, seed=seed)
+                rte, rre = registration_errors(result.T_target_source, pair.T_target_source_gt)
+                right = is_success(rte, rre, pair.thresholds)
+                done[key] = {"T": result.T_target_source.tolist(), "success": bool(result.success),
+                             "right": bool(right), "confidence": float(result.confidence),
+                             "seconds": float(result.timings["total"])}
+                atomic_write(out, json.dumps(done, indent=1))
+                print(f"{key}: right={right} success={result.success} conf={result.confidence:.3f}", flush=True)
+    return done
+
+
+def compare(after: dict, before: dict, tolerance: float) -> None:
+    changed = []
+    for key in sorted(set(after) & set(before)):
+        a, b = after[key], before[key]
+        diff = float(np.abs(np.asarray(a["T"]) - np.asarray(b["T"])).max())
+        flags = [f"right {b['right']}->{a['right']}"] if a["right"] != b["right"] else []
+        flags += [f"success {b['success']}->{a['success']}"] if a["success"] != b["success"] else []
+        if diff > tolerance or flags:
+            changed.append(key)
+        print(f"{key:70s} max|dT| {diff:.2e} {' '.join(flags)}")
+    for name, d in (("before", before), ("after", after)):
+        print(f"{name}: right {sum(v['right'] for v in d.values())}/{len(d)}, "
+              f"flagged success {sum(v['success'] for v in d.values())}, "
+              f"wrong flagged success {sum(v['success'] and not v['right'] for v in d.values())}")
+    print(f"{len(changed)} of {len(set(after) & set(before))} registrations differ by more than {tolerance:g}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--csv", action="append", required=True)
+    parser.add_argument("--presets", default="default,lite")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--compare", type=Path)
+    parser.add_argument("--tolerance", type=float, default=1e-6)
+    args = parser.parse_args()
+    after = record(args.csv, args.presets.split(","), args.out, args.seed)
+    if args.compare:
+        compare(after, json.loads(args.compare.read_text()), args.tolerance)
+
+
+if __name__ == "__main__":
+    main()

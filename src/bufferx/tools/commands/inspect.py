@@ -1,0 +1,44 @@
+"""``bufferx inspect``: the Typer command (registered in tools/cli.py). Heavy imports stay inside the body."""
+from __future__ import annotations
+
+import json
+import sys
+from typing import Optional
+
+import typer
+
+
+def inspect_command(
+    source: str = typer.Argument(..., help="a cloud file"),
+    target: Optional[str] = typer.Argument(None, help="optional second cloud (the pair decides the mode)"),
+    json_output: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+    seed: int = typer.Option(0, "--seed"),
+    preset: str = typer.Option("default", "--preset"),
+) -> None:
+    """Print the geometric bootstrap estimates: points, sphericity, voxel size, radii, mode."""
+    from ...config import load_config
+    from ..inspection import inspect_pair
+
+    report = inspect_pair(source, target, config=load_config(preset, None), seed=seed)
+    if json_output:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="bufferx inspect")
+    table.add_column("")
+    for role in report["clouds"]:
+        table.add_column(role)
+    clouds = report["clouds"].values()
+    table.add_row("file", *[c["file"] for c in clouds])
+    table.add_row("points", *[f"{c['points']:,}" for c in clouds])
+    table.add_row("downsampled", *[f"{c['points_downsampled']:,}" for c in clouds])
+    table.add_row("sphericity", *[f"{c['sphericity']:.4f}" for c in clouds])
+    table.add_row("|v3 . z|", *[f"{c['abs_cos_v3_z']:.3f}" for c in clouds])
+    table.add_row("extent along v3", *[f"{c['extent_v3']:.3f}" for c in clouds])
+    Console().print(table)
+    radii = ", ".join(f"{k} {v:.3f}" for k, v in report["radii"].items())
+    Console().print(f"voxel {report['voxel_size']:.4f}  radii {radii}  mode {report['mode']}  (reference cloud: {report['reference']})")
+    for warning in report["warnings"]:
+        Console(stderr=True).print(f"[yellow]warning:[/yellow] {warning}")

@@ -1,0 +1,22 @@
+"""``bufferx synth``: the Typer command (registered in tools/cli.py). Heavy imports stay inside the body."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def synth_command(
+    out: Path = typer.Option(..., "--out", help="folder for clouds/ and pairs.csv (the ../shared/data format)"),
+    n: int = typer.Option(12, "--n", help="number of pairs"),
+    seed: int = typer.Option(0, "--seed"),
+    kinds: Optional[str] = typer.Option(None, "--kinds", help="comma-separated pair kinds (default: all)"),
+) -> None:
+    """Write simulated scan pairs with exact ground truth (T_target_source) as pairs.csv + clouds."""
+    from ...synth.pairs import write_pairs
+
+    csv_path = write_pairs(out, n, seed=seed, kinds=kinds.split(",") if kinds else None, progress=True)
+    from rich.console import Console
+
+    Console(stderr=True).print(f"wrote {csv_path}")
