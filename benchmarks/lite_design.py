@@ -14,45 +14,36 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 from pathlib import Path
 
 import numpy as np
 
 import bufferx
-from bufferx import pipeline as pl
 from bufferx.datasets import get_dataset, load_cloud
 from bufferx.bench.metrics import is_success, registration_errors
 from bufferx.config import get_preset
-from bufferx.geometry import translate_frames
 
 
 def run_one(pair, keypoints: int, first: str) -> dict:
+    """The lite preset with an unreachable tau_N: the first scale is solved alone (its pose in
+    ``result.trace[0]``), then all scales pooled (the result's global pose, before the verification)."""
     cfg = get_preset("lite").replace(
         keypoints={"num_keypoints": keypoints}, early_exit={"first_scale": first, "min_inliers": 10**9}
     )
-    bx = bufferx.BufferX(cfg)
+    bx = bufferx.BufferX(cfg).load()
     source, target = load_cloud(pair.source), load_cloud(pair.target)
-    stages: list[dict] = []
-    original = bx._consensus_and_solve
-    start = time.perf_counter()
-
-    def recording(pooled, voxel, sensor_origin, rng, timer):
-        outcome = original(pooled, voxel, sensor_origin, rng, timer)
-        stages.append({"T_work": outcome.T.tolist(), "inliers": outcome.num_inliers,
-                       "consensus": outcome.num_consensus, "correspondences": outcome.num_correspondences,
-                       "seconds": time.perf_counter() - start})
-        return outcome
-
-    bx._consensus_and_solve = recording
-    bx.load()
-    start = time.perf_counter()
     result = bx.register(source, target)
-    offset = target.mean(axis=0)
+    alone, last = result.trace[0], result.trace[-1]
+    pooled_pose = result.verification["T_target_source_global"] if result.verification else result.T_target_source
+    stages = [
+        {"T": alone.T_target_source, "inliers": alone.num_solver_inliers, "consensus": alone.num_consensus,
+         "correspondences": alone.num_matches, "seconds": alone.elapsed_s},
+        {"T": np.asarray(pooled_pose), "inliers": result.num_inliers, "consensus": result.evidence["num_consensus"],
+         "correspondences": result.num_correspondences, "seconds": last.elapsed_s},
+    ]
     record = {"case_id": pair.case_id, "domain": pair.domain, "keypoints": keypoints, "first": first, "stages": []}
     for stage in stages:
-        T = translate_frames(np.asarray(stage.pop("T_work")), offset)
-        rte, rre = registration_errors(T, pair.T_target_source_gt)
+        rte, rre = registration_errors(stage.pop("T"), pair.T_target_source_gt)
         stage.update(rte=rte, rre=rre, success=bool(is_success(rte, rre, pair.thresholds)))
         record["stages"].append(stage)
     record["total_seconds"] = result.timings["total"]

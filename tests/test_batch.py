@@ -87,11 +87,13 @@ def shared_target_pairs(tmp_path_factory):
 def _oracle_pipeline(pair):
     from test_pipeline import GroundTruthOracle
 
-    from bufferx.pipeline import BufferX, CorrelationYaw
+    from bufferx.nn.encoders import CorrelationYaw
+    from bufferx.pipeline import BufferX
 
     # the batch mechanics are under test, not the pose: the local verification's ICP slides this 23 %-overlap
-    # object scan by ~3 deg (RRE still right, not the frame-origin RTE), so the global pose is returned
-    config = BufferXConfig().replace(keypoints={"num_keypoints": 300}, scales=["middle"], verify={"apply": False})
+    # object scan by ~3 deg (RRE still right, not the frame-origin RTE), so the global pose is returned; the local
+    # scale alone is right for every seed tried (0-5: RTE <= 0.036 of 0.056), the middle one for most only
+    config = BufferXConfig().replace(keypoints={"num_keypoints": 300}, scales=["local"], verify={"apply": False})
     oracle = GroundTruthOracle(pair.T_target_source, pair.target.mean(axis=0))
     return BufferX(config, encoder=oracle, yaw=CorrelationYaw())
 

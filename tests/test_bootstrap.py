@@ -112,12 +112,8 @@ def test_radii_equal_brute_force(monkeypatch, budget):
         assert (dist < r * (1 - 1e-12)).sum(axis=1).mean() < tau / 100 * 600
 
 
-def test_radii_cap_and_neighbour_floor():
-    points = np.random.default_rng(2).uniform(size=(600, 3))
-    free = estimate_radii(points, (5.0, 0.5), 50, np.random.default_rng(0))
-    capped = estimate_radii(points, (5.0, 0.5), 50, np.random.default_rng(0), cap=free[1] * 1.5)
-    assert capped == (free[1] * 1.5, free[1])
-    tiny = points[:30]
+def test_radii_neighbour_floor():
+    tiny = np.random.default_rng(2).uniform(size=(600, 3))[:30]
     # 0.5 % of 30 points is below the query itself: r would be 0 without the floor
     assert estimate_radii(tiny, (0.5,), 10, np.random.default_rng(0)) == (0.0,)
     floored = estimate_radii(tiny, (0.5,), 10, np.random.default_rng(0), min_neighbours=1)
@@ -189,7 +185,7 @@ def test_run_bootstrap_estimates_everything():
     expected = estimate_radii(dense, cfg.scale_shares_percent, 200, _rng_after_shapes(source, target, cfg))
     assert tuple(est.radii.values()) == pytest.approx(expected, rel=1e-12)
     assert est.radius_cap == pytest.approx(200 * est.voxel_size)
-    assert est.warnings == ()
+    assert est.warnings == () and est.notes == ()
 
 
 def _rng_after_shapes(source, target, cfg):
@@ -225,15 +221,17 @@ def test_run_bootstrap_rejects_bad_pins(changes, message):
         run_bootstrap(cloud, cloud, replace(BootstrapConfig(), **changes), np.random.default_rng(0))
 
 
-def test_run_bootstrap_warnings_units_and_cap():
+def test_run_bootstrap_notes_what_it_decided_and_warns_of_nothing_routine():
+    # a capped radius or a share rounded up to 2 points is the rule working, not something to fix: notes,
+    # not warnings (the units of the clouds are the input stage's check, tests/test_units.py)
     cloud = lidar_like(3, 2000)
     cfg = BootstrapConfig(radius_queries=100, radius_cap_rule="absolute", radius_cap=1.0)
     huge = run_bootstrap(cloud * 1500.0, cloud * 1500.0, cfg, np.random.default_rng(0))  # spans ~20 km
-    assert any("spans" in w and "metres" in w for w in huge.warnings)
     assert all(r == 1.0 for r in huge.radii.values())
-    assert sum("capped at 1" in w for w in huge.warnings) == 3
-    tiny = run_bootstrap(cloud * 1e-5, cloud * 1e-5, BootstrapConfig(radius_queries=100), np.random.default_rng(0))
-    assert any("spans" in w for w in tiny.warnings)
+    assert sum("capped at 1" in n for n in huge.notes) == 3 and huge.warnings == ()
+    small = lidar_like(4, 120)
+    est = run_bootstrap(small, small, BootstrapConfig(radius_queries=50), np.random.default_rng(0))
+    assert any("under 2 points" in n for n in est.notes) and est.warnings == ()
 
 
 def test_run_bootstrap_on_bunny_scans():

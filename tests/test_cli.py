@@ -105,3 +105,99 @@ def test_help_is_fast_and_lists_commands():
     assert proc.returncode == 0
     for command in ("register", "inspect"):
         assert command in proc.stdout
+
+
+# ---------------------------------------------------------------------------
+# help, version and the refusals of the parser (in-process, through the real entry point)
+# ---------------------------------------------------------------------------
+def _main(capsys, *args: str) -> tuple[int, str, str]:
+    from bufferx.tools.cli import main
+
+    code = main(list(args))
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_version_and_short_help_everywhere(capsys):
+    import bufferx
+    from bufferx.tools.cli import COMMANDS
+
+    for flag in ("--version", "-V"):
+        code, out, _ = _main(capsys, flag)
+        assert code == 0 and out.strip() == f"bufferx {bufferx.__version__}"
+    for flag in ("-h", "--help"):
+        code, out, _ = _main(capsys, flag)
+        assert code == 0 and "register" in out and "--version" in out
+    for command in COMMANDS:
+        code, out, err = _main(capsys, command, "-h")
+        assert code == 0 and "Usage: bufferx " + command in out, (command, err)
+
+
+def test_boolean_flags_show_as_plain_flags_and_take_no_value(capsys):
+    from bufferx.tools.cli import COMMANDS
+
+    for command in COMMANDS:
+        code, out, _ = _main(capsys, command, "-h")
+        assert code == 0 and "<bool>" not in out, (command, out)
+    code, out, _ = _main(capsys, "register", "-h")
+    json_line = next(line for line in out.splitlines() if "--json" in line)
+    assert "print one JSON object" in json_line  # a flag: its help follows the name, no value in between
+    code, _, err = _main(capsys, "register", "a.ply", "b.ply", "--json=false")
+    assert code == 2 and "--json" in err and "does not take a value" in err
+
+
+def test_choices_are_the_configs_own():
+    from typing import get_args, get_type_hints
+
+    from bufferx.config import PRESETS, RefineConfig
+    from bufferx.tools.options import PresetName, RefineMethod
+
+    assert set(get_args(PresetName)) == set(PRESETS)
+    assert set(get_args(RefineMethod)) == set(get_args(get_type_hints(RefineConfig)["method"]))
+
+
+def test_bad_preset_is_refused_before_torch_is_imported(tmp_path):
+    cloud = _write_txt(tmp_path / "cloud.xyz", _cloud(500))
+    for command in (["inspect", str(cloud)], ["register", str(cloud), str(cloud)]):
+        script = ("import sys; from bufferx.tools.cli import main; "
+                  f"code = main({command + ['--preset', 'nope']!r}); print(code, 'torch' in sys.modules)")
+        proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+        assert proc.stdout.split() == ["2", "False"], (command, proc.stdout, proc.stderr)
+        assert "--preset" in proc.stderr and "'nope'" in proc.stderr and "'lite'" in proc.stderr
+
+
+def test_unknown_refine_names_the_option_and_its_choices(capsys):
+    code, _, err = _main(capsys, "register", "a.ply", "b.ply", "--refine", "gicp")
+    assert code == 2 and "--refine" in err and "'icp'" in err and "'none'" in err, err
+    assert "config.refine" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_inspect_of_one_cloud_names_no_reference(tmp_path, capsys):
+    cloud = _write_txt(tmp_path / "cloud.xyz", _cloud(3000))
+    code, out, err = _main(capsys, "inspect", str(cloud))
+    assert code == 0, err
+    assert "voxel" in out and "reference cloud" not in out
+    code, out, err = _main(capsys, "inspect", str(cloud), str(cloud))
+    assert code == 0 and "reference cloud" in out, err
+
+
+def test_register_many_counts_one_good_and_one_bad_pair(tmp_path, capsys, monkeypatch):
+    import bufferx.tools.batch
+    from bufferx.result import RegistrationResult
+
+    class Identity:
+        def register(self, source, target, *, seed=0):
+            return RegistrationResult(
+                T_target_source=np.eye(4), success=True, num_inliers=50, inlier_ratio=0.5, num_correspondences=100,
+                voxel_size=0.05, radii={}, mode="lrf", scales_used=("middle",), solver="ransac", timings={},
+                confidence=0.95)
+
+    monkeypatch.setattr(bufferx.tools.batch, "_build_pipeline", lambda *args, **kwargs: Identity())
+    _write_txt(tmp_path / "a.xyz", _cloud(500))
+    (tmp_path / "pairs.csv").write_text("source,target\na.xyz,a.xyz\nmissing.xyz,a.xyz\n")
+    out = tmp_path / "results.csv"
+    code, stdout, err = _main(capsys, "register-many", str(tmp_path / "pairs.csv"), "--out", str(out), "--no-progress")
+    assert code == 0, err
+    summary = stdout.splitlines()[0]
+    assert summary.startswith("2 pairs: 1 registered (1 successful), 1 error"), summary
+    assert "this run: 2 run, 0 already in" in summary

@@ -7,12 +7,15 @@ import json
 import numpy as np
 import pytest
 
-from bufferx import BufferXConfig
+from bufferx import BufferXConfig, BufferXError
 from bufferx.confidence import (
     FEATURES,
     MODEL_PATH,
     ConfidenceModel,
+    ConfidenceModelError,
     Evidence,
+    ScaleMatches,
+    judge,
     load_model,
     scale_agreement_evidence,
 )
@@ -36,9 +39,7 @@ def _evidence(**changes) -> Evidence:
 
 @pytest.fixture(scope="module")
 def model() -> ConfidenceModel:
-    loaded = load_model()
-    assert loaded is not None, f"{MODEL_PATH} is missing: run benchmarks/calibrate_confidence.py"
-    return loaded
+    return load_model()
 
 
 # --------------------------------------------------------------------------- the shipped model
@@ -60,14 +61,21 @@ def test_shipped_model_is_well_formed(model):
     assert again.probability(_evidence()) == pytest.approx(model.probability(_evidence()))
 
 
-def test_malformed_model_file_is_an_error_and_a_missing_one_is_none(tmp_path):
-    assert load_model(tmp_path / "absent.json") is None
+def test_malformed_or_missing_model_files_are_errors(tmp_path):
+    assert issubclass(ConfidenceModelError, BufferXError)
+    with pytest.raises(ConfidenceModelError, match="absent.json is missing"):
+        load_model(tmp_path / "absent.json")
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"format": "bufferx-confidence-v1", "features": ["overlap"]}))
-    with pytest.raises(ValueError, match="malformed"):
+    with pytest.raises(ConfidenceModelError, match="malformed"):
         load_model(bad)
-    with pytest.raises(ValueError, match="unknown feature"):
+    bad.write_text("{not json")
+    with pytest.raises(ConfidenceModelError, match="malformed"):
+        ConfidenceModel.load(bad)
+    with pytest.raises(ConfidenceModelError, match="unknown feature"):
         ConfidenceModel(("no_such_thing",), np.zeros(1), np.ones(1), np.ones(1), 0.0, 0.9)
+    with pytest.raises(ConfidenceModelError, match="threshold"):
+        ConfidenceModel(("overlap",), np.zeros(1), np.ones(1), np.ones(1), 0.0, 1.5)
 
 
 def test_confidence_is_a_probability_and_monotone_in_the_evidence(model):
@@ -129,13 +137,18 @@ def test_scale_agreement_evidence_finds_the_scales_that_agree():
         # every match proposes the true pose (scale 2: each its own random pose)
         R = np.repeat(T[:3, :3][None], 50, axis=0)
         t = q - np.einsum("lij,lj->li", R, p)
-        scales.append((p, q, R, t))
+        scales.append(ScaleMatches(p, q, R, t))
         eps.append(np.full(50, 0.5))
-    rotations, shifts = scale_agreement_evidence(scales, np.concatenate(eps), T, voxel=0.1)
+    scales.append(ScaleMatches(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))))
+    agreement = scale_agreement_evidence(scales, np.concatenate(eps), T, voxel=0.1)
+    rotations, shifts = agreement.rotation_deg, agreement.shift_voxels
     assert rotations[0] < 1e-6 and shifts[0] < 1e-6 and rotations[1] < 1e-6 and shifts[1] < 1e-6
-    assert shifts[2] > 5.0
-    e = _evidence(scale_rotation_deg=rotations, scale_shift_voxels=shifts)
+    assert shifts[2] > 5.0 and rotations[3] is None and shifts[3] is None
+    assert agreement.consensus[:2] == (50, 50) and 1 <= agreement.consensus[2] < 50 and agreement.consensus[3] is None
+    e = _evidence(scale_rotation_deg=rotations[:3], scale_shift_voxels=shifts[:3])
     assert e.scale_agreement() == pytest.approx(2 / 3)
+    pooled = ScaleMatches.pool(scales)
+    assert len(pooled) == 150 and np.array_equal(pooled.q[50:100], scales[1].q)
 
 
 def test_distinct_rival_is_the_best_supported_different_pose():
@@ -158,18 +171,22 @@ def test_distinct_rival_is_the_best_supported_different_pose():
     assert distinct_rival(R[:40], t[:40], p[:40], q[:40], eps[:40], counts[:40], T, voxel=0.05) == (None, 0.0)
 
 
-def test_without_the_model_file_the_old_rule_applies_with_a_warning(monkeypatch):
-    import bufferx.pipeline as pipeline
+def test_a_missing_shipped_model_is_a_broken_install_with_a_clear_error(monkeypatch, tmp_path):
+    import bufferx.confidence as confidence
 
-    monkeypatch.setattr(pipeline, "load_confidence_model", lambda: None)
-    cfg = BufferXConfig()
-    outcome = pipeline._Outcome(np.eye(4), 12, 100, 15, "ransac", True, 0.5, None, _evidence(num_inliers=12))
-    warnings: list[str] = []
-    success, confidence, reason = pipeline._judge(outcome, cfg, outcome.evidence, warnings)
-    assert success and reason is None and 0.0 <= confidence <= 1.0
-    assert len(warnings) == 1 and "uncalibrated" in warnings[0]
-    few = dataclasses.replace(outcome, num_inliers=5)
-    assert pipeline._judge(few, cfg, few.evidence, [])[0] is False
+    monkeypatch.setattr(confidence, "MODEL_PATH", tmp_path / "confidence.json")
+    with pytest.raises(ConfidenceModelError, match="reinstall bufferx"):
+        judge(_evidence())
+    with pytest.raises(BufferXError, match="is missing"):
+        load_model()
+
+
+def test_judge_takes_the_models_verdict_unless_the_solve_failed(model):
+    strong = _evidence(num_inliers=300, num_consensus=350, margin=0.1, overlap=0.9, scale_rotation_deg=(1.0, 1.0, 1.0),
+                       scale_shift_voxels=(0.5, 0.5, 0.5))
+    assert judge(strong) == model.judge(strong)
+    success, confidence, reason = judge(strong, "no mutual matches between the clouds")
+    assert not success and confidence == model.probability(strong) and reason == "no mutual matches between the clouds"
 
 
 # --------------------------------------------------------------------------- through the real API
@@ -185,7 +202,6 @@ def test_pair_without_overlap_is_flagged_unsuccessful(model):
     assert isinstance(result.failure_reason, str) and result.failure_reason
     assert set(result.evidence) >= {"num_inliers", "num_consensus", "margin", "overlap", "scale_agreement",
                                     "rival_support", "rival_overlap"}
-    assert not any("uncalibrated" in w for w in result.warnings)
     json.dumps(result.to_dict(), allow_nan=False)
     assert result.to_dict()["evidence"] == result.evidence
 

@@ -28,3 +28,11 @@ def test_synth_command_writes_the_shared_csv_format(tmp_path):
     for row in rows:
         assert len(row["T_target_source"].split()) == 16
         assert (tmp_path / row["source"]).exists() and (tmp_path / row["target"]).exists()
+
+
+def test_demo_refuses_a_bad_picture_path_before_registering(tmp_path, capsys):
+    assert main(["demo", "--plot", str(tmp_path / "demo.jpg")]) == 2
+    err = capsys.readouterr().err
+    assert "--plot" in err and "must end in .png" in err
+    assert main(["demo", "--preset", "fast"]) == 2
+    assert "'fast' is not one of 'default', 'lite'" in capsys.readouterr().err

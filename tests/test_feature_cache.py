@@ -1,16 +1,26 @@
-"""The target-feature cache and the pipeline hook that consults it."""
+"""The per-cloud feature function, its cache, and registrations with and without one."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from bufferx import BufferXConfig, ConfigError
-from bufferx.feature_cache import FeatureCache, FeatureKey, cloud_fingerprint, target_rng
+from bufferx.feature_cache import (
+    CloudFeatures,
+    FeatureCache,
+    FeatureKey,
+    FeatureSettings,
+    cloud_fingerprint,
+    scale_features,
+    stream_rng,
+)
+
+SETTINGS = FeatureSettings(mode="lrf", sensor_origin=(0.0, 0.0, 0.0), seed=0, num_keypoints=100,
+                           per_scale_keypoints=False, points_per_patch=512)
 
 
 def _key(**changes) -> FeatureKey:
-    values = dict(cloud="abc", sensor_origin=(0.0, 0.0, 0.0), voxel_size=0.05, radius=1.0, mode="lrf", scale="middle",
-                  keypoint_seed=0, num_keypoints=100, per_scale_keypoints=False, points_per_patch=512, encoder="e")
+    values = dict(cloud="abc", settings=SETTINGS, scale="middle", radius=1.0, encoder="e")
     values.update(changes)
     return FeatureKey(**values)
 
@@ -37,62 +47,86 @@ def test_fingerprint_follows_the_values_not_the_memory_layout():
     assert cloud_fingerprint(points) != cloud_fingerprint(points[:-1])
 
 
-def test_target_generators_depend_on_the_seed_and_stream_only():
-    a = target_rng(3, "keypoints").integers(0, 1 << 30, 4)
-    b = target_rng(3, "keypoints").integers(0, 1 << 30, 4)
-    c = target_rng(3, "patches").integers(0, 1 << 30, 4)
-    d = target_rng(3, "patches", scale_index=1).integers(0, 1 << 30, 4)
+def test_generators_depend_on_the_seed_stream_and_index_only():
+    a = stream_rng(3, "keypoints").integers(0, 1 << 30, 4)
+    b = stream_rng(3, "keypoints").integers(0, 1 << 30, 4)
+    c = stream_rng(3, "patches").integers(0, 1 << 30, 4)
+    d = stream_rng(3, "patches", 1).integers(0, 1 << 30, 4)
+    e = stream_rng(3, "solver", 1).integers(0, 1 << 30, 4)
     assert np.array_equal(a, b) and not np.array_equal(a, c) and not np.array_equal(c, d)
+    assert not np.array_equal(d, e)
 
 
-def test_pipeline_hook_returns_cached_target_features_identical_to_a_recomputation():
+def _oracle_setup(num_keypoints: int = 80):
     from test_pipeline import GroundTruthOracle
 
-    from bufferx.pipeline import BufferX, CorrelationYaw, _Timer
     from bufferx.synth.pairs import make_pair
 
     pair = make_pair(3, kind="object")
     oracle = GroundTruthOracle(pair.T_target_source, pair.target.mean(axis=0))
-    config = BufferXConfig().replace(keypoints={"num_keypoints": 80})
-    target_down = pair.target[::4] - pair.target.mean(axis=0)
-    origin = -pair.target.mean(axis=0)
-    args = dict(target_down=target_down, scale="middle", scale_index=0, radius=0.05, mode="lrf", voxel=0.004,
-                sensor_origin=origin, seed=5, encoder=oracle, timer=_Timer())
+    config = BufferXConfig().replace(keypoints={"num_keypoints": num_keypoints})
+    return pair, oracle, config
 
+
+def test_cloud_features_from_the_cache_equal_a_recomputation_and_keypoints_are_drawn_once():
+    pair, oracle, _ = _oracle_setup()
+    target_down = pair.target[::4] - pair.target.mean(axis=0)
+    settings = FeatureSettings(mode="lrf", sensor_origin=tuple(-pair.target.mean(axis=0)), seed=5, num_keypoints=80,
+                               per_scale_keypoints=False, points_per_patch=512)
+    cache = FeatureCache()
+    cached = CloudFeatures(target_down, "target", settings, oracle, cache)
+    first = cached.at("middle", 0.05)
+    calls = oracle.calls
+    again = CloudFeatures(target_down, "target", settings, oracle, cache).at("middle", 0.05)  # another registration
+    assert oracle.calls == calls and again is first and cache.stats()["hits"] == 1
+    other = cached.at("global", 0.08)  # another scale: computed, on the same keypoints
+    assert oracle.calls == calls + 1 and cache.stats()["misses"] == 2
+    np.testing.assert_array_equal(other.keypoints, first.keypoints)
+    # the same cloud in the other role is the same entry: roles are in neither the key nor the draws
+    CloudFeatures(target_down, "source", settings, oracle, cache).at("middle", 0.05)
+    assert cache.stats()["hits"] == 2
+
+    fresh = scale_features(target_down, settings, "middle", 0.05, oracle, role="target")  # no cache, no memo
+    for name in ("keypoints", "frames", "descriptors"):
+        np.testing.assert_array_equal(getattr(fresh, name), getattr(first, name))
+    assert len(first.keypoints) == 80
+    per_scale = FeatureSettings(**{**settings.__dict__, "per_scale_keypoints": True})
+    assert not np.array_equal(scale_features(target_down, per_scale, "local", 0.03, oracle, role="target").keypoints,
+                              first.keypoints)
+
+
+def test_a_feature_cache_does_not_change_the_pose():
+    """The same pair with and without a FeatureCache, and with a cache already holding both clouds."""
+    from bufferx.nn.encoders import CorrelationYaw
+    from bufferx.pipeline import BufferX
+
+    pair, oracle, config = _oracle_setup()
+    plain = BufferX(config, encoder=oracle, yaw=CorrelationYaw()).register(pair.source, pair.target, seed=4)
     cache = FeatureCache()
     cached = BufferX(config, encoder=oracle, yaw=CorrelationYaw(), feature_cache=cache)
-    first = cached._target_scale_features(**args)
-    calls = oracle.calls
-    second = cached._target_scale_features(**args)
-    assert oracle.calls == calls and second is first and cache.stats()["hits"] == 1
-    cached._target_scale_features(**{**args, "radius": 0.08})  # another scale: computed
-    assert oracle.calls == calls + 1 and cache.stats()["misses"] == 2
-
-    fresh = BufferX(config, encoder=oracle, yaw=CorrelationYaw())._target_scale_features(**args)  # no cache
-    np.testing.assert_array_equal(fresh.keypoints, first.keypoints)
-    np.testing.assert_array_equal(fresh.descriptors, first.descriptors)
-    assert len(first.keypoints) == 80
+    first = cached.register(pair.source, pair.target, seed=4)
+    assert cache.stats() == {"hits": 0, "misses": 6, "entries": 6}  # two clouds x three scales
+    second = cached.register(pair.source, pair.target, seed=4)
+    assert cache.stats()["hits"] == 6
+    assert np.array_equal(plain.T_target_source, first.T_target_source)
+    assert np.array_equal(plain.T_target_source, second.T_target_source)
+    assert plain.evidence == first.evidence == second.evidence
 
 
 def test_register_reuses_the_target_features_for_a_second_source():
     """Through BufferX.register: two sources against one (larger, hence reference) target; the second
     call takes every scale's target features from the cache, and a cached run equals a fresh one."""
-    from test_pipeline import GroundTruthOracle
+    from bufferx.nn.encoders import CorrelationYaw
+    from bufferx.pipeline import BufferX
 
-    from bufferx.pipeline import BufferX, CorrelationYaw
-    from bufferx.synth.pairs import make_pair
-
-    pair = make_pair(3, kind="object")
-    oracle = GroundTruthOracle(pair.T_target_source, pair.target.mean(axis=0))
-    config = BufferXConfig().replace(keypoints={"num_keypoints": 80})
+    pair, oracle, config = _oracle_setup()
     sources = [pair.source[::3], pair.source[1::3]]  # both smaller than the target: same voxel and radii
     cache = FeatureCache()
     pipeline = BufferX(config, encoder=oracle, yaw=CorrelationYaw(), feature_cache=cache)
     first = pipeline.register(sources[0], pair.target, seed=2)
-    misses = cache.stats()["misses"]
+    assert cache.stats()["misses"] == 6
     second = pipeline.register(sources[1], pair.target, seed=2)
-    assert misses == 3 and cache.stats()["hits"] == 3 and cache.stats()["misses"] == misses
-    again = BufferX(config, encoder=oracle, yaw=CorrelationYaw(), feature_cache=FeatureCache()).register(
-        sources[1], pair.target, seed=2)
+    assert cache.stats()["hits"] == 3 and cache.stats()["misses"] == 9  # the new source's three scales
+    again = BufferX(config, encoder=oracle, yaw=CorrelationYaw()).register(sources[1], pair.target, seed=2)
     np.testing.assert_array_equal(again.T_target_source, second.T_target_source)
     assert first.voxel_size == second.voxel_size

@@ -426,6 +426,43 @@ def test_text_with_only_a_header(tmp_path):
     assert_message_names(excinfo, path, "no numeric rows")
 
 
+@pytest.mark.parametrize("name, content", [
+    ("colour_first.csv", "r,g,b,x,y,z\n" + "".join(f"1,2,3,{x},{y},{z}\n" for x, y, z in XYZ)),
+    ("upper.txt", "X Y Z intensity\n" + "".join(f"{x} {y} {z} 9\n" for x, y, z in XYZ)),
+    ("shuffled.txt", "Intensity Z X Y\n" + "".join(f"9 {z} {x} {y}\n" for x, y, z in XYZ)),
+    ("cloudcompare.txt", "//X,Y,Z,R,G,B\n" + "".join(f"{x},{y},{z},0,0,0\n" for x, y, z in XYZ)),
+    ("hash.xyz", "# time y x z\n" + "".join(f"0 {y} {x} {z}\n" for x, y, z in XYZ)),
+    ("names_and_comment.csv", '"x","z","y",label\n# units: m\n' + "".join(f"{x},{z},{y},7\n" for x, y, z in XYZ)),
+    ("fewer_names.xyz", "x y z\n" + "".join(f"{x} {y} {z} 10 20 30\n" for x, y, z in XYZ)),
+])
+def test_text_header_picks_x_y_z_by_name(tmp_path, name, content):
+    path = tmp_path / name
+    path.write_text(content)
+    np.testing.assert_array_equal(read_points(path), XYZ)
+
+
+@pytest.mark.parametrize("header", ["r,g,b,u,v,w", "Easting Northing Elevation intensity", "x,y,height,t"])
+def test_text_header_without_x_y_z_is_refused(tmp_path, header):
+    path = tmp_path / "named.csv"
+    separator = "," if "," in header else " "
+    row = separator.join(str(k) for k in range(len(header.replace(",", " ").split())))
+    path.write_text(header + "\n" + (row + "\n") * 3)
+    with pytest.raises(InputFileError) as excinfo:
+        read_points(path)
+    assert_message_names(excinfo, path, f"the header '{header}'", "x, y, z")
+
+
+@pytest.mark.parametrize("content", [
+    "".join(f"{x} {y} {z} 5\n" for x, y, z in XYZ),  # no header: the first three columns
+    "# exported by a scanner\n" + "".join(f"{x},{y},{z},5\n" for x, y, z in XYZ),  # a comment is not a header
+    "Scan of the hall\n" + "".join(f"{x} {y} {z} 5 6 7\n" for x, y, z in XYZ),  # a title: other count
+])
+def test_text_without_a_header_of_names_reads_the_first_three_columns(tmp_path, content):
+    path = tmp_path / "cloud.txt"
+    path.write_text(content)
+    np.testing.assert_array_equal(read_points(path), XYZ)
+
+
 def test_npy_with_extra_columns_and_integer_dtype(tmp_path):
     np.save(tmp_path / "four.npy", np.column_stack([XYZ, np.arange(4)]))
     np.save(tmp_path / "ints.npy", np.arange(12, dtype=np.int16).reshape(4, 3))

@@ -102,6 +102,36 @@ def test_submap_diameter_ignores_a_few_stray_points():
     assert submap_diameter(with_strays) == pytest.approx(submap_diameter(disc), rel=0.02)
 
 
+class _ScriptedRegistrar:
+    """Answers by the tile's point count: (inliers, confidence) per count; identity pose."""
+
+    def __init__(self, answers: dict[int, tuple[int, float]]):
+        self.answers = answers
+
+    def register(self, source, target, seed=0):
+        inliers, confidence = self.answers[len(target)]
+        return RegistrationResult(T_target_source=np.eye(4), success=confidence > 0.5, num_inliers=inliers,
+                                  inlier_ratio=0.5, num_correspondences=2 * inliers, voxel_size=0.1, radii={},
+                                  mode="gravity", scales_used=(), solver="scripted", timings={}, confidence=confidence)
+
+
+def test_localize_chooses_by_confidence_not_inliers():
+    rng = np.random.default_rng(0)
+    submap = np.column_stack([rng.uniform(0, 10, (500, 2)), rng.uniform(0, 2, 500)])
+    dense = np.column_stack([rng.uniform(0, 10, (3000, 2)), rng.uniform(0, 2, 3000)])  # many inliers, unsure
+    sparse = np.column_stack([rng.uniform(200, 210, (2000, 2)), rng.uniform(0, 2, 2000)])  # fewer, confident
+    map_points = np.concatenate([dense, sparse])
+    result = localize(submap, map_points, pipeline=_ScriptedRegistrar({3000: (400, 0.30), 2000: (120, 0.95)}),
+                      tile_factor=2.0)
+    assert result.confidence == 0.95 and result.num_inliers == 120
+    assert result.runner_up_inliers == 400 and result.runner_up_confidence == 0.30
+    assert np.all(np.abs(np.array(result.tile_center_xy) - 205.0) <= result.tile_size / 2)
+    # equal confidence: more inliers wins
+    tie = localize(submap, map_points, pipeline=_ScriptedRegistrar({3000: (400, 0.95), 2000: (120, 0.95)}),
+                   tile_factor=2.0)
+    assert tie.num_inliers == 400
+
+
 # --------------------------------------------------------------------------- #
 # localisation
 # --------------------------------------------------------------------------- #
@@ -121,7 +151,7 @@ def town_localization(town):
     return result, registrar, seen, map_with_strays, submap, inputs_before, T_map_submap
 
 
-def test_localize_picks_the_tile_with_the_most_inliers_and_skips_empty_ones(town_localization):
+def test_localize_picks_the_most_confident_tile_and_skips_empty_ones(town_localization):
     result, registrar, seen, map_points, submap, (map_before, submap_before), T_map_submap = town_localization
     ran = [t for t in result.tiles if t.skipped is None]
     skipped = [t for t in result.tiles if t.skipped]
@@ -130,9 +160,10 @@ def test_localize_picks_the_tile_with_the_most_inliers_and_skips_empty_ones(town
     assert len(result.tiles) == len(plan_tiles(map_points, result.tile_size, 0.5)) > len(ran) > 4
     assert result.tile_size == pytest.approx(1.5 * submap_diameter(submap))
     winner = result.tiles[result.best_tile]
-    assert result.num_inliers == winner.num_inliers == max(t.num_inliers for t in ran)
+    assert result.confidence == winner.confidence == max(t.confidence for t in ran)
+    assert result.num_inliers == winner.num_inliers
     assert np.all(np.abs(np.array(winner.center_xy) - T_map_submap[:2, 3]) <= result.tile_size / 2)
-    assert result.runner_up_inliers < result.num_inliers
+    assert result.runner_up_inliers < result.num_inliers and result.runner_up_confidence <= result.confidence
     payload = json.loads(json.dumps(result.to_dict()))
     assert payload["best_tile"] == result.best_tile and len(payload["tiles"]) == len(result.tiles)
     np.testing.assert_array_equal(map_points, map_before)
@@ -165,7 +196,7 @@ def test_localize_command_with_the_shipped_networks(tmp_path, capsys):
     payload = json.loads(capsys.readouterr().out)
     ran = [t for t in payload["tiles"] if t["skipped"] is None and t["error"] is None]
     assert len(ran) >= 2 and payload["best_tile"] in [t["index"] for t in ran]
-    assert payload["num_inliers"] == max(t["num_inliers"] for t in ran)
+    assert payload["confidence"] == max(t["confidence"] for t in ran)
     rte, rre = transform_errors(np.array(payload["T_map_submap"]), T_map_submap)
     assert payload["success"] and rte < 0.5 and rre < 3.0, (rte, rre, payload["tiles"])
     from bufferx.io import read_transform

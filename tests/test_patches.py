@@ -183,10 +183,10 @@ def test_build_patch_tensor_chains_the_stages():
     lrf = build_patch_tensor(points, keypoints, 0.5, 64, "lrf", origin, np.random.default_rng(0))
     offsets = gather_patches(points, keypoints, 0.5, 64, np.random.default_rng(0))
     A = lrf_rotations(offsets, keypoints - origin)
-    np.testing.assert_allclose(lrf.rotations, A)
+    np.testing.assert_allclose(lrf.frames, A)
     assert torch.equal(lrf.binned, spherical_binning(rotate_patches(offsets, A)))
     gravity = build_patch_tensor(points, keypoints, 0.5, 64, "gravity", origin, np.random.default_rng(0))
-    np.testing.assert_array_equal(gravity.rotations, np.tile(np.eye(3), (5, 1, 1)))
+    np.testing.assert_array_equal(gravity.frames, np.tile(np.eye(3), (5, 1, 1)))
     assert torch.equal(gravity.binned, spherical_binning(offsets))
     with pytest.raises(PointCloudError, match="mode"):
         build_patch_tensor(points, keypoints, 0.5, 64, "other", origin, np.random.default_rng(0))

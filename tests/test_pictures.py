@@ -6,16 +6,17 @@ exercise the command's file handling in a second; the real registration is cover
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-import bufferx.pipeline
+import bufferx.api
 from bufferx.tools.cli import main
 from bufferx.tools.demo import demo_pair
 from bufferx.io import read_transform, write_points
 from bufferx.result import RegistrationResult
-from bufferx.tools.viz import plot_registration, registration_title
+from bufferx.tools.viz import distances_to, plot_registration, principal_axes, registration_title
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -31,7 +32,7 @@ def _ground_truth_result(T_target_source: np.ndarray) -> RegistrationResult:
     return RegistrationResult(
         T_target_source=T_target_source, success=True, num_inliers=321, inlier_ratio=0.25, num_correspondences=1284,
         voxel_size=0.0171, radii={"global": 1.0, "middle": 0.5, "local": 0.25}, mode="lrf",
-        scales_used=("global", "middle", "local"), solver="ransac", timings={"total": 0.0})
+        scales_used=("global", "middle", "local"), solver="ransac", timings={"total": 0.0}, confidence=0.93)
 
 
 @pytest.fixture()
@@ -46,7 +47,7 @@ def demo_files(tmp_path, monkeypatch):
         calls.append((src, tgt))
         return _ground_truth_result(T_target_source)
 
-    monkeypatch.setattr(bufferx.pipeline, "register", fake_register)
+    monkeypatch.setattr(bufferx.api, "register", fake_register)
     return source_path, target_path, T_target_source, calls
 
 
@@ -61,6 +62,25 @@ def test_plot_registration_writes_a_png_atomically(tmp_path):
 def test_registration_title_names_inliers_and_voxel():
     title = registration_title(_ground_truth_result(np.eye(4)), "a.ply", "b.pcd")
     assert "a.ply -> b.pcd" in title and "321 inliers" in title and "voxel 0.0171" in title and "success" in title
+    assert "confidence 0.93" in title
+
+
+def test_views_come_from_the_targets_shape():
+    # an RGB-D fragment in the camera frame: a wall 3 m x 2 m facing the camera, thin along z (the depth)
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1.5, 1.5, 4000), rng.uniform(-1, 1, 4000), rng.normal(2.0, 0.01, 4000)])
+    axes = principal_axes(wall)
+    assert abs(axes[2] @ [0, 0, 1]) > 0.99  # the first view looks along the depth, at the wall
+    assert abs(axes[0] @ [1, 0, 0]) > 0.99  # its horizontal axis is the wall's long side
+    np.testing.assert_allclose(axes @ axes.T, np.eye(3), atol=1e-9)
+    assert np.linalg.det(axes) == pytest.approx(1.0)  # right-handed: no view is a mirror image
+    np.testing.assert_array_equal(principal_axes(wall[:, [2, 0, 1]])[2].round(), [1, 0, 0])  # any frame
+
+
+def test_source_colour_is_its_distance_to_the_target():
+    target = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(distances_to(np.array([[0.0, 0.3, 0.0], [1.0, 0.0, 0.4]]), target), [0.3, 0.4])
+    assert np.isinf(distances_to(np.ones((2, 3)), np.zeros((0, 3)))).all()
 
 
 def test_register_writes_plot_and_html(tmp_path, demo_files, capsys):
@@ -101,3 +121,53 @@ def test_two_outputs_into_one_file_exit_2(tmp_path, demo_files, capsys):
     code = main(["register", str(source_path), str(target_path), "-o", str(same), "--plot", str(same)])
     assert code == 2 and "already the -o/--output output" in capsys.readouterr().err
     assert calls == [] and not same.exists()
+
+
+@pytest.mark.parametrize("where, message", [("under_a_file", "a_file is not a folder"), ("a_folder", "is a folder")])
+def test_an_output_that_cannot_be_a_file_is_refused_before_registering(tmp_path, demo_files, capsys, where, message):
+    source_path, target_path, _, calls = demo_files
+    (tmp_path / "a_file").write_text("not a folder")
+    (tmp_path / "a_folder.html").mkdir()
+    page = tmp_path / "a_file" / "pair.html" if where == "under_a_file" else tmp_path / "a_folder.html"
+    matrix = tmp_path / "T.txt"
+    code = main(["register", str(source_path), str(target_path), "-o", str(matrix), "--html", str(page)])
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code == 2 and len(lines) == 1 and "--html" in lines[0] and message in lines[0], lines
+    assert calls == [] and not matrix.exists()
+
+
+def test_an_output_under_proc_is_refused_before_registering(tmp_path, demo_files, capsys):
+    source_path, target_path, _, calls = demo_files
+    if not Path("/proc/self").is_dir():
+        pytest.skip("no /proc")
+    code = main(["register", str(source_path), str(target_path), "-o", str(tmp_path / "T.txt"),
+                 "--html", "/proc/x/pair.html"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--html /proc/x/pair.html" in err and "cannot write" in err, err
+    assert calls == [] and not (tmp_path / "T.txt").exists()
+
+
+def test_a_failing_late_output_leaves_no_output_behind(tmp_path, demo_files, capsys, monkeypatch):
+    import bufferx.tools.viewer
+
+    source_path, target_path, _, calls = demo_files
+    matrix, png, page = tmp_path / "T.txt", tmp_path / "pictures" / "pair.png", tmp_path / "pages" / "pair.html"
+    matrix.write_text("old matrix")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+
+    def failing_viewer(path, *args, **kwargs):
+        Path(path).write_text("half a page")  # a half-written file, then the failure
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(bufferx.tools.viewer, "write_registration_viewer", failing_viewer)
+    code = main(["register", str(source_path), str(target_path), "-o", str(matrix), "--plot", str(png),
+                 "--html", str(page)])
+    captured = capsys.readouterr()
+    lines = [line for line in captured.err.splitlines() if line.strip()]
+    assert code == 2 and len(calls) == 1
+    assert len(lines) == 1 and lines[0].startswith("bufferx: error: --html"), lines
+    assert "No space left on device" in lines[0] and "no output file was written" in lines[0]
+    assert "-o/--output" in lines[0] and "--plot" in lines[0]  # the others named as not written either
+    assert captured.out == ""
+    assert matrix.read_text() == "old matrix"  # the old file is left as it was
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # no file, no folder, no temp

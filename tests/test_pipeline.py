@@ -14,8 +14,9 @@ import pytest
 import torch
 
 from bufferx import BufferXConfig
-from bufferx.geometry import invert_transform, transform_errors, transform_points
-from bufferx.pipeline import BufferX, CorrelationYaw, PatchBatch
+from bufferx.geometry import transform_errors, transform_points
+from bufferx.nn.encoders import CorrelationYaw, PatchBatch
+from bufferx.pipeline import BufferX
 
 
 class GroundTruthOracle:
@@ -107,6 +108,40 @@ def test_lite_early_exit_stops_after_one_scale(small_config):
     assert result.solver == "kiss"
     rte, rre = transform_errors(result.T_target_source, pair.T_target_source)
     assert rre < 2.0
+    # the trace: one scale, solved alone, and the exit taken on it
+    (step,) = result.trace
+    assert step.scale == "middle" and step.exited is True and step.num_solver_inliers >= 10
+    assert step.radius == result.radii["middle"] and step.source_keypoints == step.target_keypoints == 300
+    assert step.num_matches == result.num_correspondences and step.num_consensus == result.evidence["num_consensus"]
+    np.testing.assert_array_equal(step.T_target_source, result.verification["T_target_source_global"])
+
+
+def test_trace_and_progress_report_every_scale_without_changing_the_result(small_config):
+    """A failed early exit (unreachable tau_N): the first scale's own pose in the trace, then all scales
+    pooled; the progress hook hears each stage and leaves the pose as it is."""
+    import json
+
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind="object")
+    config = small_config.replace(early_exit={"enabled": True, "first_scale": "local", "min_inliers": 10**9})
+    stages: list[str] = []
+    result = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0, progress=stages.append)
+    quiet = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
+    np.testing.assert_array_equal(result.T_target_source, quiet.T_target_source)
+    assert stages == ["input", "bootstrap", "features local", "matching local", "consensus", "features global",
+                      "matching global", "features middle", "matching middle", "consensus", "verify"]
+    assert [s.scale for s in result.trace] == ["local", "global", "middle"] == list(result.scales_used)
+    first, *others = result.trace
+    assert first.exited is False and first.T_target_source.shape == (4, 4) and first.num_solver_inliers >= 0
+    assert all(s.T_target_source is None and s.exited is None for s in others)
+    assert sum(s.num_matches for s in result.trace) == result.num_correspondences
+    assert all(0 < s.num_consensus <= s.num_matches for s in result.trace)
+    assert [s.elapsed_s for s in result.trace] == sorted(s.elapsed_s for s in result.trace)
+    rte, rre = transform_errors(first.T_target_source, pair.T_target_source)
+    assert rre < 2.0  # the oracle's first scale alone is right too, in the original frames
+    trace = json.loads(json.dumps(result.to_dict()["trace"], allow_nan=False))
+    assert trace[0]["scale"] == "local" and trace[1]["T_target_source"] is None and len(trace) == 3
 
 
 def test_same_seed_same_transform(small_config):
@@ -130,7 +165,7 @@ def test_nan_rows_dropped_with_warning(small_config):
 
 
 def test_yaw_method_in_the_config_picks_the_estimator():
-    from bufferx.pipeline import CostNetYaw
+    from bufferx.nn.encoders import CostNetYaw
 
     correlation = BufferX(BufferXConfig().replace(network={"yaw_method": "correlation"})).load()
     costnet = BufferX(BufferXConfig().replace(network={"yaw_method": "costnet"})).load()
@@ -153,7 +188,7 @@ def test_fused_encoder_equals_the_plain_network_in_float32_and_bf16_stays_close(
 
     from bufferx.nn.inference import InferenceSpinNet
     from bufferx.nn.weights import load_networks
-    from bufferx.pipeline import NetworkEncoder
+    from bufferx.nn.encoders import NetworkEncoder
 
     networks = load_networks(None, device="cpu")
     offsets = _unit_ball_patches(np.random.default_rng(0), 48)

@@ -93,7 +93,8 @@ def test_pipeline_hook_refines_after_the_global_pose():
     """Through BufferX with the ground-truth oracle: the global pose is kept in the result, ICP runs, JSON has it."""
     from test_pipeline import GroundTruthOracle
 
-    from bufferx.pipeline import BufferX, CorrelationYaw
+    from bufferx.nn.encoders import CorrelationYaw
+    from bufferx.pipeline import BufferX
     from bufferx.synth.pairs import make_pair
 
     pair = make_pair(3, kind="object")

@@ -35,7 +35,8 @@ from bufferx.errors import BufferXError, PointCloudError
 from bufferx.geometry import make_transform, random_rotation, transform_errors, transform_points
 from bufferx.inputs import as_points
 from bufferx.io import read_points, read_transform, write_points
-from bufferx.pipeline import BufferX, CorrelationYaw
+from bufferx.nn.encoders import CorrelationYaw
+from bufferx.pipeline import BufferX
 from scenes import box_scene  # noqa: E402 - tests/ is on sys.path under pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -310,7 +311,7 @@ def test_in_memory_clouds_with_absurd_coordinates_are_refused(value, problem):
 
 @pytest.mark.parametrize("strict, expected_code", [(True, 1), (False, 0)])
 def test_strict_exits_1_exactly_when_the_registration_is_unsuccessful(tmp_path, monkeypatch, strict, expected_code):
-    import bufferx.pipeline
+    import bufferx.api
     from bufferx.result import RegistrationResult
 
     def unsuccessful(source, target, **kwargs):
@@ -318,7 +319,7 @@ def test_strict_exits_1_exactly_when_the_registration_is_unsuccessful(tmp_path, 
                                   num_correspondences=20, voxel_size=0.05, radii={}, mode="lrf", scales_used=(),
                                   solver="kiss", timings={"total": 0.1}, failure_reason="only 2 inliers")
 
-    monkeypatch.setattr(bufferx.pipeline, "register", unsuccessful)
+    monkeypatch.setattr(bufferx.api, "register", unsuccessful)
     cloud = write_points(tmp_path / "cloud.ply", np.random.default_rng(0).uniform(-1, 1, (100, 3)))
     code, out, err = run_cli_in_process("register", str(cloud), str(cloud), "--json", *(["--strict"] if strict else []))
     assert code == expected_code, err
@@ -431,7 +432,8 @@ PEAK_MEMORY_SCRIPT = textwrap.dedent("""
     import numpy as np, torch
     sys.path.insert(0, {tests!r})
     from test_reliability import FAST_CONFIG, IdentityOracle
-    from bufferx.pipeline import BufferX, CorrelationYaw
+    from bufferx.nn.encoders import CorrelationYaw
+    from bufferx.pipeline import BufferX
     from scenes import box_scene
 
     target = box_scene(np.random.default_rng(1), 20_000)
@@ -585,8 +587,10 @@ PATH_WRITES = re.compile(r"\.write_text\(|\.write_bytes\(|mkstemp\(|os\.replace\
 SERIALISERS = re.compile(r"\b(savefig|torch\.save|np\.save|np\.savetxt|np\.savez\w*|json\.dump|\.to_csv)\(")
 # (file, text of the line) allowed to write outside bufferx.io.atomic_write, and why
 WRITE_EXCEPTIONS = {
-    ("bench/runner.py", 'csv_path.open("a"'): "append-only journal, rewritten atomically at the start and the end",
-    ("bench/runner.py", 'details_path.open("a")'): "the same journal's details",
+    ("datasets/results_csv.py", 'file.open("a"'): "append-only journal (the benchmark's results.csv and "
+                                                 "details.jsonl), rewritten atomically at the start and the end",
+    ("tools/outputs.py", "os.replace(staging, final)"): "moves files already written by atomic_write into place "
+                                                        "together (a command's outputs: all or none)",
 }
 
 
@@ -596,7 +600,7 @@ def test_every_file_writer_goes_through_the_one_atomic_helper():
     offenders = []
     for path in sorted(package.rglob("*.py")):
         relative = path.relative_to(package).as_posix()
-        allowed_lines = _atomic_write_lines(path) if relative == "io.py" else range(0)
+        allowed_lines = _atomic_write_lines(path) if relative == "io/atomic.py" else range(0)
         for number, line in enumerate(path.read_text().splitlines(), start=1):
             code = line.split("#", 1)[0]
             writes_by_path = PATH_WRITES.search(code) or (

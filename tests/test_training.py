@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from bufferx.geometry import random_rotation, rotation_taking_to_z, rotation_z
+from bufferx.geometry import random_rotation, rotation_z
 from bufferx.training.data import ScanPair, extract_samples, yaw_label
 from bufferx.training.losses import batch_hard_contrastive, circular_bin_error, equivariance_cross_entropy, yaw_huber
 

@@ -67,17 +67,21 @@ def _screenshot(tmp_path: Path, page: Path, fragment: str = "") -> np.ndarray:
     return np.round(rgb * 255).astype(np.uint8)
 
 
-def _pixels_per_role(rgb: np.ndarray) -> dict[str, int]:
-    """Pixels whose chromaticity (colour regardless of the depth shading) matches each cloud's colour."""
-    pixels = rgb.reshape(-1, 3).astype(np.float64)
-    brightness = pixels.sum(axis=1)
-    chroma = pixels / np.maximum(brightness, 1.0)[:, None]
-    counts = {}
+def _role_masks(rgb: np.ndarray) -> dict[str, np.ndarray]:
+    """(H, W) bool per cloud: pixels whose chromaticity (colour regardless of the depth shading) is its colour."""
+    pixels = rgb.astype(np.float64)
+    brightness = pixels.sum(axis=2)
+    chroma = pixels / np.maximum(brightness, 1.0)[..., None]
+    masks = {}
     for role, colour in CLOUD_COLOURS_RGB.items():
         reference = np.array(colour, dtype=np.float64) / sum(colour)
-        close = np.abs(chroma - reference).max(axis=1) < 0.03
-        counts[role] = int((close & (brightness > 120)).sum())  # darker pixels are the background and text
-    return counts
+        close = np.abs(chroma - reference).max(axis=2) < 0.03
+        masks[role] = close & (brightness > 120)  # darker pixels are the background and text
+    return masks
+
+
+def _pixels_per_role(rgb: np.ndarray) -> dict[str, int]:
+    return {role: int(mask.sum()) for role, mask in _role_masks(rgb).items()}
 
 
 @pytest.fixture(scope="module")
@@ -147,6 +151,13 @@ def test_bad_transform_and_cloud_shape_are_refused(tmp_path):
     assert list(tmp_path.iterdir()) == []  # nothing half-written
 
 
+def test_the_panel_folds_and_the_fit_leaves_it_free(demo_page):
+    page = demo_page.read_text(encoding="utf-8")
+    assert 'id="collapse"' in page and "panel=closed" in page
+    assert "<details><summary>T_target_source</summary>" in page  # the matrix folded away by default
+    assert "freeArea()" in page  # fit() centres the clouds in the part of the window the panel leaves free
+
+
 def test_writing_is_atomic_and_replaces_an_old_page(tmp_path):
     path = tmp_path / "view.html"
     path.write_text("old")
@@ -170,6 +181,18 @@ def test_chromium_fragment_toggles_the_clouds(tmp_path, demo_page):
     counts = _pixels_per_role(_screenshot(tmp_path, demo_page, fragment="show=source&view=top"))
     assert counts["source"] > DRAWN_PIXELS, counts
     assert counts["target"] < BLANK_PIXELS and counts["aligned"] < BLANK_PIXELS, counts
+
+
+@needs_chromium
+def test_chromium_clouds_are_not_under_the_panel(tmp_path, demo_page):
+    cloud = {}
+    for fragment in ("", "panel=closed"):
+        masks = _role_masks(_screenshot(tmp_path, demo_page, fragment=fragment))
+        cloud[fragment] = masks["target"] | masks["aligned"]
+    # open, the panel is 290 px wide at the left: the clouds are fitted right of it
+    assert cloud[""].sum() > DRAWN_PIXELS and cloud[""][:, :300].sum() < 0.01 * cloud[""].sum()
+    # folded to one line at the top left: nothing under it
+    assert cloud["panel=closed"].sum() > DRAWN_PIXELS and cloud["panel=closed"][:40, :300].sum() == 0
 
 
 @needs_chromium

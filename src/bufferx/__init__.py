@@ -42,6 +42,7 @@ __all__ = [
     "PointCloudError",
     "RegistrationResult",
     "WeightsError",
+    "align",
     "get_preset",
     "localize",
     "register",
@@ -50,14 +51,22 @@ __all__ = [
 
 
 def __getattr__(name: str) -> Any:
-    if name in ("BufferX", "register"):
-        from . import pipeline
+    if name == "BufferX":
+        from .pipeline import BufferX
 
-        return getattr(pipeline, name)
+        return BufferX
+    if name == "register":
+        from .api import register
+
+        return register
     if name == "register_many":  # layers on top of the pipeline, imported on first use
         from .tools.batch import register_many
 
         return register_many
+    if name == "align":
+        from .tools.align import align
+
+        return align
     if name == "localize":
         from .tools.localize import localize
 

@@ -3,6 +3,13 @@ density, and the choice between the PCA local frame and gravity alignment.
 
 Everything here is estimated from the two clouds alone, in their own units; values
 pinned in ``BootstrapConfig`` are used as given (and reported as pinned).
+
+The rules assume metres: v = coef * sqrt(extent) has the unit m^1/2 in its coefficients, and
+``voxel_floor`` (1 mm) and the 'absolute' ``radius_cap`` (5.0) are lengths in metres. The input stage
+(inputs.prepare_pair, ``input.units``) checks the units and scales other units to metres first.
+
+Warnings are for what the user can fix; what the rules decided on their own (a radius capped, a
+share of a tiny cloud rounded up) goes to ``BootstrapEstimate.notes``.
 """
 from __future__ import annotations
 
@@ -23,11 +30,6 @@ from .sampling import farthest_point_sampling, voxel_downsample
 Mode = Literal["lrf", "gravity"]
 Role = Literal["source", "target"]
 
-# [ours] plausible span of a cloud in metres (bounding-box diagonal), ALGORITHM 1.1
-_MAX_PLAUSIBLE_SPAN_M = 10_000.0
-_MIN_PLAUSIBLE_SPAN_M = 0.001
-
-
 # --------------------------------------------------------------------------- #
 # Shape of one cloud
 # --------------------------------------------------------------------------- #
@@ -37,7 +39,7 @@ class CloudShape:
 
     eigenvalues (3,) descending l1 >= l2 >= l3 of the sample's covariance; v3 (3,) the
     unit axis of l3; extent_v3 = max - min of ALL points projected on v3;
-    bounding_box_diagonal of all points (for the units check).
+    bounding_box_diagonal of all points (for the voxel cap).
     """
 
     num_points: int
@@ -201,7 +203,6 @@ def estimate_radii(
     shares_percent: tuple[float, ...],
     num_queries: int,
     rng: np.random.Generator,
-    cap: float | None = None,
     min_neighbours: int = 0,
     count_sample: int | None = None,
 ) -> tuple[float, ...]:
@@ -211,7 +212,8 @@ def estimate_radii(
     smallest r at which a closed ball (distance <= r, the query itself included) holds
     on average at least tau % of the N points, i.e. the K-th smallest of the Q * N
     pooled query-point distances with K = ceil(tau / 100 * N * Q). Not rounded (the
-    reference bisects to +/- 0.01 points and rounds to 0.01). Then min(r, cap).
+    reference bisects to +/- 0.01 points and rounds to 0.01) and not capped (``run_bootstrap``
+    applies ``radius_cap``).
     ``min_neighbours`` > 0 raises K to at least (1 + min_neighbours) * Q, so tiny clouds
     (tau % of N below one point) still get a ball that holds neighbours.
     Memory: KD-tree counts plus at most ~2M pair distances at a time, never Q x N.
@@ -252,8 +254,6 @@ def estimate_radii(
     if brackets:
         for slot, radius in zip(open_slots, _kth_pooled_distances(tree, queries, brackets, open_targets)):
             radii[slot] = radius
-    if cap is not None:
-        radii = [min(r, cap) for r in radii]
     return tuple(float(r) for r in radii)
 
 
@@ -308,6 +308,7 @@ class BootstrapEstimate:
     radii: scale name -> radius, keys in SCALE_NAMES order (global, middle, local).
     source_down (K, 3), target_down (K', 3): the voxel-downsampled clouds.
     estimated: which of voxel_size / radii / mode were estimated (True) or pinned (False).
+    warnings: what the user can act on; notes: what the rules decided (a radius capped, ...), informational.
     """
 
     voxel_size: float
@@ -321,6 +322,7 @@ class BootstrapEstimate:
     target_down: np.ndarray
     warnings: tuple[str, ...]
     estimated: dict[str, bool]
+    notes: tuple[str, ...] = ()
 
 
 def _positive_finite(value: float, where: str) -> float:
@@ -335,15 +337,6 @@ def _pinned_radii(cfg: BootstrapConfig) -> tuple[float, ...] | None:
     if len(cfg.radii) != len(SCALE_NAMES):
         raise ConfigError(f"bootstrap.radii needs {len(SCALE_NAMES)} values {SCALE_NAMES}, got {cfg.radii!r}")
     return tuple(_positive_finite(r, f"bootstrap.radii[{i}]") for i, r in enumerate(cfg.radii))
-
-
-def _units_warning(role: str, span: float) -> list[str]:
-    if _MIN_PLAUSIBLE_SPAN_M <= span <= _MAX_PLAUSIBLE_SPAN_M:
-        return []
-    return [
-        f"the {role} cloud spans {span:.4g} m (bounding-box diagonal); if it is not in metres, the "
-        f"estimated voxel size may be off: the voxel rule assumes metres (pin bootstrap.voxel_size)"
-    ]
 
 
 def run_bootstrap(
@@ -368,7 +361,7 @@ def run_bootstrap(
         "target": analyse_shape(target, cfg.sample_ratio, rng, name="target"),
     }
     reference = _reference_role(len(source), len(target))
-    warnings = _units_warning(reference, shapes[reference].bounding_box_diagonal)
+    notes: list[str] = []
     voxel = pinned_voxel if pinned_voxel is not None else voxel_size_from_shape(shapes[reference], cfg)
 
     source_down = voxel_downsample(source, voxel)
@@ -386,18 +379,18 @@ def run_bootstrap(
             )
         # min_neighbours=1: a ball must hold at least one neighbour besides the query
         uncapped = estimate_radii(
-            dense, cfg.scale_shares_percent, cfg.radius_queries, rng, cap=None, min_neighbours=1,
+            dense, cfg.scale_shares_percent, cfg.radius_queries, rng, min_neighbours=1,
             count_sample=cfg.radius_sample_points,
         )
         radii = tuple(r if cap is None else min(r, cap) for r in uncapped)
         for name, tau, r_free, r in zip(SCALE_NAMES, cfg.scale_shares_percent, uncapped, radii):
             if tau / 100.0 * len(dense) < 2.0:
-                warnings.append(
+                notes.append(
                     f"the {density_reference} cloud has only {len(dense)} points after downsampling: {tau:g} % of "
                     f"them is under 2 points, so the {name} radius holds 2 points on average instead"
                 )
             if r < r_free:
-                warnings.append(
+                notes.append(
                     f"the {name} patch radius {r_free:.4g} was capped at {r:.4g} "
                     f"(bootstrap.radius_cap_rule = {cfg.radius_cap_rule!r})"
                 )
@@ -416,7 +409,8 @@ def run_bootstrap(
         radius_cap=cap,
         source_down=source_down,
         target_down=target_down,
-        warnings=tuple(warnings),
+        warnings=(),  # nothing here the user must fix: the units are the input stage's check
+        notes=tuple(notes),
         estimated={
             "voxel_size": pinned_voxel is None,
             "radii": pinned_radii is None,

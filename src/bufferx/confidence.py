@@ -11,7 +11,8 @@ shipped as ``data/confidence.json``: ``confidence`` = the model's probability th
 right (within the protocol's RTE / RRE thresholds), ``success`` = confidence >= the shipped
 threshold (chosen for >= 99 % precision on the calibration pairs) and a valid solver result.
 The coefficients are sign-constrained, so the confidence never decreases when an inlier count, a
-ratio, the overlap or the agreement grows, nor when the consensus margin gets clearer.
+ratio, the overlap or the agreement grows, nor when the consensus margin gets clearer. The shipped
+file is part of the install: missing or malformed, it raises ``ConfidenceModelError``.
 """
 from __future__ import annotations
 
@@ -21,9 +22,14 @@ import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
+
+from .errors import BufferXError
+
+if TYPE_CHECKING:
+    from .verification import PoseCheck
 
 __all__ = [
     "AGREEMENT_MAX_ROTATION_DEG",
@@ -31,8 +37,12 @@ __all__ = [
     "FEATURES",
     "MODEL_PATH",
     "ConfidenceModel",
+    "ConfidenceModelError",
     "Evidence",
+    "ScaleAgreement",
+    "ScaleMatches",
     "distinct_rival",
+    "judge",
     "load_model",
     "scale_agreement_evidence",
 ]
@@ -47,9 +57,35 @@ AGREEMENT_MAX_ROTATION_DEG = 10.0
 AGREEMENT_MAX_SHIFT_VOXELS = 5.0  # median displacement over that hypothesis' own inlier matches
 
 
+class ConfidenceModelError(BufferXError):
+    """A confidence model file is missing or malformed (for the shipped one: a broken install)."""
+
+
 # --------------------------------------------------------------------------- #
 # Evidence
 # --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class ScaleMatches:
+    """The mutual matches of one scale and the pose hypothesis each proposes. L matches.
+
+    p (L, 3) source keypoints, q (L, 3) their target keypoints (working frame); R (L, 3, 3), t (L, 3):
+    each match's hypothesis ``q = R p + t`` (consensus.hypotheses_from_matches).
+    """
+
+    p: np.ndarray
+    q: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.p)
+
+    @classmethod
+    def pool(cls, scales: Sequence["ScaleMatches"]) -> "ScaleMatches":
+        """The scales' matches concatenated in order (sum L_k matches)."""
+        return cls(*(np.concatenate([getattr(s, name) for s in scales]) for name in ("p", "q", "R", "t")))
+
+
 @dataclass(frozen=True)
 class Evidence:
     """What the pipeline knows about its answer at the end of a registration.
@@ -121,6 +157,14 @@ class Evidence:
         return dataclasses.replace(self, verify_rotation_deg=float(rotation_deg), verify_shift_voxels=float(shift_voxels),
                                    constraint=float(constraint))
 
+    def with_check(self, check: "PoseCheck") -> "Evidence":
+        """Completed by ``verification.check_pose``: the overlaps and, when it ran, what the verification showed."""
+        evidence = self.with_overlap(check.overlap, check.rival_overlap)
+        verified = check.verification
+        if verified is None:
+            return evidence
+        return evidence.with_verification(verified.rotation_deg, verified.shift_voxels, verified.constraint)
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (strict JSON: no NaN / inf), derived ratios included."""
         agreement = self.scale_agreement()
@@ -167,8 +211,7 @@ class Evidence:
 
 def _agreement_thresholds() -> tuple[float, float]:
     """(rotation degrees, shift voxels) of the agreement: the shipped model's, else the module's defaults."""
-    model = load_model()
-    params = model.params if model is not None else {}
+    params = load_model().params
     return (float(params.get("max_rotation_deg", AGREEMENT_MAX_ROTATION_DEG)),
             float(params.get("max_shift_voxels", AGREEMENT_MAX_SHIFT_VOXELS)))
 
@@ -184,41 +227,54 @@ def _finite(value: float | None) -> float | None:
     return value if math.isfinite(value) else None
 
 
+@dataclass(frozen=True)
+class ScaleAgreement:
+    """Per scale that ran (in run order): its own best hypothesis against the final pose, None for a
+    scale without matches. rotation_deg: rotation angle to the final pose; shift_voxels: median
+    displacement |T_k p - T p| / voxel over that hypothesis' inlier matches; consensus: its inliers."""
+
+    rotation_deg: tuple[float | None, ...]
+    shift_voxels: tuple[float | None, ...]
+    consensus: tuple[int | None, ...]
+
+
 def scale_agreement_evidence(
-    scales: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    scales: Sequence[ScaleMatches],
     eps: np.ndarray,
     T: np.ndarray,
     voxel: float,
     chunk_size: int = 256,
-) -> tuple[tuple[float | None, ...], tuple[float | None, ...]]:
+) -> ScaleAgreement:
     """Per scale: how far its own best hypothesis is from the final pose T (4, 4).
 
-    scales: per scale (p (L_k, 3), q (L_k, 3), R (L_k, 3, 3), t (L_k, 3)) as the pipeline pools them;
-    eps: the pooled per-match inlier thresholds (sum L_k,). Each scale's best hypothesis is chosen
-    on that scale's own matches (independent of the other scales). Returns (rotation angle to T in
-    degrees, median displacement |T_k p - T p| / voxel over that hypothesis' own inlier matches)
-    per scale; None for a scale without matches.
+    scales: each scale's matches as the pipeline pools them (``ScaleMatches.pool``); eps: the pooled
+    per-match inlier thresholds (sum L_k,). Each scale's best hypothesis is chosen on that scale's
+    own matches (independent of the other scales).
     """
     from .consensus import best_hypothesis
     from .geometry import make_transform, median_displacement, rotation_error_deg
 
     rotations: list[float | None] = []
     shifts: list[float | None] = []
+    consensus: list[int | None] = []
     start = 0
-    for p, q, R, t in scales:
+    for scale in scales:
+        p, q, R, t = scale.p, scale.q, scale.R, scale.t
         n = len(p)
         eps_k = eps[start : start + n]
         start += n
         if n == 0:
             rotations.append(None)
             shifts.append(None)
+            consensus.append(None)
             continue
         best, mask, _ = best_hypothesis(R, t, p, q, eps_k, chunk_size)
         T_k = make_transform(R[best], t[best])
         rotations.append(rotation_error_deg(T_k[:3, :3], T[:3, :3]))
         support = p[mask] if mask.any() else p[best : best + 1]
         shifts.append(median_displacement(support, T_k, T) / voxel)
-    return tuple(rotations), tuple(shifts)
+        consensus.append(int(mask.sum()))
+    return ScaleAgreement(tuple(rotations), tuple(shifts), tuple(consensus))
 
 
 def distinct_rival(
@@ -374,17 +430,17 @@ class ConfidenceModel:
     def __post_init__(self) -> None:
         unknown = [f for f in self.features if f not in FEATURES]
         if unknown:
-            raise ValueError(f"confidence model: unknown feature(s) {unknown}; known: {sorted(FEATURES)}")
+            raise ConfidenceModelError(f"confidence model: unknown feature(s) {unknown}; known: {sorted(FEATURES)}")
         n = len(self.features)
         for name in ("mean", "scale", "coef"):
             value = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
             if len(value) != n or not np.isfinite(value).all():
-                raise ValueError(f"confidence model: {name} must hold {n} finite numbers, got {value.tolist()}")
+                raise ConfidenceModelError(f"confidence model: {name} must hold {n} finite numbers, got {value.tolist()}")
             object.__setattr__(self, name, value)
         if np.any(self.scale <= 0):
-            raise ValueError("confidence model: every scale must be positive")
+            raise ConfidenceModelError("confidence model: every scale must be positive")
         if not (math.isfinite(self.intercept) and 0.0 < self.threshold < 1.0):
-            raise ValueError(f"confidence model: bad intercept {self.intercept} or threshold {self.threshold}")
+            raise ConfidenceModelError(f"confidence model: bad intercept {self.intercept} or threshold {self.threshold}")
 
     # ---- evaluation ------------------------------------------------------
     def values(self, evidence: Evidence) -> np.ndarray:
@@ -443,7 +499,7 @@ class ConfidenceModel:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ConfidenceModel":
         if data.get("format") != MODEL_FORMAT:
-            raise ValueError(f"confidence model: format {data.get('format')!r}, expected {MODEL_FORMAT!r}")
+            raise ConfidenceModelError(f"confidence model: format {data.get('format')!r}, expected {MODEL_FORMAT!r}")
         return cls(
             features=tuple(data["features"]),
             mean=np.asarray(data["mean"], dtype=np.float64),
@@ -459,7 +515,16 @@ class ConfidenceModel:
 
     @classmethod
     def load(cls, path: str | Path) -> "ConfidenceModel":
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Read a model file; ``ConfidenceModelError`` when it cannot be read or is malformed."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ConfidenceModelError(f"confidence model {path} cannot be read ({exc.strerror or exc})") from exc
+        try:
+            return cls.from_dict(json.loads(text))
+        except (KeyError, TypeError, ValueError, ConfidenceModelError) as exc:  # JSONDecodeError is a ValueError
+            raise ConfidenceModelError(f"{path}: malformed confidence model ({exc})") from exc
 
 
 def _sigmoid(x: float | np.ndarray) -> float | np.ndarray:
@@ -471,17 +536,30 @@ def _load_cached(path: str, mtime_ns: int) -> ConfidenceModel:
     return ConfidenceModel.load(path)
 
 
-def load_model(path: str | Path | None = None) -> ConfidenceModel | None:
-    """The shipped model (or the one at ``path``); None when the file does not exist.
+def load_model(path: str | Path | None = None) -> ConfidenceModel:
+    """The shipped model (or the one at ``path``), read once per file version.
 
-    A file that exists but is malformed raises ``ValueError`` (a broken package, not a fallback case).
+    Raises ``ConfidenceModelError`` when the file is missing (for the shipped one: a broken install)
+    or malformed.
     """
     path = Path(path) if path is not None else MODEL_PATH
     try:
         mtime = path.stat().st_mtime_ns
-    except OSError:
-        return None
-    try:
-        return _load_cached(str(path), mtime)
-    except (KeyError, TypeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: malformed confidence model ({exc})") from exc
+    except OSError as exc:
+        fix = ("the installation is broken: reinstall bufferx (pip install --force-reinstall bufferx)"
+               if path == MODEL_PATH else "give the path of an existing model file")
+        raise ConfidenceModelError(f"confidence model {path} is missing ({exc.strerror or exc}); {fix}") from exc
+    return _load_cached(str(path), mtime)
+
+
+def judge(evidence: Evidence, failure_reason: str | None = None) -> tuple[bool, float, str | None]:
+    """-> (success, confidence in [0, 1], failure_reason) by the shipped calibrated model.
+
+    confidence = the model's probability that the pose is right; success = confidence >= its threshold
+    and a valid solver result. ``failure_reason`` (no matches, no valid solver result), when given,
+    overrides the model's verdict and its reason.
+    """
+    success, confidence, reason = load_model().judge(evidence)
+    if failure_reason:
+        return False, confidence, failure_reason
+    return success, confidence, reason

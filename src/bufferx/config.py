@@ -24,6 +24,11 @@ class InputConfig:
     min_points: int = 30  # refuse clouds with fewer finite points than this
     subtract_offset: bool = True  # [ours] subtract the target centroid first (far-from-origin precision)
     max_points: int = 2_000_000  # random cap before anything else; a warning says when it applied
+    # the clouds' unit: "m", "cm", "mm" scale them to metres internally (the estimation rules assume metres) and
+    # return the pose in these units; None: as given, with a warning when they do not look like metres (median
+    # point spacing >= 0.4 units, inputs.check_units); "auto": the unit that check finds likely (a note says which).
+    # The pipeline then works in metres: lengths pinned elsewhere in the config are metres
+    units: Literal["m", "cm", "mm", "auto"] | None = None
 
 
 @dataclass(frozen=True)
@@ -180,12 +185,6 @@ class VerificationConfig:
 
 
 @dataclass(frozen=True)
-class SuccessConfig:
-    min_inliers: int = 10
-    min_inlier_ratio: float = 0.0
-
-
-@dataclass(frozen=True)
 class BufferXConfig:
     input: InputConfig = field(default_factory=InputConfig)
     bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
@@ -195,7 +194,6 @@ class BufferXConfig:
     consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     early_exit: EarlyExitConfig = field(default_factory=EarlyExitConfig)
-    success: SuccessConfig = field(default_factory=SuccessConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     verify: VerificationConfig = field(default_factory=VerificationConfig)
     scales: tuple[str, ...] = SCALE_NAMES  # order in which scales are processed
@@ -260,6 +258,9 @@ def _deep_merge(base: dict, update: dict) -> dict:
 
 # Keys renamed since a release, so an old config file gets told the new name.
 RENAMED_KEYS = {("config.solver", "refine"): "refit", ("config.solver", "refine_iterations"): "refit_iterations"}
+# Keys removed since a release: what replaced them.
+REMOVED_KEYS = {("config", "success"): "success is decided by the calibrated confidence model (data/confidence.json); "
+                                       "delete the section"}
 
 
 def _build(cls: type, data: Any, where: str):
@@ -271,6 +272,8 @@ def _build(cls: type, data: Any, where: str):
     if unknown:
         renamed = [f"{where}.{key} is now {where}.{RENAMED_KEYS[(where, key)]}" for key in sorted(unknown)
                    if (where, key) in RENAMED_KEYS]
+        renamed += [f"{where}.{key} was removed: {REMOVED_KEYS[(where, key)]}" for key in sorted(unknown)
+                    if (where, key) in REMOVED_KEYS]
         hint = f" ({'; '.join(renamed)})" if renamed else ""
         raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}{hint}; known: {sorted(known)}")
     kwargs = {}
@@ -354,9 +357,10 @@ def resolve_config(
     return cfg
 
 
-def load_config(preset: str, config_file: str | Path | None) -> BufferXConfig:
-    """The CLI's ``--preset`` / ``--config FILE`` (the file wins)."""
-    return BufferXConfig.from_file(config_file) if config_file else get_preset(preset)
+def load_config(preset: str, config_file: str | Path | None, *, units: str | None = None) -> BufferXConfig:
+    """The CLI's ``--preset`` / ``--config FILE`` (the file wins), and ``--units`` (``input.units``) over either."""
+    cfg = BufferXConfig.from_file(config_file) if config_file else get_preset(preset)
+    return cfg if units is None else cfg.replace(input={"units": units})
 
 
 def get_preset(name: str) -> BufferXConfig:

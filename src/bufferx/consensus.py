@@ -16,8 +16,7 @@ import torch
 
 from .errors import ConfigError, PointCloudError
 from .geometry import rotation_z
-
-NUM_AZIMUTH_BINS = 20
+from .patches import NUM_AZIMUTH
 
 
 def hypotheses_from_matches(
@@ -54,7 +53,7 @@ def inlier_thresholds(
     range_lambda: float | None = None,
     voxel_factor: float | None = None,
     origin: np.ndarray | None = None,
-    num_azimuth_bins: int = NUM_AZIMUTH_BINS,
+    num_azimuth_bins: int = NUM_AZIMUTH,
 ) -> np.ndarray:
     """Per-match inlier threshold eps (L,) for source keypoints p (L, 3).
 

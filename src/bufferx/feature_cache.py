@@ -1,54 +1,106 @@
-"""A cache of one cloud's per-scale network features, shared across registrations.
+"""One cloud's per-scale features (ALGORITHM 2-4) and a cache of them shared across registrations.
 
-When many sources are registered against one target (``bufferx register-many``,
-``bufferx localize``), the target's keypoints, local frames, descriptors and
-equivariant maps at a scale depend only on the target and on a few settings, so
-they can be computed once. ``FeatureKey`` names those settings; ``FeatureCache``
-holds the values (least recently used first out).
+``scale_features(points_down, settings, scale, radius, encoder, role=)`` is the one function that
+computes a cloud's keypoints, local frames, descriptors and equivariant maps at one scale, for the
+source and the target alike. Its random draws (FPS start, patch neighbours) come from generators
+derived only from the seed, the stream and the scale (``stream_rng``), never from a generator
+another stage used before, so the features are a function of the cloud and its arguments alone.
 
-The cached features are only valid when the target's random draws (FPS keypoints,
-patch neighbours) come from a generator of the target's own (``target_rng``), not
-from the generator the source used before it: then a cache hit returns exactly
-what a recomputation would. The pipeline consults the cache through
-``BufferX(feature_cache=...)``.
+``FeatureCache`` is a pure memo around it: keyed by ``FeatureKey`` (the cloud's fingerprint, the
+settings, the scale and radius, the encoder), a hit returns exactly what a recomputation would,
+so a registration gives the same pose with and without a cache. The cloud's role (source or
+target) is in neither the key nor the draws: a cloud's features are computed once whichever side
+of a pair it is on (many sources against one target in ``bufferx register-many``, every scan of
+``bufferx align`` in its pairs). ``CloudFeatures`` is what the pipeline holds per cloud during one
+registration: the keypoints drawn once (shared by the scales unless ``keypoints.per_scale``) and
+each scale's features through the cache when there is one.
 """
 from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
+import torch
 
+from . import patches, sampling
+from .config import SCALE_NAMES
 from .errors import ConfigError
 
-__all__ = ["FeatureCache", "FeatureKey", "cloud_fingerprint", "target_rng"]
+if TYPE_CHECKING:
+    from .nn.encoders import PatchEncoder
 
-# stream labels of the target's own generators (any fixed, distinct numbers)
-_KEYPOINT_STREAM = 1
-_PATCH_STREAM = 2
+__all__ = [
+    "CloudFeatures",
+    "FeatureCache",
+    "FeatureKey",
+    "FeatureSettings",
+    "STREAMS",
+    "ScaleFeatures",
+    "cloud_fingerprint",
+    "scale_features",
+    "select_keypoints",
+    "stream_rng",
+]
+
+# the random streams of one registration after the input and bootstrap stages (any fixed, distinct numbers)
+STREAMS = {"keypoints": 1, "patches": 2, "solver": 3}
+
+StageTimer = Callable[[str], AbstractContextManager]
+
+
+def stream_rng(seed: int, stream: str, index: int = 0) -> np.random.Generator:
+    """The generator of ``stream`` (a ``STREAMS`` name) number ``index``: a function of these three only."""
+    return np.random.default_rng([int(seed), STREAMS[stream], int(index)])
+
+
+def _untimed(stage: str) -> AbstractContextManager:
+    return nullcontext()
+
+
+@dataclass(frozen=True)
+class ScaleFeatures:
+    """Keypoint features of one cloud at one scale. M keypoints."""
+
+    keypoints: np.ndarray  # (M, 3) working frame
+    frames: np.ndarray  # (M, 3, 3) local frames (patches.framed_patches)
+    descriptors: np.ndarray  # (M, D)
+    equivariant: torch.Tensor  # (M, 32, 7, 20)
+
+
+@dataclass(frozen=True)
+class FeatureSettings:
+    """What a cloud's features depend on besides the cloud, the scale and the encoder.
+
+    sensor_origin: the (3,) view point in the working frame, as a tuple (it orients the local frames).
+    """
+
+    mode: str  # "lrf" or "gravity"
+    sensor_origin: tuple[float, float, float]
+    seed: int
+    num_keypoints: int
+    per_scale_keypoints: bool
+    points_per_patch: int
+
+    def keypoint_draw(self, scale: str) -> int:
+        """The keypoint stream a scale uses: its own (its SCALE_NAMES position) with per-scale keypoints, else 0."""
+        return SCALE_NAMES.index(scale) if self.per_scale_keypoints else 0
 
 
 @dataclass(frozen=True)
 class FeatureKey:
-    """What one cloud's features at one scale depend on.
-
-    cloud: ``cloud_fingerprint`` of the downsampled cloud in the working frame (it moves with the
-    frame's offset, so two offsets never share an entry); sensor_origin: the (3,) view point as a tuple.
-    """
+    """A ``FeatureCache`` entry: the cloud's fingerprint (downsampled, working frame: it moves with the
+    frame's offset, so two offsets never share an entry), every argument of ``scale_features`` but the
+    role, and the encoder's identity."""
 
     cloud: str
-    sensor_origin: tuple[float, float, float]
-    voxel_size: float
-    radius: float
-    mode: str  # "lrf" or "gravity"
+    settings: FeatureSettings
     scale: str
-    keypoint_seed: int
-    num_keypoints: int
-    per_scale_keypoints: bool
-    points_per_patch: int
-    encoder: str  # identity of the encoder that made the descriptors
+    radius: float
+    encoder: str
 
 
 def cloud_fingerprint(points: np.ndarray) -> str:
@@ -60,34 +112,72 @@ def cloud_fingerprint(points: np.ndarray) -> str:
     return digest.hexdigest()
 
 
-def target_rng(seed: int, stream: str, scale_index: int = 0) -> np.random.Generator:
-    """The target's own generator for ``stream`` ("keypoints" or "patches") at a scale: a function of the seed only."""
-    label = {"keypoints": _KEYPOINT_STREAM, "patches": _PATCH_STREAM}[stream]
-    return np.random.default_rng([int(seed), label, int(scale_index)])
+def _encoder_identity(encoder: Any) -> str:
+    return f"{type(encoder).__name__}@{id(encoder):x}"
+
+
+def select_keypoints(points_down: np.ndarray, settings: FeatureSettings, scale: str) -> np.ndarray:
+    """(K, 3) -> (min(num_keypoints, K), 3) farthest-point keypoints from the scale's keypoint stream."""
+    rng = stream_rng(settings.seed, "keypoints", settings.keypoint_draw(scale))
+    return points_down[sampling.farthest_point_sampling(points_down, settings.num_keypoints, rng)]
+
+
+def scale_features(
+    points_down: np.ndarray,
+    settings: FeatureSettings,
+    scale: str,
+    radius: float,
+    encoder: "PatchEncoder",
+    *,
+    role: str,
+    keypoints: np.ndarray | None = None,
+    timer: StageTimer = _untimed,
+) -> ScaleFeatures:
+    """One cloud's features at one scale: keypoints -> framed patches -> descriptors, equivariant maps.
+
+    points_down (K, 3): the downsampled cloud in the working frame; scale: a SCALE_NAMES name (its
+    position numbers the patch stream); radius: the patch radius. role ("source" / "target") only
+    reaches the encoder (``PatchBatch.role``). keypoints (M, 3): ``select_keypoints(points_down,
+    settings, scale)`` when already drawn (scales share them), else drawn here. ``timer(stage)``: a
+    context manager timing "keypoints", "patches" and "descriptor".
+    """
+    from .nn.encoders import PatchBatch
+
+    if keypoints is None:
+        with timer("keypoints"):
+            keypoints = select_keypoints(points_down, settings, scale)
+    with timer("patches"):
+        framed = patches.framed_patches(points_down, keypoints, radius, settings.points_per_patch, settings.mode,
+                                        np.asarray(settings.sensor_origin),
+                                        stream_rng(settings.seed, "patches", SCALE_NAMES.index(scale)))
+    with timer("descriptor"):
+        descriptors, equivariant = encoder.encode(PatchBatch(framed.offsets, keypoints, framed.frames, role))
+    return ScaleFeatures(keypoints, framed.frames, descriptors, equivariant)
 
 
 class FeatureCache:
     """Least-recently-used store of per-scale features, keyed by ``FeatureKey``.
 
     ``max_entries``: one entry is one cloud at one scale (1,500 keypoints: about 27 MB of
-    equivariant maps), so the default holds two targets at three scales.
+    equivariant maps), so the default holds one pair's two clouds at three scales; the least
+    recently used entry goes first, so a target shared by consecutive pairs stays.
     """
 
     def __init__(self, max_entries: int = 6) -> None:
         if max_entries < 1:
             raise ConfigError(f"FeatureCache max_entries must be at least 1, got {max_entries}")
         self.max_entries = max_entries
-        self._entries: OrderedDict[FeatureKey, Any] = OrderedDict()
+        self._entries: OrderedDict[Any, Any] = OrderedDict()
         self.hits = 0
         self.misses = 0
 
     def __len__(self) -> int:
         return len(self._entries)
 
-    def __contains__(self, key: FeatureKey) -> bool:
+    def __contains__(self, key: Any) -> bool:
         return key in self._entries
 
-    def get_or_compute(self, key: FeatureKey, compute: Callable[[], Any]) -> Any:
+    def get_or_compute(self, key: Any, compute: Callable[[], Any]) -> Any:
         """The cached value for ``key``, or ``compute()`` stored under it (evicting the oldest entry)."""
         if key in self._entries:
             self.hits += 1
@@ -105,3 +195,30 @@ class FeatureCache:
 
     def stats(self) -> dict[str, int]:
         return {"hits": self.hits, "misses": self.misses, "entries": len(self._entries)}
+
+
+class CloudFeatures:
+    """One cloud's ``scale_features`` during one registration, scale by scale (``at``): its keypoints
+    are drawn once per keypoint stream, and each scale's features come from ``cache`` when given."""
+
+    def __init__(self, points_down: np.ndarray, role: str, settings: FeatureSettings, encoder: "PatchEncoder",
+                 cache: FeatureCache | None = None, timer: StageTimer = _untimed) -> None:
+        self.points_down, self.role, self.settings = points_down, role, settings
+        self.encoder, self.cache, self.timer = encoder, cache, timer
+        self._keypoints: dict[int, np.ndarray] = {}
+        self._fingerprint: str | None = None
+
+    def at(self, scale: str, radius: float) -> ScaleFeatures:
+        if self.cache is None:
+            return self._compute(scale, radius)
+        if self._fingerprint is None:
+            self._fingerprint = cloud_fingerprint(self.points_down)
+        key = FeatureKey(self._fingerprint, self.settings, scale, float(radius), _encoder_identity(self.encoder))
+        return self.cache.get_or_compute(key, lambda: self._compute(scale, radius))
+
+    def _compute(self, scale: str, radius: float) -> ScaleFeatures:
+        draw = self.settings.keypoint_draw(scale)
+        features = scale_features(self.points_down, self.settings, scale, radius, self.encoder, role=self.role,
+                                  keypoints=self._keypoints.get(draw), timer=self.timer)
+        self._keypoints[draw] = features.keypoints
+        return features

@@ -129,13 +129,6 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     )
 
 
-def project_to_rotation(M: np.ndarray) -> np.ndarray:
-    """Nearest rotation (3, 3) to a (3, 3) matrix (SVD with det correction)."""
-    U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
 def kabsch(p: np.ndarray, q: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Weighted least-squares rigid transform (4, 4) with q ~ R p + t; p, q (N, 3)."""
     p = np.asarray(p, dtype=np.float64)

@@ -2,29 +2,61 @@
 
 ``as_points`` turns a path, array, torch tensor, open3d cloud or nested list into a ``CloudInput``
 ((N, 3) float64, finite, not a point or a line) or raises ``PointCloudError`` naming the input.
-``prepare_pair`` applies it to both clouds, caps their size and moves both by one common offset so
-far-from-origin frames (UTM, ECEF) keep their precision. File formats live in ``bufferx.io``.
+``prepare_pair`` applies it to both clouds, caps their size, checks their units and moves both by one
+common offset so far-from-origin frames (UTM, ECEF) keep their precision; with ``input.units`` set it
+also scales them to metres. File formats live in ``bufferx.io``.
+
+Units. The estimation rules downstream (the voxel from sqrt(extent), its floor) are written for metres.
+``check_units`` measures the median nearest-neighbour spacing and the extent of a cloud: no real scan in
+metres has a median spacing of 0.4 m or more (the 77 metre-scale clouds under ../shared/data: 0.0005 to
+0.27 m, bunny scans to sparse multi-beam LiDAR), while millimetre and centimetre clouds of the same
+scenes do (3DMatch in mm: 6 units): measured, all 77 in mm and 63 of 77 in cm are flagged (the 14 others,
+bunny and candlestick scans in cm, read as 2-3 m objects sampled every 5 mm, plausible metres). Which of
+mm and cm is the likelier is a guess from the spacing alone (mm first for 63 of the 77 in mm, cm first
+for 31 of the 63 flagged in cm); the warning names both. With ``input.units`` None the clouds are taken
+as metres and such clouds get a warning naming the likely unit; "m" / "cm" / "mm" scale them to metres
+internally (the pose comes back in the input units, ``PreparedPair.to_input_frame``); "auto" applies the
+likely unit. The working frame is in metres then, and so are the lengths a config pins
+(bootstrap.voxel_size / radii / radius_cap, solver.ransac_distance, refine.max_correspondence_distance).
 """
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .config import InputConfig
-from .errors import PointCloudError
-from .geometry import pca
+from .errors import ConfigError, PointCloudError
+from .geometry import make_transform, pca, translate_frames
 from .io import read_points
 
-__all__ = ["CloudInput", "PreparedPair", "as_points", "cap_points", "prepare_pair"]
+__all__ = ["CloudInput", "PreparedPair", "UnitsCheck", "as_points", "cap_points", "check_units", "prepare_pair",
+           "UNIT_SCALES"]
 
 # sqrt(l2 / l1) below this means the cloud is a line: no rotation about it is observable.
 COLLINEAR_SPREAD_RATIO = 1e-6
 # Largest |coordinate| accepted: UTM / ECEF frames (1e6-1e7 m, 1e10 in mm) fit with room to spare; beyond it
 # float64 resolves less than 0.1 units and the squared distances the pipeline forms head for overflow.
 MAX_ABS_COORDINATE = 1e15
+
+# metres per unit of each ``input.units`` (None and "auto" are decided per pair)
+UNIT_SCALES = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+_UNIT_NAMES = {"m": "metres", "cm": "centimetres", "mm": "millimetres"}
+# a median point spacing at or above this (in metres) is no real scan: the metre-scale clouds under
+# ../shared/data have 0.0005-0.27 m; the same scenes in cm or mm have 0.05-115 units (see the module docstring)
+MAX_METRE_SPACING = 0.4
+# below this (in metres) neither: 20x under the bunny's 0.5 mm, the densest real scan at hand
+MIN_METRE_SPACING = 2.5e-5
+# bounding-box diagonals beyond these (in metres) are no single scan or map either
+MAX_METRE_EXTENT, MIN_METRE_EXTENT = 10_000.0, 0.001
+# the candidate units are ranked by how close they bring the spacing to this typical metre spacing
+# (geometric middle of the 0.0005-0.27 m range measured)
+_TYPICAL_SPACING_M = 0.01
+_SPACING_QUERIES = 2000  # evenly strided query points of the spacing estimate (no randomness)
 
 
 # ---------------------------------------------------------------------------
@@ -141,11 +173,118 @@ def as_points(obj: Any, *, name: str = "cloud", min_points: int = 30) -> CloudIn
     return CloudInput(points=points, warnings=tuple(warnings), source_label=label)
 
 
+# ---------------------------------------------------------------------------
+# units
+# ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class UnitsCheck:
+    """How a cloud's scale reads in metres.
+
+    spacing: median distance from an evenly strided sample of at most 2,000 points to their nearest
+    other point at a distance (duplicates skipped), in the cloud's units; extent: bounding-box diagonal, in the cloud's units;
+    likely: the units ("mm", "cm") under which the spacing would be a real scan's, most plausible first,
+    when as metres it is not (``metres_plausible`` False).
+    """
+
+    spacing: float
+    extent: float
+    likely: tuple[str, ...]
+
+    @property
+    def metres_plausible(self) -> bool:
+        return self.spacing < MAX_METRE_SPACING and MIN_METRE_EXTENT <= self.extent <= MAX_METRE_EXTENT
+
+
+def check_units(points: np.ndarray) -> UnitsCheck:
+    """(N, 3) cloud -> UnitsCheck. Deterministic (no random draws) and cheap (one KD-tree, ~0.05 s at 300k points)."""
+    points = np.asarray(points, dtype=np.float64)
+    queries = points[:: max(1, len(points) // _SPACING_QUERIES)]
+    # the nearest point at a distance: copies of a point (up to 7 here) say nothing about the spacing
+    distances, _ = cKDTree(points).query(queries, k=min(8, len(points)))
+    nearest = np.where(distances > 0, distances, np.inf).min(axis=1)
+    nearest = nearest[np.isfinite(nearest)]
+    spacing = float(np.median(nearest)) if len(nearest) else 0.0
+    extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+    likely: tuple[str, ...] = ()
+    if spacing >= MAX_METRE_SPACING:
+        candidates = [unit for unit in ("mm", "cm") if spacing * UNIT_SCALES[unit] < MAX_METRE_SPACING]
+        likely = tuple(sorted(candidates, key=lambda u: abs(math.log(spacing * UNIT_SCALES[u] / _TYPICAL_SPACING_M))))
+    return UnitsCheck(spacing, extent, likely)
+
+
+def _pair_units_check(source: np.ndarray, target: np.ndarray | None) -> UnitsCheck:
+    """The pair's check: the denser cloud's spacing (a sparse sensor beside a dense one is no sign of
+    other units; both clouds in mm are) and the larger extent."""
+    checks = [check_units(source)] + ([] if target is None else [check_units(target)])
+    denser = min(checks, key=lambda c: c.spacing)
+    return UnitsCheck(denser.spacing, max(c.extent for c in checks), denser.likely)
+
+
+def _as_metres(check: UnitsCheck, scale: float) -> str:
+    return f"a {_length_text(check.extent * scale)} scene sampled every {_length_text(check.spacing * scale)}"
+
+
+def _length_text(metres: float) -> str:
+    for unit, size, shown_from in (("km", 1000.0, 1000.0), ("m", 1.0, 0.01), ("mm", 0.001, 1e-5)):
+        if metres >= shown_from:
+            return f"{metres / size:.3g} {unit}"
+    return f"{metres * 1e6:.3g} µm"
+
+
+def _units_findings(check: UnitsCheck, units: str | None) -> tuple[float, str | None, list[str], list[str]]:
+    """``input.units`` and the check -> (metres per input unit, the unit applied or None, warnings, notes).
+
+    Warnings only where the user can act: clouds that do not look like metres while ``units`` is None
+    (pass the unit, or units='m' to confirm metres), clouds that come out smaller than any real scan
+    (an explicit unit that is wrong, or clouds to scale). What "auto" chose is a note.
+    """
+    if units is not None and units != "auto" and units not in UNIT_SCALES:
+        raise ConfigError(f"input.units must be one of {[*UNIT_SCALES, 'auto']} or None, got {units!r}")
+    observed = f"median point spacing {check.spacing:.3g} units over a {check.extent:,.4g}-unit extent"
+    if units in UNIT_SCALES:
+        scale = UNIT_SCALES[units]
+        if check.extent * scale < MIN_METRE_EXTENT or 0 < check.spacing * scale < MIN_METRE_SPACING:
+            return scale, units, [f"with units='{units}' the clouds are {_as_metres(check, scale)} ({observed}), "
+                                  "smaller than any real scan: check input.units"], []
+        return scale, units, [], []
+    applied = None if units is None else "m"  # what None / "auto" apply when the clouds look like metres
+    if check.metres_plausible:
+        return 1.0, applied, [], [] if units is None else [f"input.units = 'auto': taken as metres ({observed})"]
+    if check.extent < MIN_METRE_EXTENT:
+        return 1.0, applied, [
+            f"the clouds span {_length_text(check.extent)} as metres (bounding-box diagonal), smaller than any "
+            "real scan; the voxel rule assumes metres: scale them or pin bootstrap.voxel_size"], []
+    if units == "auto" and check.likely:
+        unit = check.likely[0]
+        return UNIT_SCALES[unit], unit, [], [
+            f"input.units = 'auto': the clouds look like {_UNIT_NAMES[unit]} ({observed}), registered as "
+            f"{_UNIT_NAMES[unit]}: {_as_metres(check, UNIT_SCALES[unit])}"]
+    if check.likely:
+        first, *others = check.likely
+        also = "".join(f", units='{u}' for {_UNIT_NAMES[u]}" for u in others)
+        look = f"look like {_UNIT_NAMES[first]}, not metres"
+        advice = (f"Pass units='{first}' (CLI --units {first}; config input.units){also}, or units='m' if they are "
+                  "metres (silences this)")
+    else:
+        look = "do not look like metres"
+        advice = ("If they are not metres, pass their unit (units='cm' or 'mm'; CLI --units); units='m' confirms "
+                  "metres and silences this; or pin bootstrap.voxel_size")
+    return 1.0, applied, [f"the clouds {look}: {observed}, which as metres would be {_as_metres(check, 1.0)}; the "
+                          f"voxel and radius rules assume metres. {advice}"], []
+
+
+# ---------------------------------------------------------------------------
+# the pair
+# ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class PreparedPair:
-    """Validated clouds in the working frame: the original frame minus ``offset`` (3,).
+    """Validated clouds in the working frame: ``(original - offset) * scale``.
 
-    source (N, 3), target (M, 3); num_points: finite points of each before any cap.
+    source (N, 3), target (M, 3); offset (3,) in the input units; scale: metres per input unit
+    (1.0 unless ``input.units`` named another unit); units: the unit applied ("m", "cm", "mm"), None
+    when the clouds were taken as given; num_points: finite points of each before any cap;
+    spacing: the denser cloud's median point spacing, in the input units (``check_units``).
+    warnings: what the user should act on; notes: what was decided for them (informational).
     """
 
     source: np.ndarray
@@ -153,28 +292,52 @@ class PreparedPair:
     offset: np.ndarray
     num_points: tuple[int, int]
     warnings: tuple[str, ...]
+    scale: float = 1.0
+    units: str | None = None
+    notes: tuple[str, ...] = ()
+    spacing: float = 0.0
 
     @property
     def sensor_origin(self) -> np.ndarray:
-        """Both sensors sit at their own frame's origin, i.e. at -offset in the working frame."""
-        return -self.offset
+        """Both sensors sit at their own frame's origin, i.e. at -offset * scale in the working frame."""
+        return -self.offset * self.scale
+
+    def to_input_frame(self, T_work: np.ndarray) -> np.ndarray:
+        """A pose (4, 4) between the working frames -> the same pose between the input frames, in the
+        input units: the translation scaled back, then the common offset undone."""
+        T_work = np.asarray(T_work, dtype=np.float64)
+        if self.scale == 1.0:
+            return translate_frames(T_work, self.offset)
+        return translate_frames(make_transform(T_work[:3, :3], T_work[:3, 3] / self.scale), self.offset)
+
+    def to_input_length(self, length: float) -> float:
+        """A length in the working frame (a voxel, a radius) -> input units."""
+        return float(length) / self.scale
 
 
 def prepare_pair(
     source: Any, target: Any, cfg: InputConfig, rng: np.random.Generator, *, target_is_source: bool = False
 ) -> PreparedPair:
-    """ALGORITHM 0: finite rows, point caps, a common offset for far-from-origin frames.
+    """ALGORITHM 0: finite rows, point caps, units, a common offset for far-from-origin frames.
 
     ``target_is_source``: the source stands in for both sides (``bufferx inspect`` of one
-    cloud); ``target`` is then ignored and the file is read once.
+    cloud); ``target`` is then ignored and the file is read once. The units check draws no
+    random numbers, so the pipeline's stream is the same with and without it.
     """
     src_in = as_points(source, name="source", min_points=cfg.min_points)
     tgt_in = src_in if target_is_source else as_points(target, name="target", min_points=cfg.min_points)
     warnings = [*src_in.warnings, *([] if target_is_source else tgt_in.warnings)]
     src = cap_points(src_in.points, cfg.max_points, "source", rng, warnings)
     tgt = src if target_is_source else cap_points(tgt_in.points, cfg.max_points, "target", rng, warnings)
+    check = _pair_units_check(src, None if target_is_source else tgt)
+    scale, units, unit_warnings, notes = _units_findings(check, cfg.units)
+    warnings += unit_warnings
     offset = tgt.mean(axis=0) if cfg.subtract_offset else np.zeros(3)
-    return PreparedPair(src - offset, tgt - offset, offset, (len(src_in.points), len(tgt_in.points)), tuple(warnings))
+    src, tgt = src - offset, tgt - offset
+    if scale != 1.0:
+        src, tgt = src * scale, tgt * scale
+    return PreparedPair(src, tgt, offset, (len(src_in.points), len(tgt_in.points)), tuple(warnings),
+                        scale=scale, units=units, notes=tuple(notes), spacing=check.spacing)
 
 
 def cap_points(points: np.ndarray, cap: int, name: str, rng: np.random.Generator, warnings: list[str]) -> np.ndarray:

@@ -17,9 +17,14 @@ from .errors import PointCloudError
 from .geometry import rotation_taking_to_z
 from .kernels import bin_patches, bin_point_features, gather_ball_samples, hash_grid
 
+# The spherical grid, defined here once for the whole package (binning, networks, yaw, consensus,
+# training): cells ordered [shell][polar][azimuth]. The networks' maps are (DESCRIPTOR_DIM, NUM_POLAR,
+# NUM_AZIMUTH) = (32, 7, 20) cylinders (H = NUM_POLAR elevation rows, W = NUM_AZIMUTH azimuth bins), and
+# one azimuth bin is 2 pi / NUM_AZIMUTH = 18 degrees of yaw.
 NUM_SHELLS, NUM_POLAR, NUM_AZIMUTH = 3, 7, 20
 NUM_CELLS = NUM_SHELLS * NUM_POLAR * NUM_AZIMUTH  # 420
 SAMPLES_PER_CELL = 10
+DESCRIPTOR_DIM = 32  # descriptor length = channels of the equivariant maps
 CELL_RADIUS = 0.8 / NUM_SHELLS  # 0.2667: a point belongs to a cell when strictly closer than this
 
 
@@ -92,9 +97,9 @@ def lrf_rotations(patches: np.ndarray, view_directions: np.ndarray) -> np.ndarra
     return rotation_taking_to_z(z * towards_sensor[:, None]).reshape(-1, 3, 3)
 
 
-def rotate_patches(patches: np.ndarray, rotations: np.ndarray) -> np.ndarray:
-    """(M, P, 3) patches, (M, 3, 3) rotations A -> (M, P, 3) with every point mapped to A @ p."""
-    return np.matmul(patches, np.asarray(rotations).transpose(0, 2, 1))
+def rotate_patches(patches: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """(M, P, 3) patches, (M, 3, 3) frames A -> (M, P, 3) with every point mapped to A @ p."""
+    return np.matmul(patches, np.asarray(frames).transpose(0, 2, 1))
 
 
 def cell_centres() -> np.ndarray:
@@ -196,10 +201,11 @@ def _binning_arguments() -> tuple:
 
 class FramedPatches(NamedTuple):
     """offsets (M, P, 3): unit-ball patches in their local frames (the binning's input);
-    rotations (M, 3, 3) the frames A (identity in gravity mode); neighbour_counts (M,) as in Patches."""
+    frames (M, 3, 3) the rotations A taking each local z to +Z (identity in gravity mode);
+    neighbour_counts (M,) as in Patches."""
 
     offsets: np.ndarray
-    rotations: np.ndarray
+    frames: np.ndarray
     neighbour_counts: np.ndarray
 
 
@@ -215,22 +221,22 @@ def framed_patches(
     """gather -> frame ('lrf': PCA LRF; 'gravity': identity) -> rotate, for M keypoints."""
     patches = gather_patches_with_counts(points, keypoints, radius, points_per_patch, rng)
     if mode == "lrf":
-        rotations = lrf_rotations(patches.offsets, np.asarray(keypoints) - np.asarray(sensor_origin))
-        offsets = rotate_patches(patches.offsets, rotations)
+        frames = lrf_rotations(patches.offsets, np.asarray(keypoints) - np.asarray(sensor_origin))
+        offsets = rotate_patches(patches.offsets, frames)
     elif mode == "gravity":
-        rotations = np.repeat(np.eye(3)[None], len(keypoints), axis=0)
+        frames = np.repeat(np.eye(3)[None], len(keypoints), axis=0)
         offsets = patches.offsets
     else:
         raise PointCloudError(f"framed_patches: mode must be 'lrf' or 'gravity', got {mode!r}")
-    return FramedPatches(offsets, rotations, patches.neighbour_counts)
+    return FramedPatches(offsets, frames, patches.neighbour_counts)
 
 
 class PatchTensor(NamedTuple):
-    """binned (M, 3, 420, 10) float32 network input; rotations (M, 3, 3) the frames A (identity in
-    gravity mode); neighbour_counts (M,) as in Patches."""
+    """binned (M, 3, 420, 10) float32 network input; frames (M, 3, 3) as in FramedPatches;
+    neighbour_counts (M,) as in Patches."""
 
     binned: torch.Tensor
-    rotations: np.ndarray
+    frames: np.ndarray
     neighbour_counts: np.ndarray
 
 
@@ -245,4 +251,4 @@ def build_patch_tensor(
 ) -> PatchTensor:
     """framed_patches -> bin: the dense network input for M keypoints (training uses it)."""
     framed = framed_patches(points, keypoints, radius, points_per_patch, mode, sensor_origin, rng)
-    return PatchTensor(spherical_binning(framed.offsets), framed.rotations, framed.neighbour_counts)
+    return PatchTensor(spherical_binning(framed.offsets), framed.frames, framed.neighbour_counts)

@@ -39,8 +39,52 @@ class Refinement:
             "inlier_rmse_before": float(self.inlier_rmse_before),
             "max_correspondence_distance": float(self.max_correspondence_distance),
             "accepted": bool(self.accepted),
-            "T_target_source_global": [[float(v) for v in row] for row in self.T_target_source_global],
+            "T_target_source_global": _matrix(self.T_target_source_global),
         }
+
+
+@dataclass(frozen=True)
+class ScaleTrace:
+    """What one scale of a registration did (``RegistrationResult.trace``, one per scale run, in run order).
+
+    scale / radius: the scale's name and patch radius (input units); source_keypoints / target_keypoints: keypoints
+    per cloud; num_matches: mutual matches; num_consensus: inliers of the scale's own best hypothesis
+    among its matches (None without matches or when no consensus ran). When the scale was solved alone
+    (the first scale of an early exit): T_target_source (4, 4), that pose between the input frames
+    before the verification, its num_solver_inliers, and exited (whether the early exit stopped there);
+    otherwise None. elapsed_s: seconds from the start of the registration to the end of the scale's
+    step: its features and matches, and the solve that followed it (alone with the early exit, the
+    exit's check included; pooled at the last scale).
+    """
+
+    scale: str
+    radius: float
+    source_keypoints: int
+    target_keypoints: int
+    num_matches: int
+    num_consensus: int | None = None
+    T_target_source: np.ndarray | None = None
+    num_solver_inliers: int | None = None
+    exited: bool | None = None
+    elapsed_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scale": self.scale,
+            "radius": float(self.radius),
+            "source_keypoints": int(self.source_keypoints),
+            "target_keypoints": int(self.target_keypoints),
+            "num_matches": int(self.num_matches),
+            "num_consensus": None if self.num_consensus is None else int(self.num_consensus),
+            "T_target_source": None if self.T_target_source is None else _matrix(self.T_target_source),
+            "num_solver_inliers": None if self.num_solver_inliers is None else int(self.num_solver_inliers),
+            "exited": self.exited,
+            "elapsed_s": round(float(self.elapsed_s), 6),
+        }
+
+
+def _matrix(T: np.ndarray) -> list[list[float]]:
+    return [[float(v) for v in row] for row in T]
 
 
 @dataclass(frozen=True)
@@ -76,6 +120,12 @@ class RegistrationResult:
     # rotation_deg, shift_voxels, overlap, constraint, iterations; and T_target_source_global, the pose
     # before it, in the original frames); None when config.verify is off
     verification: dict[str, Any] | None = None
+    # one ScaleTrace per scale run, in run order: keypoints, matches, consensus, and the pose of a scale
+    # solved alone (early exit)
+    trace: tuple[ScaleTrace, ...] = ()
+    # informational: what the estimation decided on its own (a patch radius capped, the unit input.units='auto'
+    # chose); ``warnings`` holds only what the user can act on
+    notes: tuple[str, ...] = ()
 
     @property
     def rotation(self) -> np.ndarray:
@@ -88,7 +138,7 @@ class RegistrationResult:
     def to_dict(self, include_config: bool = False) -> dict[str, Any]:
         """JSON-ready dict (the CLI's ``--json`` object)."""
         out: dict[str, Any] = {
-            "T_target_source": [[float(v) for v in row] for row in self.T_target_source],
+            "T_target_source": _matrix(self.T_target_source),
             "success": bool(self.success),
             "confidence": float(self.confidence),
             "failure_reason": self.failure_reason,
@@ -102,12 +152,14 @@ class RegistrationResult:
             "solver": self.solver,
             "timings": {k: round(float(v), 6) for k, v in self.timings.items()},
             "warnings": list(self.warnings),
+            "notes": list(self.notes),
             "sphericity": {k: float(v) for k, v in self.sphericity.items()},
             "num_points": {k: int(v) for k, v in self.num_points.items()},
         }
         out["refinement"] = self.refinement.to_dict() if self.refinement is not None else None
         out["evidence"] = dict(self.evidence)
         out["verification"] = None if self.verification is None else dict(self.verification)
+        out["trace"] = [scale.to_dict() for scale in self.trace]
         if include_config:
             out["config"] = self.config
         return out

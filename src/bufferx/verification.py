@@ -36,7 +36,8 @@ from scipy.spatial.transform import Rotation
 from .config import VerificationConfig
 from .geometry import median_displacement, rotation_error_deg
 
-__all__ = ["OVERLAP_RADIUS_VOXELS", "TargetSurface", "Verification", "aligned_overlap", "strided_sample", "verify_pose"]
+__all__ = ["OVERLAP_RADIUS_VOXELS", "PoseCheck", "TargetSurface", "Verification", "aligned_overlap", "check_pose",
+           "strided_sample", "verify_pose"]
 
 OVERLAP_RADIUS_VOXELS = 2.5  # a source point overlaps when a target point lies within this many voxels
 OVERLAP_MAX_POINTS = 3000  # source points (evenly strided) in aligned_overlap
@@ -155,6 +156,39 @@ def verify_pose(
         constraint=_constraint(source_sample, target, T_out, voxel),
         iterations=iterations,
     )
+
+
+@dataclass(frozen=True)
+class PoseCheck:
+    """What the end of a registration measures on a global pose and its distinct rival (``check_pose``).
+
+    verification: the local verification of the pose (None when ``verify.enabled`` is off); overlap: the
+    aligned overlap at the verified pose (at the pose itself when off); rival_overlap: the same for the
+    rival pose, verified the same way (0 without a rival).
+    """
+
+    verification: Verification | None
+    overlap: float
+    rival_overlap: float
+
+
+def check_pose(
+    source_down: np.ndarray,
+    target_down: np.ndarray,
+    T_target_source: np.ndarray,
+    T_rival: np.ndarray | None,
+    voxel: float,
+    cfg: VerificationConfig,
+) -> PoseCheck:
+    """Verify T (4, 4) and the rival pose (4, 4) or None on the downsampled clouds (N, 3), (M, 3)."""
+    surface = TargetSurface(target_down, cfg.normal_neighbours)
+    sample = strided_sample(source_down, cfg.max_points)
+    if not cfg.enabled:
+        rival = 0.0 if T_rival is None else aligned_overlap(sample, surface, T_rival, voxel)
+        return PoseCheck(None, aligned_overlap(sample, surface, T_target_source, voxel), rival)
+    verified = verify_pose(sample, surface, T_target_source, voxel, cfg)
+    rival = 0.0 if T_rival is None else verify_pose(sample, surface, T_rival, voxel, cfg).overlap
+    return PoseCheck(verified, verified.overlap, rival)
 
 
 def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -17,9 +17,7 @@ in the CSV.
 from __future__ import annotations
 
 import contextlib
-import csv
 import importlib
-import io
 import json
 import math
 import os
@@ -31,9 +29,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
+import numpy as np
+
+from ..datasets import Pair, ResultsCsv, load_cloud
 from ..errors import BufferXError, ConfigError, require
 from ..io import atomic_write
-from ..datasets import Pair, load_cloud
 from .methods import PEER_VOXEL_BY_DOMAIN, Method, get_method, method_names, resolve_peer_voxel
 
 __all__ = [
@@ -47,6 +47,7 @@ __all__ = [
 ]
 
 CSV_COLUMNS = ("case_id", "domain", "method", "success", "rte", "rre", "seconds", "num_inliers", "error")
+RESULTS = ResultsCsv("results CSV of this harness", CSV_COLUMNS, key=("case_id", "method"), refusal=ConfigError)
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 # Settings that make two runs' rows incomparable: a resumed run must match them.
 RESUME_KEYS = ("dataset", "seed", "peer_voxel")
@@ -124,9 +125,7 @@ def failed_result(task: Task, error: str) -> TaskResult:
     return TaskResult(row, {**_base_detail(task), "error": row["error"]})
 
 
-def _checked_transform(T: Any) -> "np.ndarray":
-    import numpy as np
-
+def _checked_transform(T: Any) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"the method returned no finite 4x4 transform (shape {T.shape})")
@@ -344,18 +343,7 @@ def _run_inline(tasks: Sequence[Task], on_result: Callable[[TaskResult], None]) 
 # --------------------------------------------------------------------------- #
 def read_results_csv(path: Path) -> list[dict[str, str]]:
     """Complete rows of a results CSV (a line cut by an interrupted run is dropped)."""
-    if not path.is_file() or path.stat().st_size == 0:
-        return []
-    with path.open(newline="") as fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            return []
-        if tuple(header) != CSV_COLUMNS:
-            raise ConfigError(f"{path}: not a results CSV of this harness (columns {header}, "
-                              f"expected {list(CSV_COLUMNS)}); choose another --out")
-        rows = [dict(zip(CSV_COLUMNS, r)) for r in reader if len(r) == len(CSV_COLUMNS)]
-    return [r for r in rows if r["case_id"] and r["method"]]
+    return RESULTS.read(path)
 
 
 def _read_details(path: Path) -> dict[tuple[str, str], dict[str, Any]]:
@@ -369,41 +357,6 @@ def _read_details(path: Path) -> dict[tuple[str, str], dict[str, Any]]:
         except (ValueError, KeyError, TypeError):
             continue  # a line cut by an interrupted run
     return details
-
-
-def _csv_text(rows: Iterable[dict[str, str]], header: bool) -> str:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    if header:
-        writer.writerow(CSV_COLUMNS)
-    for row in rows:
-        writer.writerow([row.get(c, "") for c in CSV_COLUMNS])
-    return buffer.getvalue()
-
-
-class _ResultsWriter:
-    """Appends each finished task to results.csv and details.jsonl, flushed and fsynced one line at a time.
-
-    The two files are journals, appended (not rewritten) so that a killed run keeps every
-    finished task; ``run_benchmark`` rewrites both atomically at the start and the end, and a
-    line cut by a kill is dropped on resume. The CSV row is written last: it is what marks a
-    task done, so a kill between the two lines redoes the task instead of losing its details.
-    """
-
-    def __init__(self, csv_path: Path, details_path: Path) -> None:
-        self._csv = csv_path.open("a", newline="")
-        self._details = details_path.open("a")
-
-    def write(self, result: TaskResult) -> None:
-        for fh, text in ((self._details, json.dumps(result.detail) + "\n"),
-                         (self._csv, _csv_text([result.row], header=False))):
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-
-    def close(self) -> None:
-        self._csv.close()
-        self._details.close()
 
 
 def _check_resumable(config_path: Path, config: dict[str, Any]) -> None:
@@ -519,7 +472,7 @@ def run_benchmark(
     # resume: keep complete rows, clean any cut line, skip what is done
     previous_rows = read_results_csv(paths["csv"])
     details = _read_details(paths["details"])
-    atomic_write(paths["csv"], _csv_text(previous_rows, header=True))
+    RESULTS.write(paths["csv"], previous_rows)
     atomic_write(paths["details"], "".join(json.dumps(d) + "\n" for d in details.values()))
     done = {(r["case_id"], r["method"]) for r in previous_rows}
     tasks = [Task(pair=p, method=m, seed=seed, peer_voxel=peer_voxel, plugins=plugins)
@@ -527,10 +480,11 @@ def run_benchmark(
 
     rows = {(r["case_id"], r["method"]): r for r in previous_rows}
     progress = report.Progress(len(tasks), console)
-    writer = _ResultsWriter(paths["csv"], paths["details"])
+    # journals: details line first, CSV row last (the row marks the task done); rewritten below
+    writer = RESULTS.journal(paths["csv"], paths["details"])
 
     def on_result(result: TaskResult) -> None:
-        writer.write(result)
+        writer.append(result.row, json.dumps(result.detail) + "\n")
         key = (result.row["case_id"], result.row["method"])
         rows[key], details[key] = result.row, result.detail
         progress.update(result.row)
@@ -551,7 +505,7 @@ def run_benchmark(
     final_rows = sorted(rows.values(), key=lambda r: (order.get(r["case_id"], math.inf), r["case_id"],
                                                        methods.index(r["method"]) if r["method"] in methods else math.inf,
                                                        r["method"]))
-    atomic_write(paths["csv"], _csv_text(final_rows, header=True))
+    RESULTS.write(paths["csv"], final_rows)
     final_details = [details[(r["case_id"], r["method"])] for r in final_rows if (r["case_id"], r["method"]) in details]
     atomic_write(paths["details"], "".join(json.dumps(d) + "\n" for d in final_details))
 

@@ -9,7 +9,6 @@ from .weights import (
     map_reference_state_dict,
     resolve_device,
     save_networks,
-    shipped_weights_path,
     to_reference_state_dict,
 )
 from .yaw import correlation_scores, correlation_yaw_index, expected_yaw_index, refine_circular_peak, wrap_bins, yaw_radians
@@ -33,7 +32,6 @@ __all__ = [
     "resolve_device",
     "save_networks",
     "shift_index_table",
-    "shipped_weights_path",
     "to_reference_state_dict",
     "wrap_bins",
     "yaw_radians",

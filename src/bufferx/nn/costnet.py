@@ -13,13 +13,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .spinnet import AZIMUTH_BINS, DESCRIPTOR_DIM, ELEVATION_BINS, init_he
+from ..patches import DESCRIPTOR_DIM, NUM_AZIMUTH, NUM_POLAR
+from .spinnet import init_he
 
-COST_ROWS = slice(1, ELEVATION_BINS - 1)  # elevation rows 1..5: the pole rows are left out
-YAW_BINS = AZIMUTH_BINS
+COST_ROWS = slice(1, NUM_POLAR - 1)  # elevation rows 1..5: the pole rows are left out
 
 
-def shift_index_table(bins: int = AZIMUTH_BINS, device: torch.device | str | None = None) -> torch.Tensor:
+def shift_index_table(bins: int = NUM_AZIMUTH, device: torch.device | str | None = None) -> torch.Tensor:
     """(bins, bins) long table, entry [n, j] = (j - n) mod bins: src index seen at j under shift n."""
     n = torch.arange(bins, device=device).view(-1, 1)
     j = torch.arange(bins, device=device).view(1, -1)
@@ -27,7 +27,7 @@ def shift_index_table(bins: int = AZIMUTH_BINS, device: torch.device | str | Non
 
 
 def _check_equivariant_pair(src_eqv: torch.Tensor, tgt_eqv: torch.Tensor) -> None:
-    expected = (DESCRIPTOR_DIM, ELEVATION_BINS, AZIMUTH_BINS)
+    expected = (DESCRIPTOR_DIM, NUM_POLAR, NUM_AZIMUTH)
     for name, x in (("src_eqv", src_eqv), ("tgt_eqv", tgt_eqv)):
         if x.ndim != 4 or tuple(x.shape[1:]) != expected:
             raise ValueError(f"{name} must have shape (B, {', '.join(map(str, expected))}), got {tuple(x.shape)}")
@@ -42,7 +42,7 @@ def cost_volume(src_eqv: torch.Tensor, tgt_eqv: torch.Tensor) -> torch.Tensor:
     """
     _check_equivariant_pair(src_eqv, tgt_eqv)
     src, tgt = src_eqv[:, :, COST_ROWS], tgt_eqv[:, :, COST_ROWS]  # (B, 32, 5, 20)
-    index = shift_index_table(AZIMUTH_BINS, src.device)  # (n, j)
+    index = shift_index_table(NUM_AZIMUTH, src.device)  # (n, j)
     shifted = src[..., index]  # (B, 32, 5, n, j)
     return shifted.permute(0, 1, 3, 2, 4) - tgt.unsqueeze(2)
 
@@ -61,7 +61,7 @@ def _cost_conv() -> nn.Sequential:
     channels = [64, 64, 128, 128, 64, 64, 32, 32]
     for c_in, c_out in zip(channels[:-1], channels[1:]):
         layers += _conv_block(c_in, c_out, (3, 1, 3))
-    layers.append(nn.Conv3d(32, YAW_BINS, kernel_size=(2, 1, 2)))  # no BN / ReLU: the scores
+    layers.append(nn.Conv3d(32, NUM_AZIMUTH, kernel_size=(2, 1, 2)))  # no BN / ReLU: the scores
     return nn.Sequential(*layers)
 
 

@@ -28,7 +28,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .costnet import COST_ROWS, CostNet, shift_index_table
-from .spinnet import ELEVATION_BINS, AZIMUTH_BINS, POINT_FEATURES, RADIAL_SHELLS, MiniSpinNet
+from ..patches import NUM_AZIMUTH, NUM_POLAR, NUM_SHELLS
+from .spinnet import POINT_FEATURES, MiniSpinNet
 
 PRECISIONS = ("float32", "bfloat16")
 
@@ -52,6 +53,12 @@ def resolve_precision(precision: str, device: torch.device) -> torch.dtype:
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be 'auto' or one of {PRECISIONS}, got {precision!r}")
     return torch.bfloat16 if precision == "bfloat16" else torch.float32
+
+
+def bf16_autocast(device: torch.device, enabled: bool):
+    """bfloat16 autocast on ``device`` when enabled, a no-op context otherwise (training's ``TrainConfig.bf16``;
+    ``register`` needs none: its frozen copies hold weights pre-cast to the ``resolve_precision`` dtype)."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
 def fold_batchnorm(conv: nn.Module, bn: nn.Module | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -129,7 +136,7 @@ class InferenceSpinNet(nn.Module):
         """(B, 420, 16) point-layer output (after the max and ReLU) -> (descriptor (B, 32), map (B, 32, 7, 20))."""
         b = features.shape[0]
         # (B, 420, 16) memory is (B, 3, 7, 20, 16): exactly a channels-last (B, 16, 3, 7, 20) tensor
-        x = features.to(self.dtype).reshape(b, RADIAL_SHELLS, ELEVATION_BINS, AZIMUTH_BINS, POINT_FEATURES)
+        x = features.to(self.dtype).reshape(b, NUM_SHELLS, NUM_POLAR, NUM_AZIMUTH, POINT_FEATURES)
         x = x.permute(0, 4, 1, 2, 3)
         for k in range(len(self.conv.relu)):
             weight, bias, relu = self.conv.layer(k)
@@ -160,9 +167,9 @@ def cost_volume_channels_last(src_eqv: torch.Tensor, tgt_eqv: torch.Tensor) -> t
     """
     src = src_eqv[:, :, COST_ROWS].permute(0, 2, 3, 1)  # (B, 5, 20, 32)
     tgt = tgt_eqv[:, :, COST_ROWS].permute(0, 2, 3, 1)
-    index = shift_index_table(AZIMUTH_BINS, src.device)  # [n, j] = (j - n) mod 20
+    index = shift_index_table(NUM_AZIMUTH, src.device)  # [n, j] = (j - n) mod 20
     shifted = src.contiguous()[:, :, index]  # (B, 5, n, j, 32)
-    volume = torch.empty((src.shape[0], AZIMUTH_BINS, *shifted.shape[1:2], *shifted.shape[3:]), dtype=src.dtype,
+    volume = torch.empty((src.shape[0], NUM_AZIMUTH, *shifted.shape[1:2], *shifted.shape[3:]), dtype=src.dtype,
                          device=src.device)  # (B, n, 5, j, 32)
     torch.sub(shifted.transpose(1, 2), tgt.unsqueeze(1), out=volume)
     return volume.permute(0, 4, 1, 2, 3)

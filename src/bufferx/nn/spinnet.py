@@ -15,12 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-RADIAL_SHELLS = 3
-ELEVATION_BINS = 7
-AZIMUTH_BINS = 20
-SAMPLES_PER_CELL = 10
-NUM_CELLS = RADIAL_SHELLS * ELEVATION_BINS * AZIMUTH_BINS  # 420
-DESCRIPTOR_DIM = 32
+from ..patches import DESCRIPTOR_DIM, NUM_AZIMUTH, NUM_CELLS, NUM_POLAR, NUM_SHELLS, SAMPLES_PER_CELL
+
 POINT_FEATURES = 16
 
 
@@ -103,7 +99,7 @@ class MiniSpinNet(nn.Module):
         if cells.ndim != 4 or tuple(cells.shape[1:]) != expected:
             raise ValueError(f"MiniSpinNet input must have shape (B, {', '.join(map(str, expected))}), got {tuple(cells.shape)}")
         x = self.pnt_layer(cells).amax(dim=-1)  # (B, 16, 420): max over the samples of a cell
-        x = x.view(x.shape[0], POINT_FEATURES, RADIAL_SHELLS, ELEVATION_BINS, AZIMUTH_BINS)
+        x = x.view(x.shape[0], POINT_FEATURES, NUM_SHELLS, NUM_POLAR, NUM_AZIMUTH)
         return self.conv_net(x)
 
     def forward(self, cells: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -57,16 +57,6 @@ class Networks:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
-def shipped_weights_path() -> Path:
-    """Where the package's own weights live (``bufferx/weights/bufferx.pt``); may not exist."""
-    return SHIPPED_WEIGHTS
-
-
-def bf16_autocast(device: torch.device, enabled: bool):
-    """bfloat16 autocast on ``device`` when enabled; a no-op context otherwise (inference and training)."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
-
-
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
     """"auto" (CUDA when available, else CPU), "cpu", "cuda", "cuda:N" -> torch.device.
 

@@ -14,13 +14,13 @@ import math
 import torch
 
 from ..errors import ConfigError
+from ..patches import NUM_AZIMUTH
 from .costnet import shift_index_table
-from .spinnet import AZIMUTH_BINS
 
 YAW_EXPECTATIONS = ("linear", "circular")
 
 
-def wrap_bins(index: torch.Tensor, bins: int = AZIMUTH_BINS) -> torch.Tensor:
+def wrap_bins(index: torch.Tensor, bins: int = NUM_AZIMUTH) -> torch.Tensor:
     """Wrap fractional bin indices into [0, bins) (float remainder can round up to ``bins``)."""
     index = torch.remainder(index, bins)
     return torch.where(index >= bins, index - bins, index)
@@ -88,6 +88,6 @@ def correlation_yaw_index(src_eqv: torch.Tensor, tgt_eqv: torch.Tensor) -> torch
     return refine_circular_peak(correlation_scores(src_eqv, tgt_eqv))
 
 
-def yaw_radians(index: torch.Tensor, bins: int = AZIMUTH_BINS) -> torch.Tensor:
+def yaw_radians(index: torch.Tensor, bins: int = NUM_AZIMUTH) -> torch.Tensor:
     """Fractional bin index d -> yaw angle 2 pi d / bins in radians (counter-clockwise about z)."""
     return index * (2 * math.pi / bins)

@@ -305,13 +305,19 @@ def _solid_state(info: Scene, scene, rng: np.random.Generator, settings: _Settin
     return captures[0], captures[1], info.kind
 
 
-def _object(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
-    """Turntable laser scans of one object from two table angles 30-120 deg apart."""
+def object_scanner(info: Scene, rng: np.random.Generator, settings: _Settings) -> tuple[S.ObjectScanner, float]:
+    """A turntable laser scanner framing the object and its distance from it (also used by scan_sets)."""
     size = info.size
     distance = max(rng.uniform(0.5, 1.0), 1.3 * size)
     fov = float(np.clip(np.degrees(2 * np.arctan(0.75 * size / distance)), 5.0, 60.0))
     scanner = S.ObjectScanner(fov_deg=fov, baseline=0.15 * distance, range_sigma=rng.uniform(0.0005, 0.001),
                               noise=settings.noise, **_pixels(256, 256, settings))
+    return scanner, distance
+
+
+def _object(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
+    """Turntable laser scans of one object from two table angles 30-120 deg apart."""
+    scanner, distance = object_scanner(info, rng, settings)
     start = rng.uniform(0, 360)
     turn = rng.uniform(30.0, 120.0) * (1 if rng.random() < 0.5 else -1)
     elevation = rng.uniform(-10.0, 40.0)

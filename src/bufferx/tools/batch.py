@@ -9,15 +9,15 @@ file, a degenerate cloud, anything) becomes a row with its error; the run goes o
 Pairs CSV: a header with ``source`` and ``target`` columns (paths relative to the
 CSV's folder, or absolute) and optionally ``case_id``, ``T_target_source`` (16
 numbers, row-major: the ground truth, to report errors) and ``success_rte`` /
-``success_rre_deg`` (thresholds) — the shared ``pairs.csv`` format. A CSV without a
-header of exactly two columns is read as source, target.
+``success_rre_deg`` (thresholds; when empty, the protocol of the row's ``domain``) — the
+shared ``pairs.csv`` format. A CSV without a header of exactly two columns is read as
+source, target. Read by ``bufferx.datasets.read_pairs_csv``, the reader the benchmark uses too;
+the results file by ``bufferx.datasets.ResultsCsv``.
 
 Pairs that share a target run one after the other and the target file is read once.
 """
 from __future__ import annotations
 
-import csv
-import io as _stringio
 import os
 import time
 from collections import OrderedDict
@@ -27,11 +27,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..datasets import explicit_thresholds
 from ..config import BufferXConfig, resolve_config
-from ..errors import BufferXError, ConfigError, InputFileError
+from ..datasets import PairRow, ResultsCsv, read_pairs_csv
+from ..errors import BufferXError, ConfigError
 from ..geometry import transform_errors
-from ..io import parse_transform_text
+from ..io import read_points
 
 __all__ = ["RESULT_COLUMNS", "BatchPair", "BatchSummary", "CloudCache", "read_pairs_csv", "read_results_csv",
            "register_many"]
@@ -43,21 +43,11 @@ RESULT_COLUMNS = (
 )
 
 
-@dataclass(frozen=True)
-class BatchPair:
-    """One row of the pairs CSV: register ``source`` into ``target``'s frame.
+# One row of the pairs CSV: register ``source`` into ``target``'s frame (``bufferx.datasets.PairRow``:
+# case_id, source, target, source_text, target_text, T_target_source_gt, thresholds, ...).
+BatchPair = PairRow
 
-    source_text / target_text: the paths as written in the CSV (the results file repeats them);
-    T_target_source_gt: (4, 4) or None; thresholds: (RTE, RRE degrees) or None.
-    """
-
-    case_id: str
-    source: Path
-    target: Path
-    source_text: str
-    target_text: str
-    T_target_source_gt: np.ndarray | None = None
-    thresholds: tuple[float, float] | None = None
+RESULTS = ResultsCsv("register-many results file", RESULT_COLUMNS, key=("case_id",), required=("case_id", "status"))
 
 
 @dataclass(frozen=True)
@@ -82,86 +72,11 @@ class BatchSummary:
 
 
 # --------------------------------------------------------------------------- #
-# reading the pairs and the results
+# the results
 # --------------------------------------------------------------------------- #
-def read_pairs_csv(path: str | os.PathLike) -> list[BatchPair]:
-    """The pairs of a CSV (see the module docstring) -> list of ``BatchPair`` in file order."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputFileError(f"{path}: pairs CSV not found")
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(f"{path}: cannot read the pairs CSV: {exc}") from None
-    rows = [row for row in csv.reader(_stringio.StringIO(text)) if any(cell.strip() for cell in row)]
-    if not rows:
-        raise InputFileError(f"{path}: the pairs CSV is empty; expected a header with source,target columns")
-    header = [cell.strip().lower() for cell in rows[0]]
-    if "source" in header and "target" in header:
-        records = [dict(zip(header, row)) for row in rows[1:]]
-        first_line = 2
-    elif all(len(row) == 2 for row in rows):
-        records = [{"source": row[0], "target": row[1]} for row in rows]  # headerless source,target
-        first_line = 1
-    else:
-        raise InputFileError(f"{path}: no 'source' and 'target' columns in the header {rows[0]}; "
-                             "give a header (case_id,source,target[,T_target_source]) or two columns per line")
-    has_case_id = "case_id" in header
-    pairs: list[BatchPair] = []
-    seen: dict[str, int] = {}
-    for line, record in enumerate(records, start=first_line):
-        pair = _pair_from_record(path, record, line, has_case_id)
-        if pair.case_id in seen:
-            raise InputFileError(f"{path}: line {line}: case {pair.case_id!r} repeats line {seen[pair.case_id]}; "
-                                 "each pair must be unique (the results file is keyed by case_id)")
-        seen[pair.case_id] = line
-        pairs.append(pair)
-    if not pairs:
-        raise InputFileError(f"{path}: the pairs CSV has a header but no pairs")
-    return pairs
-
-
-def _pair_from_record(csv_path: Path, record: dict[str, str], line: int, has_case_id: bool) -> BatchPair:
-    where = f"{csv_path}: line {line}"
-    source_text, target_text = (record.get("source") or "").strip(), (record.get("target") or "").strip()
-    if not source_text or not target_text:
-        raise InputFileError(f"{where}: empty source or target path")
-    case_id = (record.get("case_id") or "").strip() if has_case_id else ""
-    if not case_id:
-        case_id = f"{source_text} -> {target_text}"
-    base = csv_path.parent
-    source, target = (Path(p) if Path(p).is_absolute() else base / p for p in (source_text, target_text))
-    gt_text = record.get("t_target_source") or record.get("t_target_source_gt") or ""
-    return BatchPair(case_id, source, target, source_text, target_text,
-                     parse_transform_text(gt_text, where), explicit_thresholds(record, where))
-
-
 def read_results_csv(path: str | os.PathLike) -> list[dict[str, str]]:
     """Rows of an existing results file ([] when there is none); refuses a file that is not one."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    try:
-        with path.open(newline="", encoding="utf-8") as handle:
-            reader = csv.DictReader(handle)
-            columns = reader.fieldnames or []
-            rows = list(reader)
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise InputFileError(f"{path}: cannot read the results file to resume it: {exc}") from None
-    if "case_id" not in columns or "status" not in columns:
-        raise InputFileError(f"{path}: exists but is not a register-many results file (no case_id/status "
-                             "columns); refusing to overwrite it — choose another --out")
-    return rows
-
-
-def _write_results(path: Path, rows: list[dict[str, str]]) -> None:
-    from ..io import atomic_write
-
-    buffer = _stringio.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=RESULT_COLUMNS, extrasaction="ignore", lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write(path, buffer.getvalue())
+    return RESULTS.read(path)
 
 
 # --------------------------------------------------------------------------- #
@@ -175,8 +90,6 @@ class CloudCache:
     """
 
     def __init__(self, max_entries: int = 2, reader: Callable[[Path], np.ndarray] | None = None) -> None:
-        from ..io import read_points
-
         self.max_entries = max(1, int(max_entries))
         self._read = reader or read_points
         self._entries: OrderedDict[tuple, np.ndarray | BaseException] = OrderedDict()
@@ -261,7 +174,7 @@ def register_many(
     with _ProgressBar(progress, len(todo), console) as advance:
         for pair in todo:
             results[pair.case_id] = _run_one(pipeline, pair, clouds, seed)
-            _write_results(out_csv, rows_in_order())
+            RESULTS.write(out_csv, rows_in_order())
             advance(pair.case_id)
 
     rows = rows_in_order()

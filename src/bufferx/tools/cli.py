@@ -7,28 +7,74 @@ from __future__ import annotations
 
 import importlib
 import sys
-from typing import Optional
+from typing import Any, Optional
 
 import typer
+from typer.core import TyperCommand, TyperGroup
 
+from .. import __version__
 from ..errors import BufferXError
 
+# -h and --help everywhere: set on the app's context, which every command's context inherits, and on each command.
+CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
+
+
+def _plain_flags(params: list[Any]) -> list[Any]:
+    """Flags take no value: no "<bool>" after them in the help (Typer prints one unless a metavar is set);
+    arguments read as SOURCE, not {source}."""
+    for param in params:
+        if getattr(param, "is_flag", False) and param.metavar is None:
+            param.metavar = ""
+        elif getattr(param, "param_type_name", "") == "argument" and param.metavar is None:
+            param.metavar = param.name.upper()
+    return params
+
+
+class _Command(TyperCommand):
+    def get_params(self, ctx):
+        return _plain_flags(super().get_params(ctx))
+
+
+class _Group(TyperGroup):
+    def get_params(self, ctx):
+        return _plain_flags(super().get_params(ctx))
+
+
 app = typer.Typer(
+    cls=_Group,
     add_completion=False,
     no_args_is_help=True,
+    context_settings=CONTEXT_SETTINGS,
+    rich_markup_mode="rich",
     help="Zero-shot point cloud registration (BUFFER-X). T_target_source maps source points into the target frame.",
     pretty_exceptions_enable=False,
 )
 
 
+def _show_version(value: bool) -> None:
+    if value:
+        sys.stdout.write(f"bufferx {__version__}\n")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _app_options(
+    version: bool = typer.Option(False, "--version", "-V", callback=_show_version, is_eager=True,
+                                 help="print the version and exit"),
+) -> None:
+    """Options of ``bufferx`` itself (the app's help text is the Typer(help=...) above)."""
+
+
 # One module per command in tools/commands/, each exposing ``<name>_command``; the order is the help's.
-COMMANDS = ("register", "register-many", "inspect", "localize", "demo", "synth", "train", "benchmark")
+COMMANDS = ("register", "register-many", "inspect", "localize", "align", "demo", "synth", "synth-set", "train",
+            "benchmark")
 
 
 def _add_commands() -> None:
     for name in COMMANDS:
         module = importlib.import_module(f".commands.{name.replace('-', '_')}", __package__)
-        app.command(name)(getattr(module, f"{name.replace('-', '_')}_command"))
+        app.command(name, cls=_Command, context_settings=CONTEXT_SETTINGS)(
+            getattr(module, f"{name.replace('-', '_')}_command"))
 
 
 _add_commands()
@@ -38,7 +84,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     """Console entry point: user errors become one line on stderr and exit code 2."""
     try:
         # without standalone mode, click returns a command's typer.Exit code (--strict) instead of raising it
-        returned = app(args=argv, standalone_mode=False)
+        returned = app(args=argv, prog_name="bufferx", standalone_mode=False)
     except BufferXError as exc:
         one_line = " ".join(str(exc).split())  # a message quoting a library's error may span lines
         sys.stderr.write(f"bufferx: error: {one_line}\n")
@@ -56,7 +102,8 @@ def main(argv: Optional[list[str]] = None) -> int:
             sys.stdout.write(exc.ctx.get_help() + "\n")
             return 0
         if hasattr(exc, "format_message") and hasattr(exc, "exit_code"):
-            sys.stderr.write(f"bufferx: error: {exc.format_message()} (see bufferx --help)\n")
+            message = " ".join(exc.format_message().split()).replace("Value error, ", "")
+            sys.stderr.write(f"bufferx: error: {message} (see bufferx -h)\n")
             return 2
         if type(exc).__name__ == "Abort":
             sys.stderr.write("bufferx: aborted\n")

@@ -21,7 +21,7 @@ def demo_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
 def run_demo(plot: Path, *, preset: str = "default", seed: int = 0) -> dict:
     from rich.console import Console
 
-    from ..pipeline import register
+    from ..api import register
     from .viz import plot_registration
 
     console = Console()
@@ -38,8 +38,8 @@ def run_demo(plot: Path, *, preset: str = "default", seed: int = 0) -> dict:
     console.print(f"error against the simulator's ground truth: RTE {rte:.3f} m, RRE {rre:.2f} deg")
     for warning in result.warnings:
         console.print(f"[yellow]warning:[/yellow] {warning}")
-    title = (f"bufferx demo: {result.num_inliers} inliers, voxel {result.voxel_size:.3f} m, "
-             f"RTE {rte:.3f} m, RRE {rre:.2f} deg")
-    plot_registration(plot, source, target, result.T_target_source, title=title)
+    title = (f"bufferx demo: {'success' if result.success else 'not successful'}, confidence {result.confidence:.2f}, "
+             f"{result.num_inliers} inliers, voxel {result.voxel_size:.3f} m, RTE {rte:.3f} m, RRE {rre:.2f} deg")
+    plot_registration(plot, source, target, result.T_target_source, title=title, voxel_size=result.voxel_size)
     console.print(f"wrote {plot}")
     return {"rte": rte, "rre": rre, "success": result.success}

@@ -14,7 +14,9 @@ def inspect_pair(source: Any, target: Any | None = None, *, config: BufferXConfi
     """Bootstrap estimates (points, sphericity, voxel size, radii, mode) as a JSON-ready dict.
 
     With one cloud, it stands in for both sides, so the mode is the one it would get
-    when paired with a cloud of the same kind.
+    when paired with a cloud of the same kind. Lengths are in the input units (``config.input.units``
+    scales the clouds to metres for the estimation; ``units`` says which unit was applied).
+    ``warnings``: what the user can act on; ``notes``: what the rules decided, informational.
     """
     cfg = config or BufferXConfig()
     rng = np.random.default_rng(seed)  # one stream, drawn in the pipeline's order: same estimates as register
@@ -33,15 +35,18 @@ def inspect_pair(source: Any, target: Any | None = None, *, config: BufferXConfi
             "points_downsampled": int(len(down)),
             "sphericity": float(shape.sphericity),
             "abs_cos_v3_z": float(shape.abs_cos_v3_z),
-            "extent_v3": float(shape.extent_v3),
+            "extent_v3": prepared.to_input_length(shape.extent_v3),
         }
     return {
         "clouds": clouds,
-        "voxel_size": float(boot.voxel_size),
-        "radii": {k: float(v) for k, v in boot.radii.items()},
+        "voxel_size": prepared.to_input_length(boot.voxel_size),
+        "radii": {k: prepared.to_input_length(v) for k, v in boot.radii.items()},
         "mode": boot.mode,
         "reference": boot.reference,
+        "units": prepared.units,
+        "spacing": float(prepared.spacing),
         "warnings": list(prepared.warnings) + list(boot.warnings),
+        "notes": list(prepared.notes) + list(boot.notes),
     }
 
 

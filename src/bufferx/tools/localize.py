@@ -4,7 +4,8 @@ The kidnapped-robot use of BUFFER-X: the map is cut into overlapping square tile
 in the horizontal plane (z is up, as in LiDAR maps), each a multiple of the
 submap's horizontal diameter, so that one of them holds the whole place the
 submap shows. The submap is registered against every tile that is not nearly
-empty; the tile whose registration has the most inliers wins. Tiles are crops of
+empty; the tile whose registration has the highest calibrated confidence wins (ties: more
+inliers). Tiles are crops of
 the map in the map frame, so the winner's ``T_target_source`` is ``T_map_submap``.
 
 Sits on top of the pipeline (the algorithm never imports it).
@@ -59,9 +60,10 @@ class LocalizationResult:
     """What ``localize`` returns.
 
     ``T_map_submap`` (4, 4) maps submap points into the map frame. ``success`` / ``confidence`` /
-    ``num_inliers``: the winning tile's registration. ``runner_up_inliers``: the most inliers of a
-    tile whose pose puts the submap elsewhere (0 when every registered tile agrees); a value close
-    to ``num_inliers`` means the place is ambiguous. ``registration``: the winning tile's full result
+    ``num_inliers``: the winning tile's registration (the one with the highest confidence; ties: more
+    inliers). ``runner_up_confidence`` / ``runner_up_inliers``: the highest confidence / the most inliers
+    of a tile whose pose puts the submap elsewhere (0 when every registered tile agrees); values close to
+    the winner's mean the place is ambiguous. ``registration``: the winning tile's full result
     (its ``T_target_source`` is the global ``T_map_submap``, before any ``refine``).
     """
 
@@ -74,6 +76,7 @@ class LocalizationResult:
     tile_size: float
     submap_diameter: float
     runner_up_inliers: int
+    runner_up_confidence: float
     tiles: tuple[TileOutcome, ...]
     registration: RegistrationResult
     refinement: Refinement | None = None
@@ -87,6 +90,7 @@ class LocalizationResult:
             "confidence": float(self.confidence),
             "num_inliers": int(self.num_inliers),
             "runner_up_inliers": int(self.runner_up_inliers),
+            "runner_up_confidence": float(self.runner_up_confidence),
             "best_tile": int(self.best_tile),
             "tile_center_xy": [float(v) for v in self.tile_center_xy],
             "tile_size": float(self.tile_size),
@@ -231,9 +235,12 @@ def localize(
     if not ran:
         errors = "; ".join(f"tile {o.index}: {o.error}" for o in outcomes if o.error) or "no tile had enough points"
         raise PointCloudError(f"localize: the submap could not be registered against any map tile ({errors})")
-    best = max(ran, key=lambda o: (o.num_inliers, o.confidence))
-    runner_up = max((o.num_inliers for o in ran if o.index != best.index
-                     and not _same_place(o.T_map_submap, best.T_map_submap, tile_size)), default=0)
+    # the calibrated confidence is comparable across tiles (inlier counts grow with a tile's points)
+    best = max(ran, key=lambda o: (o.confidence, o.num_inliers))
+    elsewhere = [o for o in ran if o.index != best.index
+                 and not _same_place(o.T_map_submap, best.T_map_submap, tile_size)]
+    runner_up = max((o.num_inliers for o in elsewhere), default=0)
+    runner_up_confidence = max((o.confidence for o in elsewhere), default=0.0)
     registration = registrations[best.index]
     T_map_submap = np.asarray(best.T_map_submap, dtype=np.float64)
 
@@ -256,6 +263,7 @@ def localize(
         tile_size=float(tile_size),
         submap_diameter=diameter,
         runner_up_inliers=int(runner_up),
+        runner_up_confidence=float(runner_up_confidence),
         tiles=tuple(outcomes),
         registration=registration,
         refinement=refinement,

@@ -2,12 +2,13 @@
 
 ``write_registration_viewer(path, source, target, T_target_source)`` embeds the
 clouds as base64 little-endian float32 (each thinned to ``max_points_per_cloud``,
-the cap stated on the page) and a canvas-2D point renderer written here (under 200
+the cap stated on the page) and a canvas-2D point renderer written here (about 220
 lines of JavaScript: orthographic camera, z-buffer, depth shading), so the file
 opens in any browser offline and renders without WebGL. Mouse: drag to orbit,
 shift- or right-drag to pan, wheel to zoom. Checkboxes show the target, the
-aligned source and the source as given; the URL fragment sets the start state,
-e.g. ``viewer.html#show=target,source&view=top``.
+aligned source and the source as given; the panel folds to one line (its "-" button)
+and the clouds are fitted into the part of the window it leaves free. The URL fragment
+sets the start state, e.g. ``viewer.html#show=target,source&view=top&panel=closed``.
 
 Each cloud is stored relative to its own bounding-box centre, subtracted in float64
 before the cast to float32, so georeferenced clouds (UTM coordinates of 10^6 m)
@@ -144,30 +145,39 @@ _PAGE = """<!DOCTYPE html>
 <title>__TITLE__</title>
 <style>
   html, body { margin: 0; height: 100%; overflow: hidden; background: #111; color: #ccc;
-               font: 13px/1.4 system-ui, sans-serif; }
+               font: 12px/1.35 system-ui, sans-serif; }
   canvas { position: absolute; inset: 0; display: block; cursor: grab; }
-  #panel { position: absolute; top: 8px; left: 8px; max-width: 430px; padding: 8px 10px;
-           background: rgba(0, 0, 0, 0.6); border-radius: 4px; }
-  #panel h1 { font-size: 13px; margin: 0 0 6px; color: #eee; font-weight: 600; }
+  #panel { position: absolute; top: 6px; left: 6px; width: 290px; max-height: calc(100% - 12px); overflow: auto;
+           padding: 6px 8px; box-sizing: border-box; background: rgba(0, 0, 0, 0.55); border-radius: 4px; }
+  #panel.collapsed { width: auto; max-width: 290px; }
+  #panel.collapsed #body { display: none; }
+  #head { display: flex; align-items: flex-start; gap: 6px; }
+  #panel h1 { flex: 1; font-size: 12px; margin: 0; color: #eee; font-weight: 600; white-space: pre-line; }
+  #panel.collapsed h1 { white-space: nowrap; overflow: hidden; text-overflow: ellipsis; max-width: 240px; }
+  #collapse { padding: 0 5px; line-height: 16px; }
+  #body > div { margin-top: 4px; }
   .swatch { display: inline-block; width: 10px; height: 10px; margin: 0 4px 0 2px; }
-  .muted { color: #999; }
-  pre { margin: 4px 0; font-size: 11px; color: #bbb; }
-  button { font-size: 12px; }
+  .muted { color: #999; font-size: 11px; }
+  summary { cursor: pointer; color: #999; font-size: 11px; }
+  pre { margin: 2px 0 0; font-size: 10px; color: #bbb; }
+  button { font-size: 11px; }
 </style>
 </head>
 <body>
 <canvas id="view"></canvas>
 <div id="panel">
-  <h1 id="title"></h1>
-  <div id="toggles"></div>
-  <div>
-    <button data-view="3d">3D</button> <button data-view="top">top</button>
-    <button data-view="side">side</button> <button id="fit">fit</button>
-    point size <input id="size" type="range" min="1" max="5" value="2">
+  <div id="head"><h1 id="title"></h1><button id="collapse" title="hide or show this panel">&minus;</button></div>
+  <div id="body">
+    <div id="toggles"></div>
+    <div>
+      <button data-view="3d">3D</button> <button data-view="top">top</button>
+      <button data-view="side">side</button> <button id="fit">fit</button>
+      size <input id="size" type="range" min="1" max="5" value="2" style="width: 60px">
+    </div>
+    <div class="muted">drag: orbit &middot; shift- or right-drag: pan &middot; wheel: zoom</div>
+    <div class="muted" id="counts"></div>
+    <details><summary>T_target_source</summary><pre id="matrix"></pre></details>
   </div>
-  <div class="muted">drag: orbit &middot; shift- or right-drag: pan &middot; wheel: zoom</div>
-  <div class="muted" id="counts"></div>
-  <pre id="matrix"></pre>
 </div>
 __BLOBS__
 <script type="application/json" id="meta">__META__</script>
@@ -212,7 +222,7 @@ const clouds = meta.clouds.map((c) => {
   return { ...c, xyz, n, shades, visible: c.role !== "source" };
 });
 
-// Start state from the URL fragment, e.g. #show=target,source&view=top
+// Start state from the URL fragment, e.g. #show=target,source&view=top&panel=closed
 const fragment = new URLSearchParams(location.hash.slice(1));
 if (fragment.has("show")) {
   const wanted = fragment.get("show").split(",");
@@ -222,7 +232,8 @@ if (fragment.has("show")) {
 const canvas = document.getElementById("view");
 const ctx = canvas.getContext("2d");
 const background = (255 << 24 | 17 << 16 | 17 << 8 | 17) >>> 0;
-const camera = { yaw: -Math.PI / 3, pitch: Math.PI / 5, cx: 0, cy: 0, cz: 0, scale: 1 };
+const camera = { yaw: -Math.PI / 3, pitch: Math.PI / 5, cx: 0, cy: 0, cz: 0, scale: 1, ox: 0, oy: 0 };
+const panel = document.getElementById("panel");
 let pointSize = 2, image = null, pixels = null, depth = null;
 
 function fit() {
@@ -239,7 +250,21 @@ function fit() {
   [camera.cx, camera.cy, camera.cz] = [0, 1, 2].map((k) => (lo[k] + hi[k]) / 2);
   const radius = Math.max(1e-9, 0.5 * Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]));
   camera.radius = radius;
-  camera.scale = 0.48 * Math.min(canvas.width, canvas.height) / radius;
+  const free = freeArea();
+  camera.ox = free.x + free.w / 2;
+  camera.oy = free.y + free.h / 2;
+  camera.scale = 0.48 * Math.min(free.w, free.h) / radius;
+}
+
+function freeArea() {
+  // The part of the window the panel leaves free: right of it or below it, whichever holds the larger
+  // picture; the whole window when the panel leaves too little.
+  const W = canvas.width, H = canvas.height, r = panel.getBoundingClientRect();
+  const right = { x: r.right, y: 0, w: W - r.right, h: H };
+  const below = { x: 0, y: r.bottom, w: W, h: H - r.bottom };
+  const score = (a) => Math.min(a.w, a.h) * 1e6 + a.w * a.h;  // the larger fitted scale, then the larger area
+  const best = score(right) >= score(below) ? right : below;
+  return Math.min(best.w, best.h) < 0.35 * Math.min(W, H) ? { x: 0, y: 0, w: W, h: H } : best;
 }
 
 function setView(name) {
@@ -280,8 +305,8 @@ function render(fast) {
     const xyz = c.xyz, shades = c.shades;
     for (let i = 0; i < c.n; i += stride) {
       const x = xyz[3 * i] - camera.cx, y = xyz[3 * i + 1] - camera.cy, z = xyz[3 * i + 2] - camera.cz;
-      const u = Math.round(W / 2 + camera.scale * (right[0] * x + right[1] * y + right[2] * z)) - half;
-      const v = Math.round(H / 2 - camera.scale * (up[0] * x + up[1] * y + up[2] * z)) - half;
+      const u = Math.round(camera.ox + camera.scale * (right[0] * x + right[1] * y + right[2] * z)) - half;
+      const v = Math.round(camera.oy - camera.scale * (up[0] * x + up[1] * y + up[2] * z)) - half;
       if (u < -size || v < -size || u >= W || v >= H) continue;
       const near = d[0] * x + d[1] * y + d[2] * z;
       const s = Math.max(0, Math.min(31, Math.round(15.5 + 15.5 * near / radius)));
@@ -337,6 +362,15 @@ document.getElementById("matrix").textContent =
 document.querySelectorAll("button[data-view]").forEach((b) =>
   b.addEventListener("click", () => { setView(b.dataset.view); requestRender(); }));
 document.getElementById("fit").addEventListener("click", () => { fit(); requestRender(); });
+const collapse = document.getElementById("collapse");
+function setCollapsed(collapsed) {
+  panel.classList.toggle("collapsed", collapsed);
+  collapse.innerHTML = collapsed ? "+" : "&minus;";
+}
+collapse.addEventListener("click", () => {
+  setCollapsed(!panel.classList.contains("collapsed")); fit(); requestRender();
+});
+if (fragment.get("panel") === "closed") setCollapsed(true);
 document.getElementById("size").addEventListener("input", (e) => { pointSize = +e.target.value; requestRender(); });
 
 // mouse: orbit, pan, zoom

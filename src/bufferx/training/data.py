@@ -16,9 +16,10 @@ import torch
 from scipy.spatial import cKDTree
 
 from .. import patches
+from ..patches import NUM_AZIMUTH, NUM_CELLS, SAMPLES_PER_CELL
 from ..bootstrap import analyse_shape, choose_mode, run_bootstrap
 from ..config import BootstrapConfig
-from ..geometry import random_rotation, rotation_z, transform_points
+from ..geometry import random_rotation, rotation_z
 from ..io import atomic_write
 
 SCALES = ("global", "middle", "local")
@@ -44,16 +45,17 @@ class SampleConfig:
 
 
 def yaw_label(frame_source: np.ndarray, frame_target: np.ndarray, R_target_source: np.ndarray) -> np.ndarray:
-    """Yaw index (K,) in [0, 20) taking source local frames to target local frames.
+    """Yaw index (K,) in [0, NUM_AZIMUTH) taking source local frames to target local frames.
 
     With x_local = A (x - keypoint) / r, the target patch is (A_q R A_p^T) times the
     source patch; when the local z axes agree this is Rz(theta), and theta is the
-    counter-clockwise angle of the carried x axis, in units of 18 degrees.
+    counter-clockwise angle of the carried x axis, in azimuth bins (18 degrees).
     frame_*: (K, 3, 3); R_target_source: (3, 3).
     """
     M = frame_target @ R_target_source[None] @ np.transpose(frame_source, (0, 2, 1))
     theta = np.arctan2(M[:, 1, 0], M[:, 0, 0])
-    return np.mod(theta / (2 * np.pi / 20.0), 20.0)
+    bins = float(NUM_AZIMUTH)
+    return np.mod(theta / (2 * np.pi / bins), bins)
 
 
 def _random_rotation_for_mode(mode: str, rng: np.random.Generator) -> np.ndarray:
@@ -117,8 +119,8 @@ def extract_samples(
     scale_of_sample = rng.integers(0, len(SCALES), len(chosen))
     jitter = rng.uniform(*sample_cfg.radius_jitter, len(SCALES))
     P = sample_cfg.points_per_patch
-    binned_src = torch.zeros((len(chosen), 3, 420, 10))
-    binned_tgt = torch.zeros((len(chosen), 3, 420, 10))
+    binned_src = torch.zeros((len(chosen), 3, NUM_CELLS, SAMPLES_PER_CELL))
+    binned_tgt = torch.zeros((len(chosen), 3, NUM_CELLS, SAMPLES_PER_CELL))
     A_p, A_q = np.zeros((len(chosen), 3, 3)), np.zeros((len(chosen), 3, 3))
     for s, scale in enumerate(SCALES):
         sel = np.flatnonzero(scale_of_sample == s)
@@ -127,7 +129,7 @@ def extract_samples(
         radius = float(boot.radii[scale] * jitter[s])
         for kp, down, binned, frames in ((kp_src[sel], src_down, binned_src, A_p), (kp_tgt[sel], tgt_down, binned_tgt, A_q)):
             built = patches.build_patch_tensor(down, kp, radius, P, mode, origin, rng)
-            binned[torch.from_numpy(sel)], frames[sel] = built.binned, built.rotations
+            binned[torch.from_numpy(sel)], frames[sel] = built.binned, built.frames
     return {
         "source": binned_src.half(),
         "target": binned_tgt.half(),

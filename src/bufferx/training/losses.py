@@ -5,6 +5,7 @@ import torch
 import torch.nn.functional as F
 
 from ..nn.yaw import correlation_scores, expected_yaw_index
+from ..patches import NUM_AZIMUTH
 
 
 def batch_hard_contrastive(
@@ -36,20 +37,20 @@ def batch_hard_contrastive(
 
 
 def equivariance_cross_entropy(eqv_source: torch.Tensor, eqv_target: torch.Tensor, yaw: torch.Tensor):
-    """Cross-entropy of the 20 circular-correlation scores against the integer yaw label.
+    """Cross-entropy of the NUM_AZIMUTH (20) circular-correlation scores against the integer yaw label.
 
     eqv_*: (B, 32, 7, 20); yaw: (B,) continuous label in bins. Returns (loss, accuracy
     within half a bin of the label).
     """
     scores = correlation_scores(eqv_source.float(), eqv_target.float())
-    label = torch.round(yaw).long() % 20
+    label = torch.round(yaw).long() % NUM_AZIMUTH
     # correlation of unit maps lies in [-140, 140]; a temperature makes the softmax usable
     loss = F.cross_entropy(scores / 10.0, label)
     accuracy = (scores.argmax(dim=1) == label).float().mean()
     return loss, accuracy
 
 
-def circular_bin_error(estimate: torch.Tensor, label: torch.Tensor, bins: int = 20) -> torch.Tensor:
+def circular_bin_error(estimate: torch.Tensor, label: torch.Tensor, bins: int = NUM_AZIMUTH) -> torch.Tensor:
     """Signed circular difference estimate - label in [-bins/2, bins/2)."""
     return torch.remainder(estimate - label + bins / 2, bins) - bins / 2
 

@@ -16,10 +16,12 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..nn.costnet import CostNet
-from ..nn.spinnet import MiniSpinNet
 from ..io import atomic_write
-from ..nn.weights import bf16_autocast, resolve_device, save_networks
+from ..nn.costnet import CostNet
+from ..nn.inference import bf16_autocast
+from ..nn.spinnet import MiniSpinNet
+from ..nn.weights import resolve_device, save_networks
+from ..patches import NUM_AZIMUTH
 from .data import PatchPairDataset
 from .losses import batch_hard_contrastive, equivariance_cross_entropy, yaw_huber
 
@@ -139,7 +141,7 @@ class Trainer:
         if extra_yaw is not None:
             # the map is exactly SO(2)-equivariant, so rolling it by k bins = rotating the target patch by 18k deg
             eqv_t = torch.stack([torch.roll(m, int(k), dims=-1) for m, k in zip(eqv_t, extra_yaw)])
-            yaw = torch.remainder(yaw + extra_yaw.to(yaw), 20.0)
+            yaw = torch.remainder(yaw + extra_yaw.to(yaw), float(NUM_AZIMUTH))
         with self._autocast():
             scores = self.costnet(eqv_s, eqv_t)
         loss, abs_err = yaw_huber(scores.float(), yaw)
@@ -182,7 +184,7 @@ class Trainer:
                 if stage == "descriptor":
                     out = self._descriptor_losses(batch)
                 else:
-                    extra = torch.from_numpy(self.rng.integers(0, 20, len(idx)))
+                    extra = torch.from_numpy(self.rng.integers(0, NUM_AZIMUTH, len(idx)))
                     out = self._yaw_losses(batch, extra)
                 self.optimiser.zero_grad(set_to_none=True)
                 out["loss"].backward()

@@ -1,6 +1,6 @@
 """``bufferx benchmark``: the Typer command (registered in tools/cli.py).
 
-Also runnable alone: ``python -m bufferx.tools.commands.benchmark pairs ../shared/data/pairs.csv --out DIR``.
+Also runnable alone: ``python -m bufferx.tools.commands.benchmark pairs PAIRS.csv --out DIR``.
 Heavy imports happen inside the body so ``bufferx --help`` stays instant.
 """
 from __future__ import annotations
@@ -74,7 +74,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     """Stand-alone entry: the command alone in a Typer app; bad input -> one line on stderr, exit 2."""
     from ...errors import BufferXError
 
-    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
+                      context_settings={"help_option_names": ["-h", "--help"]})
     app.command()(benchmark_command)
     try:
         app(args=argv, standalone_mode=False)

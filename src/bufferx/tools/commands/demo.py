@@ -5,13 +5,17 @@ from pathlib import Path
 
 import typer
 
+from ..options import PresetName
+from ..outputs import Output, check_outputs
+
 
 def demo_command(
-    plot: Path = typer.Option(Path("bufferx_demo.png"), "--plot", help="before/after picture to write"),
-    preset: str = typer.Option("default", "--preset", help="default or lite"),
-    seed: int = typer.Option(0, "--seed"),
+    plot: Path = typer.Option(Path("bufferx_demo.png"), "--plot", help="the before/after picture to write (.png)"),
+    preset: PresetName = typer.Option("default", "--preset", help="default, or lite (faster)"),
+    seed: int = typer.Option(0, "--seed", help="random seed; the same seed gives the same transform"),
 ) -> None:
     """Register the simulated pair shipped with the package, print the result, write a before/after PNG."""
+    check_outputs([Output("--plot", plot, (".png",))])  # before the registration: a bad path costs nothing
     from ..demo import run_demo
 
     run_demo(plot, preset=preset, seed=seed)

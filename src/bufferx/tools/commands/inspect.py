@@ -7,19 +7,24 @@ from typing import Optional
 
 import typer
 
+from ..options import UNITS_HELP, PresetName, UnitsName
+
 
 def inspect_command(
     source: str = typer.Argument(..., help="a cloud file"),
     target: Optional[str] = typer.Argument(None, help="optional second cloud (the pair decides the mode)"),
     json_output: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
-    seed: int = typer.Option(0, "--seed"),
-    preset: str = typer.Option("default", "--preset"),
+    seed: int = typer.Option(0, "--seed", help="random seed of the subsampling; the same seed gives the same "
+                                                "estimates as 'bufferx register' with that seed"),
+    preset: PresetName = typer.Option("default", "--preset", help="the configuration whose estimates to show: "
+                                                                  "default or lite"),
+    units: Optional[UnitsName] = typer.Option(None, "--units", help=UNITS_HELP, show_default=False),
 ) -> None:
     """Print the geometric bootstrap estimates: points, sphericity, voxel size, radii, mode."""
     from ...config import load_config
     from ..inspection import inspect_pair
 
-    report = inspect_pair(source, target, config=load_config(preset, None), seed=seed)
+    report = inspect_pair(source, target, config=load_config(preset, None, units=units), seed=seed)
     if json_output:
         sys.stdout.write(json.dumps(report) + "\n")
         return
@@ -39,6 +44,12 @@ def inspect_command(
     table.add_row("extent along v3", *[f"{c['extent_v3']:.3f}" for c in clouds])
     Console().print(table)
     radii = ", ".join(f"{k} {v:.3f}" for k, v in report["radii"].items())
-    Console().print(f"voxel {report['voxel_size']:.4f}  radii {radii}  mode {report['mode']}  (reference cloud: {report['reference']})")
+    reference = f"  (reference cloud: {report['reference']})" if target is not None else ""  # one cloud: no pair
+    units = f"  units {report['units']}" if report["units"] else ""
+    Console().print(f"voxel {report['voxel_size']:.4f}  radii {radii}  mode {report['mode']}{reference}  "
+                    f"median point spacing {report['spacing']:.4g}{units}")
+    err = Console(stderr=True)
     for warning in report["warnings"]:
-        Console(stderr=True).print(f"[yellow]warning:[/yellow] {warning}")
+        err.print(f"[yellow]warning:[/yellow] {warning}", highlight=False)
+    for note in report["notes"]:
+        err.print(f"[dim]note: {note}[/dim]", highlight=False)

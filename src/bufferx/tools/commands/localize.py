@@ -8,22 +8,27 @@ from typing import Optional
 
 import typer
 
+from ..options import UNITS_HELP, PresetName, RefineMethod, UnitsName
+from ..outputs import Output, check_outputs
+
 
 def localize_command(
     submap: str = typer.Argument(..., metavar="SUBMAP", help="local submap (its own frame, z up): what the robot sees now"),
     map_path: str = typer.Argument(..., metavar="MAP", help="the large map (z up); the result maps submap into it"),
     json_output: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="write the 4x4 T_map_submap as text (atomic)"),
-    preset: str = typer.Option("default", "--preset", help="default or lite"),
+    preset: PresetName = typer.Option("default", "--preset", help="default or lite"),
     config_file: Optional[Path] = typer.Option(None, "--config", help="JSON/YAML config file (overrides --preset)"),
     seed: int = typer.Option(0, "--seed", help="random seed"),
     weights: Optional[str] = typer.Option(None, "--weights", help="weights file (own format or reference layout)"),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda"),
     tile_factor: float = typer.Option(1.5, "--tile-factor", help="tile side = this x the submap's horizontal diameter"),
     overlap: float = typer.Option(0.5, "--overlap", help="share of a tile its neighbour covers, in [0, 1)"),
-    refine: Optional[str] = typer.Option(None, "--refine", help="icp: refine the winning pose with Open3D GICP "
+    refine: Optional[RefineMethod] = typer.Option(None, "--refine", help="icp: refine the winning pose with Open3D GICP "
                                                                 "(needs the open3d extra)"),
     strict: bool = typer.Option(False, "--strict", help="exit 1 when the winning registration is judged unsuccessful"),
+    units: Optional[UnitsName] = typer.Option(None, "--units", help="of the submap and the map: " + UNITS_HELP,
+                                              show_default=False),
 ) -> None:
     """Localise SUBMAP in MAP without an initial guess (tiles of the map, best registration wins): T_map_submap."""
     from rich.console import Console
@@ -32,7 +37,8 @@ def localize_command(
     from ...config import load_config
     from ..localize import localize
 
-    cfg = load_config(preset, config_file)
+    check_outputs([Output("-o/--output", output)], inputs=(submap, map_path))  # before the slow part
+    cfg = load_config(preset, config_file, units=units)
     err = Console(stderr=True)
     progress = None if json_output else (lambda done, total, label: err.print(f"localize: {label} done ({done}/{total})"))
     result = localize(submap, map_path, config=cfg, seed=seed, weights=weights, device=device,
@@ -60,9 +66,9 @@ def localize_command(
             pose.add_row(*[f"{v: .6f}" for v in row])
         console.print(pose)
         status = "[green]success[/green]" if result.success else "[red]not successful[/red]"
-        console.print(f"{status}  tile {result.best_tile}  inliers {result.num_inliers} (runner-up elsewhere "
-                      f"{result.runner_up_inliers})  confidence {result.confidence:.3f}  "
-                      f"{result.timings.get('total', 0.0):.1f} s")
+        console.print(f"{status}  tile {result.best_tile}  confidence {result.confidence:.3f} (runner-up elsewhere "
+                      f"{result.runner_up_confidence:.3f})  inliers {result.num_inliers} (runner-up elsewhere "
+                      f"{result.runner_up_inliers})  {result.timings.get('total', 0.0):.1f} s")
         if result.refinement is not None:
             ref = result.refinement
             console.print(f"refine {ref.method} ({ref.variant}) on tile {result.best_tile}: fitness "

@@ -8,6 +8,9 @@ from typing import Optional
 
 import typer
 
+from ..options import UNITS_HELP, PresetName, RefineMethod, UnitsName
+from ..outputs import Output, check_outputs
+
 
 def register_many_command(
     pairs: Path = typer.Argument(..., metavar="PAIRS.csv", help="CSV of pairs: source,target columns (paths relative to the CSV), optional "
@@ -15,13 +18,15 @@ def register_many_command(
                                            "pairs.csv format - or two columns per line without a header"),
     out: Path = typer.Option(..., "--out", "-o", help="results CSV (one row per pair, rewritten atomically after "
                                                       "each; a rerun skips the rows already there)"),
-    preset: str = typer.Option("default", "--preset", help="default or lite"),
+    preset: PresetName = typer.Option("default", "--preset", help="default or lite"),
     config_file: Optional[Path] = typer.Option(None, "--config", help="JSON/YAML config file (overrides --preset)"),
     seed: int = typer.Option(0, "--seed", help="random seed for every pair"),
     weights: Optional[str] = typer.Option(None, "--weights", help="weights file (own format or reference layout)"),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda"),
-    refine: Optional[str] = typer.Option(None, "--refine", help="icp: refine each pose with Open3D GICP "
+    refine: Optional[RefineMethod] = typer.Option(None, "--refine", help="icp: refine each pose with Open3D GICP "
                                                                 "(needs the open3d extra); none: off"),
+    units: Optional[UnitsName] = typer.Option(None, "--units", help="every pair's unit: " + UNITS_HELP,
+                                              show_default=False),
     retry_errors: bool = typer.Option(False, "--retry-errors", help="redo the rows that ended in an error"),
     json_output: bool = typer.Option(False, "--json", help="print the summary as one JSON object on stdout"),
     strict: bool = typer.Option(False, "--strict", help="exit 1 when any pair failed or was judged unsuccessful"),
@@ -33,16 +38,21 @@ def register_many_command(
     from ..batch import register_many
     from ...config import load_config
 
-    cfg = load_config(preset, config_file)
+    check_outputs([Output("--out", out)], inputs=(pairs,))  # the folder, before the model loads
+    cfg = load_config(preset, config_file, units=units)
     summary = register_many(pairs, out, config=cfg, seed=seed, weights=weights, device=device, refine=refine,
                             retry_errors=retry_errors, progress=not no_progress, console=Console(stderr=True))
     if json_output:
         sys.stdout.write(json.dumps(summary.to_dict()) + "\n")
     else:
-        gt = "" if summary.gt_successes is None else f", within the ground-truth thresholds {summary.gt_successes}"
+        gt = "" if summary.gt_successes is None else f", {summary.gt_successes} within the ground-truth thresholds"
+        # every pair has a row: a pose (registered) or an error; successes count among the registered
+        registered = summary.total - summary.errors
+        errors = f"{summary.errors} error{'' if summary.errors == 1 else 's'}" + (
+            " (see the error column)" if summary.errors else "")
         sys.stdout.write(
-            f"{summary.total} pairs: registered {summary.ran}, skipped {summary.skipped} (already in {out}); "
-            f"successful {summary.successes}{gt}; errors {summary.errors}\n"
+            f"{summary.total} pairs: {registered} registered ({summary.successes} successful{gt}), {errors}; "
+            f"this run: {summary.ran} run, {summary.skipped} already in {out}\n"
         )
         sys.stdout.write(f"results: {summary.out}\n")
     if strict and (summary.errors or summary.successes < summary.total):

@@ -8,10 +8,13 @@ import typer
 
 
 def synth_command(
-    out: Path = typer.Option(..., "--out", help="folder for clouds/ and pairs.csv (the ../shared/data format)"),
+    out: Path = typer.Option(..., "--out", help="folder for clouds/ and pairs.csv (the CSV that register-many "
+                                                "and 'benchmark pairs' read)"),
     n: int = typer.Option(12, "--n", help="number of pairs"),
-    seed: int = typer.Option(0, "--seed"),
-    kinds: Optional[str] = typer.Option(None, "--kinds", help="comma-separated pair kinds (default: all)"),
+    seed: int = typer.Option(0, "--seed", help="random seed; the same seed writes the same pairs"),
+    kinds: Optional[str] = typer.Option(None, "--kinds", help="comma-separated pair kinds: rgbd, indoor_lidar, "
+                                                              "outdoor_lidar, solid_state, object, hetero "
+                                                              "(default: all; they take turns)"),
 ) -> None:
     """Write simulated scan pairs with exact ground truth (T_target_source) as pairs.csv + clouds."""
     from ...synth.pairs import write_pairs

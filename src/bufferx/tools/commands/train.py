@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -83,14 +82,14 @@ def train_command(
              "or a folder of cached shards"),
     workdir: Path = typer.Option(Path("runs/train"), "--workdir", help="cache, checkpoints and logs"),
     pairs: int = typer.Option(400, "--pairs", help="simulated pairs to cut samples from"),
-    steps_descriptor: int = typer.Option(4000, "--steps-descriptor"),
-    steps_yaw: int = typer.Option(1500, "--steps-yaw"),
-    batch_size: int = typer.Option(64, "--batch-size"),
+    steps_descriptor: int = typer.Option(4000, "--steps-descriptor", help="training steps of Mini-SpinNet (stage 1)"),
+    steps_yaw: int = typer.Option(1500, "--steps-yaw", help="training steps of CostNet, the yaw head (stage 2)"),
+    batch_size: int = typer.Option(64, "--batch-size", help="patch pairs per step"),
     lr_halve_every: int = typer.Option(2500, "--lr-halve-every", help="steps between learning-rate halvings"),
     workers: int = typer.Option(2, "--workers", help="processes that simulate pairs"),
-    seed: int = typer.Option(0, "--seed"),
-    device: str = typer.Option("auto", "--device", help="auto uses CUDA when present"),
-    bf16: bool = typer.Option(False, "--bf16/--no-bf16", help="bf16 autocast on CPU"),
+    seed: int = typer.Option(0, "--seed", help="random seed of the simulation and the training"),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu, cuda or cuda:N"),
+    bf16: bool = typer.Option(False, "--bf16/--no-bf16", help="bfloat16 autocast on CPU"),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop (with a checkpoint) after this long"),
     resume: bool = typer.Option(True, "--resume/--restart", help="continue from the checkpoint in --workdir"),
 ) -> None:

@@ -1,0 +1,55 @@
+"""``bufferx align``: the Typer command (registered in tools/cli.py). Heavy imports stay inside the body."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+
+def align_command(
+    scans: List[str] = typer.Argument(..., metavar="SCAN...", help="two or more clouds (any format register reads), "
+                                      "or one ROS bag (.bag, a ROS 2 bag folder, .db3, .mcap) with --topic"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder: poses.csv, edges.csv (resumable), map.ply, "
+                                                      "align.html, summary.json"),
+    topic: Optional[str] = typer.Option(None, "--topic", help="the sensor_msgs/PointCloud2 topic of a bag"),
+    every: int = typer.Option(1, "--every", help="a bag: take every N-th message of the topic"),
+    reference: str = typer.Option("0", "--reference", help="the scan whose frame is the world (index or name)"),
+    preset: str = typer.Option("default", "--preset", help="default or lite"),
+    config_file: Optional[Path] = typer.Option(None, "--config", help="JSON/YAML config file (overrides --preset)"),
+    seed: int = typer.Option(0, "--seed"),
+    weights: Optional[str] = typer.Option(None, "--weights", help="weights file"),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda"),
+    refine: Optional[str] = typer.Option(None, "--refine", help="icp: GICP on the graph's edges, then the graph "
+                                                                "again (needs the open3d extra)"),
+    workers: int = typer.Option(0, "--workers", help="register pairs in N processes (features then per process)"),
+    ray: Optional[str] = typer.Option(None, "--ray", help="register pairs on a Ray cluster: ADDRESS, auto or local"),
+    neighbours: int = typer.Option(2, "--neighbours", help="sequences (> 12 scans): pair each scan with its next K"),
+    min_confidence: float = typer.Option(0.3, "--min-confidence", help="edges below this confidence are not used"),
+    map_voxel: Optional[float] = typer.Option(None, "--map-voxel", help="voxel of map.ply (default: the set's voxel)"),
+    kitti: Optional[Path] = typer.Option(None, "--kitti", help="also write the poses as a KITTI trajectory file"),
+    tum: Optional[Path] = typer.Option(None, "--tum", help="also write the poses as a TUM trajectory file"),
+    json_output: bool = typer.Option(False, "--json", help="print the summary as one JSON object on stdout"),
+    no_progress: bool = typer.Option(False, "--no-progress", help="no progress bar on stderr"),
+) -> None:
+    """Align many scans into one frame (T_world_scan per scan; world = the reference scan's frame)."""
+    from ...config import load_config
+    from ..align import GraphSettings, align
+
+    result = align(scans, out=out, config=load_config(preset, config_file), preset=preset, seed=seed,
+                   weights=weights, device=device, reference=reference, topic=topic, every=every, refine=refine,
+                   workers=workers, ray=ray, neighbours=neighbours, graph=GraphSettings(min_confidence=min_confidence),
+                   map_voxel=map_voxel, kitti=kitti, tum=tum, progress=not no_progress)
+    summary = result.to_dict()
+    if json_output:
+        summary.pop("poses")
+        sys.stdout.write(json.dumps(summary) + "\n")
+        return
+    edges = summary["edges"]
+    sys.stdout.write(f"{summary['aligned']} of {len(result.names)} scans aligned in {summary['reference']}'s frame; "
+                     f"{edges['used']} of {edges['total']} edges used\n")
+    for name in summary["unaligned"]:
+        sys.stdout.write(f"unaligned: {name} (joins no used edge to the reference)\n")
+    sys.stdout.write(f"poses: {out / 'poses.csv'}\n")

@@ -1,0 +1,255 @@
+"""bufferx align: multi-scan alignment (tools/align), its outputs, resume, bags, and the simulated scan sets."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from bufferx.feature_cache import cloud_fingerprint
+from bufferx.geometry import invert_transform, make_transform, random_rotation, transform_errors
+from bufferx.tools.align import Edge, GraphSettings, align
+from bufferx.tools.align.graph import solve_graph
+from bufferx.tools.align.outputs import read_edges_csv, read_map_ply, read_poses_csv
+
+pytest.importorskip("open3d")  # the simulator
+
+ROT_TOL_DEG = 3.0
+
+
+@pytest.fixture(scope="module")
+def scan_set():
+    from bufferx.synth.scan_sets import make_scan_set
+
+    return make_scan_set(0, "object", 4, resolution=0.5)
+
+
+def _diag(scan_set) -> float:
+    return float(np.linalg.norm(np.ptp(scan_set.scans[0], axis=0)))
+
+
+def _check_poses(result, scan_set, rot_tol=ROT_TOL_DEG, share=0.05):
+    gt = scan_set.relative_poses(result.reference)
+    assert not result.unaligned
+    for i, T in result.poses.items():
+        rte, rre = transform_errors(T, gt[i])
+        assert rre < rot_tol and rte < share * _diag(scan_set), (i, rte, rre)
+
+
+class Oracle:
+    """A pipeline stand-in: the exact relative pose (plus a little noise), found by the scans' fingerprints."""
+
+    feature_cache = None
+
+    def __init__(self, scan_set, noise_deg=0.2, seed=0, confidence=0.95, skip=()):
+        self.poses = scan_set.relative_poses(0)
+        self.index = {cloud_fingerprint(s): k for k, s in enumerate(scan_set.scans)}
+        self.rng = np.random.default_rng(seed)
+        self.noise, self.confidence, self.skip = noise_deg, confidence, set(skip)
+        self.calls = 0
+
+    def register(self, source, target, seed=0):
+        self.calls += 1
+        i, j = self.index[cloud_fingerprint(np.asarray(source))], self.index[cloud_fingerprint(np.asarray(target))]
+        T = invert_transform(self.poses[j]) @ self.poses[i]
+        axis = self.rng.normal(size=3)
+        from scipy.spatial.transform import Rotation
+
+        wobble = Rotation.from_rotvec(np.radians(self.noise) * axis / np.linalg.norm(axis)).as_matrix()
+        T = make_transform(wobble, self.rng.normal(0, 1e-4, 3)) @ T
+        conf = 0.02 if (i in self.skip or j in self.skip) else self.confidence
+        return SimpleNamespace(T_target_source=T, confidence=conf, success=conf > 0.5, num_inliers=100,
+                               failure_reason=None if conf > 0.5 else "low overlap")
+
+
+# --------------------------------------------------------------------------- graph and candidates
+def test_candidates_rule_is_linear_for_sequences():
+    from bufferx.tools.align.candidates import first_pass_pairs, loop_pairs
+
+    assert len(first_pass_pairs(12)) == 66
+    seq = first_pass_pairs(40, neighbours=2)
+    assert len(seq) == 39 + 38 and all(0 < s - t <= 2 for s, t in seq)
+    centres = {i: np.array([np.cos(i / 40 * 2 * np.pi), np.sin(i / 40 * 2 * np.pi), 0.0]) * 10 for i in range(40)}
+    loops = loop_pairs(40, centres, set(seq), neighbours=2, loop_radius=3.5)
+    assert (39, 0) in loops or (38, 0) in loops  # the loop closes
+    assert len(loops) <= 40
+
+
+def test_false_confident_edge_moves_no_pose(scan_set):
+    oracle = Oracle(scan_set)
+    wrong = make_transform(random_rotation(np.random.default_rng(3)), np.array([0.05, -0.02, 0.03]))
+    result = align(scan_set.scans, pipeline=oracle, extra_edges=[(3, 0, wrong, 0.99)], write_map=False)
+    _check_poses(result, scan_set)
+    given = [e for e in result.edges if e.origin == "given"]
+    assert len(given) == 1 and not given[0].used and "cycle" in given[0].reason
+    assert sum(e.used for e in result.edges) == 6
+
+
+@pytest.mark.parametrize("backend", ["scipy", "gtsam"])
+def test_graph_backends_robust(scan_set, backend):
+    if backend == "gtsam":
+        pytest.importorskip("gtsam")
+    gt = scan_set.relative_poses(0)
+    rng = np.random.default_rng(1)
+    edges = []
+    for i in range(4):
+        for j in range(i):
+            edges.append(Edge(i, j, invert_transform(gt[j]) @ gt[i], 0.9))
+    # two scans with one confident wrong edge only in one direction of a triangle: no triangle can tell
+    edges.append(Edge(3, 1, make_transform(random_rotation(rng), rng.normal(size=3) * 0.05), 0.8))
+    settings = GraphSettings(backend=backend).resolved(_diag(scan_set))
+    solution = solve_graph(4, edges, 0, settings)
+    assert solution.backend == backend
+    for i, T in solution.poses.items():
+        rte, rre = transform_errors(T, gt[i])
+        assert rre < 0.5 and rte < 1e-3
+
+
+def test_scan_without_edges_is_reported_not_guessed(scan_set):
+    result = align(scan_set.scans, pipeline=Oracle(scan_set, skip={2}), write_map=False)
+    assert result.unaligned == [2] and result.pose(2) is None
+    assert sorted(result.poses) == [0, 1, 3]
+    assert all(not e.used and "low confidence" in e.reason for e in result.edges if 2 in (e.source, e.target))
+
+
+# --------------------------------------------------------------------------- outputs, resume, bags
+def test_outputs_exist_parse_and_resume_redoes_nothing(scan_set, tmp_path):
+    out = tmp_path / "run"
+    oracle = Oracle(scan_set)
+    result = align(scan_set.scans, out=out, pipeline=oracle, kitti=tmp_path / "k.txt", tum=tmp_path / "t.txt")
+    assert oracle.calls == 6
+    _check_poses(result, scan_set)
+    poses = read_poses_csv(out / "poses.csv")
+    assert list(poses) == result.names and np.allclose(poses[result.names[1]], result.poses[1])
+    rows = read_edges_csv(out / "edges.csv")
+    assert len(rows) == 6 and {r["used"] for r in rows} == {"1"}
+    assert all(len(r["T_target_source"].split()) == 16 for r in rows)
+    points, scan = read_map_ply(out / "map.ply")
+    assert len(points) > 1000 and set(scan.tolist()) == {0, 1, 2, 3}
+    page = (out / "align.html").read_text()
+    assert page.count('type="checkbox"') == 0 and "scan_003" in page  # toggles are built by the page script
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["aligned"] == 4 and summary["registrations"]["ran"] == 6
+    assert len((tmp_path / "k.txt").read_text().splitlines()) == 4
+    assert len((tmp_path / "t.txt").read_text().split("\n")[0].split()) == 8
+
+    again = Oracle(scan_set)
+    result2 = align(scan_set.scans, out=out, pipeline=again)
+    assert again.calls == 0 and result2.registrations == {"pairs": 6, "ran": 0, "resumed": 6, "workers": 0}
+    for i in range(4):
+        assert np.allclose(result2.poses[i], result.poses[i], atol=1e-9)
+
+
+def _write_bag(path: Path, scans, version: str) -> None:
+    rosbags = pytest.importorskip("rosbags")
+    del rosbags
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+
+    def message(k, points, typestore=store):
+        types = typestore.types
+        PointCloud2, PointField = types["sensor_msgs/msg/PointCloud2"], types["sensor_msgs/msg/PointField"]
+        Header, Time = types["std_msgs/msg/Header"], types["builtin_interfaces/msg/Time"]
+        fields = [PointField(name=a, offset=8 * n, datatype=8, count=1) for n, a in enumerate("xyz")]
+        fields.append(PointField(name="intensity", offset=24, datatype=7, count=1))
+        stamp = Time(sec=100 + k, nanosec=0)
+        header = Header(seq=k, stamp=stamp, frame_id="lidar") if typestore is not store else \
+            Header(stamp=stamp, frame_id="lidar")
+        data = np.zeros(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("i", "<f4")])
+        data["x"], data["y"], data["z"] = points.T
+        return PointCloud2(header=header, height=1,
+                           width=len(points), fields=fields, is_bigendian=False, point_step=28,
+                           row_step=28 * len(points), data=np.frombuffer(data.tobytes(), np.uint8), is_dense=True)
+
+    if version == "ros1":
+        from rosbags.rosbag1 import Writer
+
+        store1 = get_typestore(Stores.ROS1_NOETIC)
+        with Writer(path) as writer:
+            conn = writer.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=store1)
+            for k, points in enumerate(scans):
+                msg = message(k, points, store1)
+                writer.write(conn, (100 + k) * 10**9, store1.serialize_ros1(msg, conn.msgtype))
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        plugin = StoragePlugin.MCAP if version == "mcap" else StoragePlugin.SQLITE3
+        with Writer(path, version=9, storage_plugin=plugin) as writer:
+            conn = writer.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=store)
+            writer.add_connection("/other", "std_msgs/msg/String", typestore=store)
+            for k, points in enumerate(scans):
+                writer.write(conn, (100 + k) * 10**9, store.serialize_cdr(message(k, points), conn.msgtype))
+
+
+@pytest.mark.parametrize("version", ["ros1", "sqlite3", "mcap"])
+def test_bag_aligns_like_files(scan_set, tmp_path, version):
+    from bufferx.io import write_points
+
+    files = []
+    for k, points in enumerate(scan_set.scans):
+        files.append(str(write_points(tmp_path / f"scan_{k}.npy", points)))
+    bag = tmp_path / ("scans.bag" if version == "ros1" else "scans_bag")
+    _write_bag(bag, scan_set.scans, version)
+    from_files = align(files, pipeline=Oracle(scan_set, seed=5), write_map=False)
+    from_bag = align([str(bag)], topic="/points", pipeline=Oracle(scan_set, seed=5), out=tmp_path / "bag_out",
+                     tum=tmp_path / "bag.tum")
+    assert from_bag.names[1] == f"{bag}:/points@1"
+    for i in range(4):
+        assert np.allclose(from_bag.poses[i], from_files.poses[i], atol=1e-12)
+    assert (tmp_path / "bag.tum").read_text().startswith("100.000000000 ")
+    every = align([str(bag)], topic="/points", every=2, pipeline=Oracle(scan_set), write_map=False)
+    assert every.names == [f"{bag}:/points@0", f"{bag}:/points@2"]
+
+
+def test_bag_errors_are_one_line(tmp_path, scan_set):
+    from bufferx.errors import InputFileError
+
+    bag = tmp_path / "s.bag"
+    _write_bag(bag, scan_set.scans[:2], "ros1")
+    with pytest.raises(InputFileError, match="no topic '/nope'.*/points"):
+        align([str(bag)], topic="/nope", pipeline=Oracle(scan_set))
+    with pytest.raises(InputFileError, match="needs --topic"):
+        align([str(bag)], pipeline=Oracle(scan_set))
+
+
+# --------------------------------------------------------------------------- the real pipeline
+def _small_config(tmp_path):
+    from bufferx.config import get_preset
+
+    # every scale on every pair, so the count of extractions is exact (400 keypoints: confidences too low to use)
+    cfg = get_preset("lite").replace(early_exit={"enabled": False})
+    path = tmp_path / "cfg.json"
+    path.write_text(cfg.to_json())
+    return cfg, path
+
+
+@pytest.mark.slow
+def test_real_scan_set_aligns_with_one_extraction_per_scan_and_scale(tmp_path):
+    """The CLI on 3 simulated scans: every pose within thresholds, each scan's features computed once per scale."""
+    from bufferx.io import write_points
+    from bufferx.synth.scan_sets import make_scan_set
+    from bufferx.tools.cli import main
+
+    scan_set = make_scan_set(0, "object", 3, resolution=0.5, step_deg=30)
+
+    _, config_path = _small_config(tmp_path)
+    files = [str(write_points(tmp_path / f"scan_{k}.ply", s, dtype=np.float64)) for k, s in enumerate(scan_set.scans)]
+    import contextlib
+    import io as stringio
+
+    stdout = stringio.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        code = main(["align", *files, "--out", str(tmp_path / "out"), "--config", str(config_path), "--json",
+                     "--no-progress"])
+    assert code == 0
+    summary = json.loads(stdout.getvalue())
+    poses = read_poses_csv(tmp_path / "out" / "poses.csv")
+    gt = scan_set.relative_poses(0)
+    for k, name in enumerate(files):
+        rte, rre = transform_errors(poses[name], gt[k])
+        assert rre < 5.0 and rte < 0.05 * _diag(scan_set), (name, rte, rre)
+    scales = 3
+    assert summary["feature_cache"]["misses"] == len(files) * scales, summary["feature_cache"]

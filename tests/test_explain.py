@@ -1,0 +1,86 @@
+"""``bufferx.tools.explain.plain_reason``: the verdict in plain words, and the CLI printing it."""
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import bufferx.api
+from bufferx.result import RegistrationResult
+from bufferx.tools.cli import main
+from bufferx.tools.explain import plain_reason
+
+GOOD = {"valid": True, "num_inliers": 120, "num_correspondences": 900, "num_consensus": 150, "margin": 0.3,
+        "num_scales": 3, "scale_agreement": 1.0, "overlap": 0.55, "rival_support": 0.2, "rival_overlap": 0.1,
+        "verify_rotation_deg": 0.4, "constraint": 0.02, "mode": "gravity"}
+
+
+def _failed(reason: str | None, scales=("global", "middle", "local"), **evidence) -> SimpleNamespace:
+    return SimpleNamespace(success=False, confidence=0.31, failure_reason=reason, evidence={**GOOD, **evidence},
+                           scales_used=scales)
+
+
+def test_a_success_needs_no_reason():
+    assert plain_reason(SimpleNamespace(success=True, evidence={}, failure_reason=None)) == ""
+
+
+def test_low_overlap_says_so_in_percent_with_what_to_try():
+    text = plain_reason(_failed("confidence 0.31 below 0.87: low overlap 0.08 of the aligned clouds",
+                                scales=("middle",), overlap=0.08))
+    assert text.startswith("The overlap between the aligned clouds is small (8 %")
+    assert "same place" in text and "--preset default" in text and "0.08" not in text
+
+
+def test_the_issue_16_reason_becomes_a_flat_surface_and_disagreeing_scales():
+    reason = ("confidence 0.12 below 0.87: the overlapping surfaces barely pin the pose (constraint 1.0e-06: mostly "
+              "one plane); the scales disagree: 0 of 3 per-scale best hypotheses agree with the pose")
+    text = plain_reason(_failed(reason, constraint=1e-6, scale_agreement=0.0))
+    flat, scales = text.index("mostly one flat surface"), text.index("0 of 3 agree")
+    assert flat < scales  # in the order the model found them weakest
+    for jargon in ("constraint", "hypotheses", "1.0e-06", "per-scale"):
+        assert jargon not in text, text
+
+
+def test_an_ambiguous_pose_names_symmetry_and_the_rival_share():
+    text = plain_reason(_failed("confidence 0.5 below 0.87: ambiguous: a different pose has 93% of the winner's "
+                                "consensus support", rival_support=0.93))
+    assert "symmetric or repetitive" in text and "93 %" in text
+
+
+def test_no_solution_points_at_the_inputs():
+    text = plain_reason(_failed("the ransac solver found no valid solution on 2 consensus inliers", valid=False))
+    assert text.startswith("No consistent point matches") and "same scale" in text and "also" not in text
+
+
+def test_an_unknown_reason_falls_back_on_the_evidence_then_on_a_general_sentence():
+    assert "local check" in plain_reason(_failed("something new", verify_rotation_deg=12.0))
+    text = plain_reason(_failed(None))
+    assert "weak overall (confidence 0.31)" in text and "--plot or --html" in text
+
+
+def test_register_prints_the_plain_reason_and_keeps_the_technical_one(tmp_path, capsys, monkeypatch):
+    cloud = tmp_path / "cloud.xyz"
+    np.savetxt(cloud, np.random.default_rng(0).uniform(-1, 1, (500, 3)))
+    reason = "confidence 0.20 below 0.87: low overlap 0.08 of the aligned clouds"
+
+    def failed_register(source, target, **kwargs):
+        return RegistrationResult(
+            T_target_source=np.eye(4), success=False, num_inliers=9, inlier_ratio=0.01, num_correspondences=900,
+            voxel_size=0.05, radii={}, mode="lrf", scales_used=("middle",), solver="ransac", timings={"total": 1.0},
+            confidence=0.2, failure_reason=reason, evidence={**GOOD, "overlap": 0.08})
+
+    monkeypatch.setattr(bufferx.api, "register", failed_register)
+    assert main(["register", str(cloud), str(cloud)]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "not successful" in out and "why: The overlap between the aligned clouds is small (8 %" in out
+    assert reason in out  # the model's own words stay, as the evidence behind it
+    assert main(["register", str(cloud), str(cloud), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["failure_reason"] == reason
+
+
+@pytest.mark.parametrize("evidence", [{}, {"overlap": None, "num_scales": "3"}])
+def test_missing_or_odd_evidence_never_raises(evidence):
+    result = SimpleNamespace(success=False, confidence=None, failure_reason="low overlap", evidence=evidence)
+    assert "overlap" in plain_reason(result)

@@ -1,0 +1,210 @@
+"""Units (issue 16): the input stage's check of the clouds' scale, ``input.units``, and the CLI's ``--units``."""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bufferx.config import BufferXConfig, InputConfig
+from bufferx.errors import ConfigError
+from bufferx.geometry import make_transform, random_rotation, transform_errors, transform_points
+from bufferx.inputs import MAX_METRE_SPACING, check_units, prepare_pair
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+def room(seed: int = 0, n: int = 20_000) -> np.ndarray:
+    """A 4 x 3 x 2.5 m box's floor and two walls, ~1 cm apart points: an RGB-D-like cloud in metres."""
+    rng = np.random.default_rng(seed)
+    floor = np.column_stack([rng.uniform(0, 4, n), rng.uniform(0, 3, n), np.zeros(n)])
+    wall = np.column_stack([rng.uniform(0, 4, n // 2), np.full(n // 2, 3.0), rng.uniform(0, 2.5, n // 2)])
+    side = np.column_stack([np.zeros(n // 2), rng.uniform(0, 3, n // 2), rng.uniform(0, 2.5, n // 2)])
+    return np.concatenate([floor, wall, side])
+
+
+# --------------------------------------------------------------------------- #
+# the check
+# --------------------------------------------------------------------------- #
+def test_check_units_reads_spacing_and_extent_and_ranks_the_likely_units():
+    metres = check_units(room())
+    assert metres.metres_plausible and metres.likely == ()
+    assert 0.005 < metres.spacing < 0.03 and metres.extent == pytest.approx(np.sqrt(4**2 + 3**2 + 2.5**2), rel=1e-3)
+    mm = check_units(room() * 1000)
+    assert not mm.metres_plausible and mm.likely == ("mm", "cm")
+    assert mm.spacing == pytest.approx(1000 * metres.spacing, rel=1e-9)  # strided, no randomness: the same points
+    cm = check_units(room() * 100)
+    assert cm.spacing >= MAX_METRE_SPACING and cm.likely[0] == "cm"
+
+
+def test_check_units_ignores_duplicate_points():
+    cloud = room(n=4000)
+    doubled = np.concatenate([cloud, cloud])
+    assert check_units(doubled).spacing == pytest.approx(check_units(cloud).spacing, rel=0.5)
+    assert check_units(doubled).spacing > 0
+
+
+# --------------------------------------------------------------------------- #
+# prepare_pair with input.units
+# --------------------------------------------------------------------------- #
+def test_metre_clouds_are_prepared_exactly_as_before():
+    source, target = room(0), room(1) + [0.3, -0.2, 0.0]
+    rng = np.random.default_rng(5)
+    prepared = prepare_pair(source, target, InputConfig(), rng)
+    offset = target.mean(axis=0)
+    np.testing.assert_array_equal(prepared.source, source - offset)
+    np.testing.assert_array_equal(prepared.target, target - offset)
+    np.testing.assert_array_equal(prepared.sensor_origin, -offset)
+    assert prepared.scale == 1.0 and prepared.units is None and prepared.warnings == () and prepared.notes == ()
+    # the check draws no random numbers: the pipeline's stream goes on unchanged
+    assert rng.integers(1 << 62) == np.random.default_rng(5).integers(1 << 62)
+    T = make_transform(random_rotation(np.random.default_rng(0)), [1.0, 2.0, 3.0])
+    from bufferx.geometry import translate_frames
+
+    np.testing.assert_array_equal(prepared.to_input_frame(T), translate_frames(T, offset))
+
+
+def test_millimetre_clouds_warn_without_units():
+    mm = room() * 1000
+    prepared = prepare_pair(mm, mm + 5.0, InputConfig(), np.random.default_rng(0))
+    assert prepared.scale == 1.0 and prepared.units is None
+    (warning,) = prepared.warnings
+    assert "look like millimetres" in warning and "units='mm'" in warning and "--units mm" in warning
+    assert "median point spacing" in warning and "extent" in warning and "units='m'" in warning
+
+
+@pytest.mark.parametrize("units, scale", [("mm", 1000.0), ("cm", 100.0), ("m", 1.0)])
+def test_explicit_units_scale_to_metres_and_back(units, scale):
+    source, target = room(0), room(1)
+    R = random_rotation(np.random.default_rng(2))
+    T_m = make_transform(R, [0.4, -1.2, 0.3])  # target = T_m source, in metres
+    target = transform_points(T_m, source[::2])  # the same surfaces, moved
+    prepared = prepare_pair(source * scale, target * scale, InputConfig(units=units), np.random.default_rng(0))
+    assert prepared.units == units and prepared.scale == pytest.approx(1.0 / scale)
+    assert prepared.warnings == () and prepared.notes == ()
+    offset = (target * scale).mean(axis=0)
+    np.testing.assert_allclose(prepared.source, (source * scale - offset) / scale, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(prepared.sensor_origin, -offset / scale, rtol=1e-12)
+    # a pose between the working frames (metres, offset removed) comes back in the input units
+    o_m = offset / scale
+    T_work = make_transform(R, T_m[:3, 3] + R @ o_m - o_m)  # what the pipeline would find
+    T_user = prepared.to_input_frame(T_work)
+    np.testing.assert_allclose(T_user[:3, :3], R, atol=1e-12)
+    np.testing.assert_allclose(T_user[:3, 3], T_m[:3, 3] * scale, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(transform_points(T_user, source[:20:2] * scale), target[:10] * scale, atol=1e-6 * scale)
+    assert prepared.to_input_length(0.02) == pytest.approx(0.02 * scale)
+
+
+def test_auto_applies_the_likely_unit_with_a_note():
+    prepared = prepare_pair(room() * 1000, room(1) * 1000, InputConfig(units="auto"), np.random.default_rng(0))
+    assert prepared.units == "mm" and prepared.scale == 0.001 and prepared.warnings == ()
+    (note,) = prepared.notes
+    assert "'auto'" in note and "millimetres" in note
+    metres = prepare_pair(room(), room(1), InputConfig(units="auto"), np.random.default_rng(0))
+    assert metres.units == "m" and metres.scale == 1.0 and metres.warnings == ()
+
+
+def test_a_wrong_explicit_unit_is_warned_of():
+    prepared = prepare_pair(room(), room(1), InputConfig(units="mm"), np.random.default_rng(0))  # metres as mm
+    (warning,) = prepared.warnings
+    assert "units='mm'" in warning and "smaller than any real scan" in warning
+
+
+def test_implausible_extents_are_warned_of():
+    huge = room() * [5000.0, 5000.0, 1.0]  # 25 km x 15 km, points ~50 m apart: not metres, not a known unit either
+    prepared = prepare_pair(huge, huge, InputConfig(), np.random.default_rng(0))
+    assert len(prepared.warnings) == 1 and "metres" in prepared.warnings[0]
+    tiny = room() * 1e-4  # 0.6 mm across
+    (warning,) = prepare_pair(tiny, tiny, InputConfig(), np.random.default_rng(0)).warnings
+    assert "span" in warning and "bootstrap.voxel_size" in warning and "units='mm'" not in warning
+    assert prepare_pair(tiny, tiny, InputConfig(units="m"), np.random.default_rng(0)).warnings != ()
+
+
+def test_units_config_values():
+    assert BufferXConfig.from_dict({"input": {"units": "mm"}}).input.units == "mm"
+    assert BufferXConfig.from_dict({"input": {"units": None}}).input.units is None
+    with pytest.raises(ConfigError, match="input.units"):
+        BufferXConfig.from_dict({"input": {"units": "inch"}})
+    with pytest.raises(ConfigError, match="input.units"):
+        prepare_pair(room(), room(), InputConfig(units="yards"), np.random.default_rng(0))  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- #
+# the real CLI on the 3DMatch pair 4 -> 0 in millimetres
+# --------------------------------------------------------------------------- #
+def _pair_in_mm(tmp_path: Path) -> tuple[Path, Path, np.ndarray, dict]:
+    rows = {r["case_id"]: r for r in csv.DictReader(open(DATA / "pairs.csv"))} if (DATA / "pairs.csv").exists() else {}
+    row = next((r for cid, r in rows.items() if "3dm" in cid and cid.endswith("4_to_0")), None)
+    if row is None or not (DATA / row["source"]).exists():
+        pytest.skip("shared data not present")
+    from bufferx.inputs import as_points
+
+    paths = []
+    for role in ("source", "target"):
+        path = tmp_path / f"{role}_mm.npy"
+        np.save(path, as_points(DATA / row[role]).points * 1000.0)
+        paths.append(path)
+    T = np.array([float(v) for v in row["T_target_source"].split()]).reshape(4, 4)
+    T[:3, 3] *= 1000.0
+    return paths[0], paths[1], T, row
+
+
+def test_cli_inspect_tells_the_units(tmp_path, capsys):
+    from bufferx.tools.cli import main
+
+    source, target, _, _ = _pair_in_mm(tmp_path)
+    assert main(["inspect", str(source), str(target)]) == 0
+    err = capsys.readouterr().err
+    assert "look like millimetres" in " ".join(err.split()) and "--units mm" in " ".join(err.split())
+    assert main(["inspect", str(source), str(target), "--units", "mm", "--json"]) == 0
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    assert report["units"] == "mm" and report["warnings"] == []
+    assert 15.0 < report["voxel_size"] < 25.0  # 1.95 cm, as in metres, reported in mm
+    assert main(["inspect", str(source), "--units", "inch"]) == 2
+
+
+def test_cli_register_millimetres(tmp_path, capsys):
+    from bufferx.tools.cli import main
+
+    source, target, T_mm, row = _pair_in_mm(tmp_path)
+    # as given: the units warning (a small configuration: only the warning matters here)
+    small = tmp_path / "small.json"
+    small.write_text(json.dumps({"keypoints": {"num_keypoints": 100}, "scales": ["global"]}))
+    assert main(["register", str(source), str(target), "--config", str(small), "--json"]) == 0
+    captured = capsys.readouterr()
+    result = json.loads(captured.out)
+    assert any("look like millimetres" in w and "--units mm" in w for w in result["warnings"])
+    # --units mm: registered as metres inside, the pose in mm
+    assert main(["register", str(source), str(target), "--units", "mm", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    rte_mm, rre = transform_errors(np.array(result["T_target_source"]), T_mm)
+    # (the pipeline maps its working-frame pose back with PreparedPair.to_input_frame: offset and scale)
+    assert result["success"] and rte_mm < 1000.0 * float(row["success_rte"]) and rre < float(row["success_rre_deg"]), (
+        rte_mm, rre)
+    assert not any("millimetres" in w for w in result["warnings"])
+
+
+def test_millimetres_with_units_give_the_metre_pose_times_1000(tmp_path):
+    """Same clouds in m and in mm (units='mm'): the same registration inside, so the same pose, translation x 1000."""
+    from bufferx.inputs import as_points
+    from bufferx.pipeline import BufferX
+
+    source_mm, target_mm, _, row = _pair_in_mm(tmp_path)
+    small = {"keypoints": {"num_keypoints": 300}, "scales": ["global"]}
+    metres = BufferX(BufferXConfig.from_dict(small)).register(as_points(DATA / row["source"]).points,
+                                                              as_points(DATA / row["target"]).points)
+    mm = BufferX(BufferXConfig.from_dict({**small, "input": {"units": "mm"}})).register(source_mm, target_mm)
+    np.testing.assert_allclose(mm.T_target_source[:3, :3], metres.T_target_source[:3, :3], atol=1e-6)
+    np.testing.assert_allclose(mm.T_target_source[:3, 3], 1000.0 * metres.T_target_source[:3, 3], atol=1e-3)
+    assert mm.num_inliers == metres.num_inliers and mm.success == metres.success
+
+
+@pytest.mark.parametrize("command", ["register", "register-many", "localize", "inspect"])
+def test_every_command_takes_units(command, capsys):
+    from bufferx.tools.cli import main
+
+    assert main([command, "--help"]) == 0
+    assert "--units" in capsys.readouterr().out
