@@ -1,27 +1,41 @@
-"""Multi-scan alignment (``bufferx.align``) on real scan sets, against chained pairwise registration.
+"""Multi-scan alignment (``bufferx.align``) on real scan sets, against chained pairwise registration and
+Open3D's multiway registration (pose graph + ``global_optimization``) fed by FPFH + RANSAC.
 
-    python benchmarks/align_sets.py --sets bunny [--preset lite] [--out runs/align_sets]
+    python benchmarks/align_sets.py --set bunny --method bufferx      [--preset lite] [--out runs/align_sets]
+    python benchmarks/align_sets.py --set bunny --method o3d-multiway
+    python benchmarks/align_sets.py --set bunny --method false-edge   (after --method bufferx: its edges.csv)
+    python benchmarks/align_sets.py --report                          (the tables of BENCHMARKS.md)
+
+One set and one method per process (the machine is shared): each writes ``OUT/SET/METHOD.json``; bufferx
+resumes from ``OUT/SET/align`` (a rerun redoes no finished pair), the Open3D peer from ``OUT/SET/o3d_pairs.json``.
 
 Sets (../shared/data/clouds):
 
-* ``bunny``: the 10 Stanford bunny scans, each moved by a random rigid motion (seeded). Ground truth: the
-  bun.conf of the original release is not in ../shared, so the 6 ring scans (bun000 ... bun315) take
-  theirs from the chained pairs.csv ground truth (bun000 -> bun045 -> ... -> bun315); chin, ear_back,
-  top2, top3 are aligned too but have no ground truth (reported as such).
-* ``redkitchen``: the 3DMatch 7-scenes-redkitchen fragments cloud_bin_0, 1, 4 (pairs.csv ground truth).
-* ``kitti07``: the 5 KITTI 07 frames of gtsam_points_kitti07 (no ground truth in ../shared: the two
-  methods are compared with each other only).
+* ``bunny``: the 10 Stanford bunny scans, each moved by a random rigid motion (seeded: uniform rotation,
+  translation up to 0.2 m). Ground truth: no bun.conf in ../shared, so the 6 ring scans (bun000 ... bun315)
+  take theirs from the pairs.csv ring (bun000 -> bun045 -> ... -> bun315, themselves from bun.conf); chin,
+  ear_back, top2 and top3 are aligned too but have no ground truth (their pose is compared between methods).
+  Thresholds (objects): 15 deg and 5 % of the object's bounding-box diagonal.
+* ``redkitchen``: the 3DMatch 7-scenes-redkitchen fragments with pairs.csv ground truth: cloud_bin_0, 1
+  and 4 (rows 1 -> 0, 4 -> 0, 4 -> 1). Thresholds (RGB-D): 0.3 m, 15 deg.
+* ``kitti07``: the 5 KITTI 07 frames of gtsam_points_kitti07 (frames 10, 25, 41, 56, 71). Reference poses:
+  data/kitti_07_dump/graph.txt of the gtsam_points repository (koide3/gtsam_points, the poses its tests
+  use; ``v_i tx ty tz qx qy qz qw``), checked here by the overlap they give. Thresholds (LiDAR): 2 m, 5 deg.
 
-Pose error of a scan: rotation error (deg) and the error of its centre's position (frame-independent;
-as a share of the object's / scene's bounding-box diagonal). Target: within 15 deg and 5 %.
-"Chained pairwise": scan i+1 registered to scan i, composed along the order (the same registrations,
-read from the alignment's edges.csv, so it costs nothing extra).
+Pose error of a scan (both poses in the reference scan's frame): rotation error (deg) and the distance
+between where the two poses put the scan's centre. "Chained pairwise": scan i registered to scan i - 1,
+composed along the order (the same registrations, read from the alignment's edges). The Open3D peer
+registers the same candidate pairs with FPFH + RANSAC at the oracle voxel (``PEER_VOXEL_BY_DOMAIN``),
+builds the pose graph of Open3D's multiway tutorial (odometry edges i -> i + 1 certain, the others
+uncertain, information from ``get_information_matrix_from_point_clouds``) and runs
+``global_optimization`` (Levenberg-Marquardt, LineProcess option: edge_prune_threshold 0.25).
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -31,8 +45,22 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 CLOUDS = DATA / "clouds"
+SETS = ("bunny", "redkitchen", "kitti07")
+METHODS = ("bufferx", "o3d-multiway", "false-edge")
+# (rotation deg, translation in metres or, objects, as a share of the diagonal)
+THRESHOLDS = {"bunny": (15.0, None, 0.05), "redkitchen": (15.0, 0.3, None), "kitti07": (5.0, 2.0, None)}
+DOMAIN = {"bunny": "object_scan", "redkitchen": "indoor_rgbd_3dmatch", "kitti07": "kitti"}
+# koide3/gtsam_points data/kitti_07_dump/graph.txt: v_i tx ty tz qx qy qz qw (T_world_frame)
+KITTI07_GRAPH = """\
+v0 1.24762 0.168291 0.0144288 0.000325552 -0.00262572 0.0660858 0.99781
+v1 4.09276 1.80848 0.0655343 -0.0124515 -0.00518686 0.334845 0.942176
+v2 5.65774 7.0865 0.0499107 -0.00773032 0.00280663 0.695894 0.718097
+v3 4.85603 15.8836 -0.00717185 -0.0100508 0.00183565 0.738787 0.673862
+v4 3.84648 27.7398 -0.110073 -0.0151641 0.00483516 0.73443 0.678498
+"""
 
 
+# --------------------------------------------------------------------------- the sets
 def _pairs_gt() -> dict[tuple[str, str], np.ndarray]:
     out = {}
     with (DATA / "pairs.csv").open() as handle:
@@ -64,7 +92,7 @@ def bunny_set(seed: int):
     return names, scans, truth
 
 
-def redkitchen_set():
+def redkitchen_set(seed: int):
     from bufferx.io import read_points
 
     gt = _pairs_gt()
@@ -73,13 +101,42 @@ def redkitchen_set():
     return [Path(f).stem for f in files], [read_points(DATA / f) for f in files], truth
 
 
-def kitti07_set():
+def kitti07_set(seed: int):
+    from scipy.spatial.transform import Rotation
+
+    from bufferx.geometry import make_transform
     from bufferx.io import read_points
 
     files = sorted((CLOUDS / "gtsam_points_kitti07").glob("*_points.ply"))
-    return [f.stem for f in files], [read_points(f) for f in files], [None] * len(files)
+    truth = []
+    for line in KITTI07_GRAPH.splitlines():
+        v = [float(x) for x in line.split()[1:]]
+        truth.append(make_transform(Rotation.from_quat(v[3:]).as_matrix(), v[:3]))
+    return [f.stem for f in files], [read_points(f) for f in files], truth
 
 
+LOADERS = {"bunny": bunny_set, "redkitchen": redkitchen_set, "kitti07": kitti07_set}
+
+
+def gt_overlap(scans, truth, voxel: float) -> list[float]:
+    """Median nearest-neighbour distance of scan i (under the ground truth) to scan 0: a check of the reference."""
+    from scipy.spatial import cKDTree
+
+    from bufferx.sampling import voxel_downsample
+
+    ref = voxel_downsample(scans[0] @ truth[0][:3, :3].T + truth[0][:3, 3], voxel)
+    tree = cKDTree(ref)
+    out = []
+    for points, T in zip(scans, truth):
+        if T is None:
+            out.append(None)
+            continue
+        d, _ = tree.query(voxel_downsample(points @ T[:3, :3].T + T[:3, 3], voxel))
+        out.append(round(float(np.median(d)), 4))
+    return out
+
+
+# --------------------------------------------------------------------------- scoring
 def pose_errors(T_est, T_gt, points):
     """(rotation deg, centre position error) of a pose."""
     from bufferx.geometry import rotation_error_deg
@@ -89,72 +146,258 @@ def pose_errors(T_est, T_gt, points):
     return rotation_error_deg(T_est[:3, :3], T_gt[:3, :3]), float(shift)
 
 
-def chained(result, n):
-    """Poses from scan i+1 -> i edges composed along the order (None after a missing link)."""
-    edges = {(e.source, e.target): e.T_target_source for e in result.edges if e.origin == "registered"}
-    poses = [np.eye(4)]
+def diagonal_of(scans, truth) -> float:
+    world = [points @ T[:3, :3].T + T[:3, 3] for points, T in zip(scans, truth) if T is not None]
+    return float(np.linalg.norm(np.ptp(np.concatenate(world or scans), axis=0)))
+
+
+def score(set_name, names, scans, truth, poses: dict[int, np.ndarray]) -> dict:
+    """Per-scan errors of ``poses`` (reference scan 0's frame) against the ground truth."""
+    rot_tol, metres, share = THRESHOLDS[set_name]
+    diagonal = diagonal_of(scans, truth)
+    tol = metres if metres is not None else share * diagonal
+    rows = []
+    for i, name in enumerate(names):
+        row = {"scan": name, "aligned": i in poses}
+        if truth[i] is not None and poses.get(i) is not None:
+            rot, shift = pose_errors(poses[i], np.linalg.inv(truth[0]) @ truth[i], scans[i])
+            row.update(rre_deg=round(rot, 3), centre_err=round(shift, 4), centre_err_share=round(shift / diagonal, 4),
+                       ok=bool(rot <= rot_tol and shift <= tol))
+        rows.append(row)
+    _surface_check(rows, scans, truth, poses, 0.01 * diagonal)
+    with_gt = [r for r in rows if truth[names.index(r["scan"])] is not None]
+    return {"diagonal": round(diagonal, 4), "tolerance": {"rot_deg": rot_tol, "translation": round(tol, 4)},
+            "with_gt": len(with_gt), "ok": sum(bool(r.get("ok")) for r in with_gt),
+            "max_rre_deg": max((r["rre_deg"] for r in with_gt if "rre_deg" in r), default=None),
+            "max_centre_err": max((r["centre_err"] for r in with_gt if "centre_err" in r), default=None),
+            "per_scan": rows}
+
+
+def _surface_check(rows, scans, truth, poses, close: float) -> None:
+    """Scans without ground truth: how near their points land to the ground-truth scans' surface (median
+    nearest-neighbour distance, and the share within ``close`` = 1 % of the diagonal)."""
+    from scipy.spatial import cKDTree
+
+    from bufferx.sampling import voxel_downsample
+
+    known = [voxel_downsample(p @ T[:3, :3].T + T[:3, 3], close / 5) for p, T in
+             ((scans[i], np.linalg.inv(truth[0]) @ truth[i]) for i in range(len(scans)) if truth[i] is not None)]
+    tree = cKDTree(np.concatenate(known))
+    for i, row in enumerate(rows):
+        if truth[i] is None and poses.get(i) is not None:
+            T = poses[i]
+            d, _ = tree.query(voxel_downsample(scans[i], close / 5) @ T[:3, :3].T + T[:3, 3])
+            row.update(surface_median_nn=round(float(np.median(d)), 5), surface_share_close=round(float(np.mean(d < close)), 3))
+
+
+def chained(edges, n):
+    """Poses from scan i -> i - 1 edges composed along the order (None after a missing or failed link)."""
+    by_pair = {(e.source, e.target): e for e in edges if e.origin == "registered"}
+    poses = {0: np.eye(4)}
     for i in range(1, n):
-        T = edges.get((i, i - 1))
-        poses.append(None if T is None or poses[-1] is None or not np.isfinite(T).all() else poses[-1] @ T)
+        e = by_pair.get((i, i - 1))
+        if e is None or i - 1 not in poses or not np.isfinite(e.T_target_source).all():
+            break
+        poses[i] = poses[i - 1] @ e.T_target_source
     return poses
 
 
-def run_set(name, names, scans, truth, args):
+def _others_vs(poses_a: dict, poses_b: dict, names, scans, truth) -> list[dict]:
+    """Scans without ground truth: how far two methods' poses are apart."""
+    out = []
+    for i, name in enumerate(names):
+        if truth[i] is None and i in poses_a and i in poses_b:
+            rot, shift = pose_errors(poses_a[i], poses_b[i], scans[i])
+            out.append({"scan": name, "rre_deg": round(rot, 3), "centre_diff": round(shift, 4)})
+    return out
+
+
+# --------------------------------------------------------------------------- the methods
+def run_bufferx(set_name, names, scans, truth, args) -> dict:
     from bufferx.tools.align import align
 
-    diagonal = float(np.linalg.norm(np.ptp(np.concatenate([s for s in scans]), axis=0)))  # moved: use GT world below
     start = time.perf_counter()
-    result = align(scans, names=names, out=Path(args.out) / name, preset=args.preset, seed=args.seed,
-                   workers=args.workers, progress=True)
+    result = align(scans, names=names, out=Path(args.out) / set_name / "align", preset=args.preset, seed=args.seed,
+                   workers=args.workers, progress=False, write_html=False)
     seconds = time.perf_counter() - start
-    ref_gt = truth[0]
-    world = [points @ T[:3, :3].T + T[:3, 3] for points, T in zip(scans, truth) if T is not None]
-    if world:
-        diagonal = float(np.linalg.norm(np.ptp(np.concatenate(world), axis=0)))
-    chain = chained(result, len(scans))
-    rows = []
-    for i, scan_name in enumerate(names):
-        row = {"scan": scan_name, "aligned": i in result.poses}
-        if truth[i] is not None and ref_gt is not None:
-            T_gt = np.linalg.inv(ref_gt) @ truth[i]
-            for label, T in (("align", result.poses.get(i)), ("chained", chain[i])):
-                if T is None:
-                    row[label] = None
-                    continue
-                rot, shift = pose_errors(T, T_gt, scans[i])
-                row[label] = {"rre_deg": round(rot, 3), "centre_err_share": round(shift / diagonal, 4),
-                              "ok": bool(rot < 15 and shift < 0.05 * diagonal)}
-        elif chain[i] is not None and i in result.poses:
-            rot, shift = pose_errors(result.poses[i], chain[i], scans[i])
-            row["align_vs_chained"] = {"rre_deg": round(rot, 3), "centre_diff_share": round(shift / diagonal, 4)}
-        rows.append(row)
-    summary = {"set": name, "scans": len(scans), "seconds": round(seconds, 1),
-               "seconds_per_scan": round(seconds / len(scans), 2), "diagonal": diagonal,
-               "align_ok": sum(1 for r in rows if isinstance(r.get("align"), dict) and r["align"]["ok"]),
-               "chained_ok": sum(1 for r in rows if isinstance(r.get("chained"), dict) and r["chained"]["ok"]),
-               "with_gt": sum(1 for r in rows if "align" in r), "unaligned": [names[i] for i in result.unaligned],
-               "edges_used": sum(e.used for e in result.edges), "edges": len(result.edges),
-               "feature_cache": result.feature_cache, "timings": result.timings, "per_scan": rows}
-    return summary
+    pair_seconds = sum(float(e_row.get("seconds") or 0) for e_row in _edge_rows(Path(args.out) / set_name / "align"))
+    chain = chained(result.edges, len(scans))
+    out = {"method": "bufferx align", "preset": args.preset, "scans": len(scans), "seconds_this_run": round(seconds, 1),
+           "pair_seconds": round(pair_seconds, 1), "seconds_per_scan": round(pair_seconds / len(scans), 1),
+           "edges": len(result.edges), "edges_used": sum(e.used for e in result.edges),
+           "rejected": [(names[e.source], names[e.target], e.reason) for e in result.edges if not e.used],
+           "unaligned": [names[i] for i in result.unaligned], "feature_cache": result.feature_cache,
+           "registrations": result.registrations, "backend": result.backend, "triangles": result.triangles,
+           "align": score(set_name, names, scans, truth, result.poses),
+           "chained": score(set_name, names, scans, truth, chain),
+           "gt_overlap_median_nn": gt_overlap(scans, truth, 0.01 if set_name == "bunny" else 0.1)}
+    out["poses"] = {names[i]: T.tolist() for i, T in result.poses.items()}
+    return out
+
+
+def _edge_rows(folder: Path) -> list[dict]:
+    from bufferx.tools.align.outputs import read_edges_csv
+
+    return read_edges_csv(folder / "edges.csv") if (folder / "edges.csv").exists() else []
+
+
+def run_false_edge(set_name, names, scans, truth, args) -> dict:
+    """The bufferx run's edges again (resumed, nothing registered) plus one confident wrong edge."""
+    from bufferx.geometry import make_transform, random_rotation
+    from bufferx.tools.align import align
+
+    source_dir = Path(args.out) / set_name / "align"
+    folder = Path(args.out) / set_name / "false_edge"
+    folder.mkdir(parents=True, exist_ok=True)
+    for f in ("settings.json", "edges.csv"):
+        shutil.copy(source_dir / f, folder / f)
+    rows = {(r["source"], r["target"]): r for r in _edge_rows(source_dir)}
+    rng = np.random.default_rng(args.seed + 99)
+    s, t = len(names) - 1, 0  # the last scan onto the first, with confidence 0.99
+    wrong = make_transform(random_rotation(rng), rng.normal(0, 0.3 * diagonal_of(scans, truth), 3))
+    result = align(scans, names=names, out=folder, preset=args.preset, seed=args.seed, write_map=False,
+                   write_html=False, extra_edges=[(s, t, wrong, 0.99)])
+    given = [e for e in result.edges if e.origin == "given"][0]
+    del rows
+    return {"method": "bufferx align + a false edge", "false_edge": [names[s], names[t]], "false_edge_used": given.used,
+            "false_edge_reason": given.reason, "registrations": result.registrations,
+            "align": score(set_name, names, scans, truth, result.poses)}
+
+
+def run_o3d(set_name, names, scans, truth, args) -> dict:
+    import open3d as o3d
+
+    from bufferx.bench.methods import PEER_VOXEL_BY_DOMAIN, fpfh_features, get_method
+    from bufferx.tools.align import candidates as cand
+
+    voxel = PEER_VOXEL_BY_DOMAIN[DOMAIN[set_name]]
+    reg = o3d.pipelines.registration
+    peer = get_method("fpfh-ransac")
+    folder = Path(args.out) / set_name
+    folder.mkdir(parents=True, exist_ok=True)
+    cache_path = folder / "o3d_pairs.json"
+    done = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    n = len(scans)
+    pairs = cand.first_pass_pairs(n)
+    for s, t in pairs:  # (source, target), target earlier
+        key = f"{s},{t}"
+        if key in done:
+            continue
+        start = time.perf_counter()
+        output = peer.run(scans[s], scans[t], voxel_size=voxel, seed=args.seed)
+        done[key] = {"T": np.asarray(output.T_target_source).tolist(), "seconds": time.perf_counter() - start,
+                     "fitness": output.extra.get("fitness")}
+        cache_path.write_text(json.dumps(done))
+    start = time.perf_counter()
+    downs = [fpfh_features(p, voxel)[0] for p in scans]
+    graph = reg.PoseGraph()
+    odometry = np.eye(4)
+    graph.nodes.append(reg.PoseGraphNode(odometry))
+    distance = 1.5 * voxel
+    for s, t in sorted(pairs, key=lambda p: (p[1], p[0])):
+        T = np.array(done[f"{s},{t}"]["T"])  # T_t_s: in Open3D's tutorial terms source = t, target = s, T_s_t
+        T_s_t = np.linalg.inv(T)
+        info = reg.get_information_matrix_from_point_clouds(downs[t], downs[s], distance, T_s_t)
+        if s == t + 1:
+            odometry = T_s_t @ odometry
+            graph.nodes.append(reg.PoseGraphNode(np.linalg.inv(odometry)))
+            graph.edges.append(reg.PoseGraphEdge(t, s, T_s_t, info, uncertain=False))
+        else:
+            graph.edges.append(reg.PoseGraphEdge(t, s, T_s_t, info, uncertain=True))
+    option = reg.GlobalOptimizationOption(max_correspondence_distance=distance, edge_prune_threshold=0.25,
+                                          reference_node=0)
+    reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
+                            reg.GlobalOptimizationConvergenceCriteria(), option)
+    graph_seconds = time.perf_counter() - start
+    poses = {i: np.asarray(graph.nodes[i].pose) for i in range(n)}  # T_0_i
+    pair_seconds = sum(v["seconds"] for v in done.values())
+    chain_edges = [_Link(s, t, np.array(done[f"{s},{t}"]["T"])) for s, t in pairs]
+    return {"method": "Open3D multiway (FPFH + RANSAC, global_optimization LM + line process)", "voxel": voxel,
+            "scans": n, "pairs": len(pairs), "pair_seconds": round(pair_seconds, 1),
+            "graph_seconds": round(graph_seconds, 1), "seconds_per_scan": round((pair_seconds + graph_seconds) / n, 1),
+            "align": score(set_name, names, scans, truth, poses),
+            "chained": score(set_name, names, scans, truth, chained(chain_edges, n)),
+            "poses": {names[i]: T.tolist() for i, T in poses.items()}}
+
+
+class _Link:
+    origin = "registered"
+
+    def __init__(self, source, target, T):
+        self.source, self.target, self.T_target_source = source, target, T
+
+
+RUNNERS = {"bufferx": run_bufferx, "o3d-multiway": run_o3d, "false-edge": run_false_edge}
+
+
+# --------------------------------------------------------------------------- the report
+def report(out: Path) -> str:
+    lines = ["| set | method | scans with GT within thresholds | max RRE (deg) | max centre error | s / scan |",
+             "|---|---|---|---|---|---|"]
+    for set_name in SETS:
+        for method, key in (("bufferx", "align"), ("bufferx", "chained"), ("o3d-multiway", "align"),
+                            ("o3d-multiway", "chained"), ("false-edge", "align")):
+            path = out / set_name / f"{method}.json"
+            if not path.exists():
+                continue
+            r = json.loads(path.read_text())
+            s = r[key]
+            label = {"bufferx": "bufferx align", "o3d-multiway": "Open3D multiway (FPFH+RANSAC)",
+                     "false-edge": "bufferx align + forced false edge"}[method]
+            if key == "chained":
+                label = "chained pairwise (" + ("bufferx" if method == "bufferx" else "FPFH+RANSAC") + ")"
+            per = r.get("seconds_per_scan", "")
+            lines.append(f"| {set_name} | {label} | {s['ok']} / {s['with_gt']} | {s['max_rre_deg']} | "
+                         f"{s['max_centre_err']} | {per if key == 'align' else ''} |")
+    for set_name in SETS:
+        runs = {m: json.loads((out / set_name / f"{m}.json").read_text()) for m in ("bufferx", "o3d-multiway")
+                if (out / set_name / f"{m}.json").exists()}
+        if not runs:
+            continue
+        columns = [(m, k) for m in runs for k in ("align", "chained")]
+        lines += ["", f"{set_name}: per scan, RRE deg / centre error (no GT: median distance to the GT scans' surface"
+                  " and the share of points within 1 % of the diagonal)", "",
+                  "| scan | " + " | ".join(f"{m} {k}" for m, k in columns) + " |", "|---" * (len(columns) + 1) + "|"]
+        for i, row in enumerate(runs[next(iter(runs))]["align"]["per_scan"]):
+            cells = []
+            for m, k in columns:
+                r = runs[m][k]["per_scan"][i]
+                if "rre_deg" in r:
+                    cells.append(f"{r['rre_deg']:.2f} / {r['centre_err']:.4f}" + ("" if r["ok"] else " (fail)"))
+                elif "surface_median_nn" in r:
+                    cells.append(f"{r['surface_median_nn']:.4f}, {r['surface_share_close']:.0%}")
+                else:
+                    cells.append("unaligned" if not r["aligned"] else "-")
+            lines.append(f"| {row['scan']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
+    global DATA, CLOUDS
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sets", default="bunny", help="comma-separated: bunny, redkitchen, kitti07")
+    parser.add_argument("--set", choices=SETS)
+    parser.add_argument("--method", choices=METHODS, default="bufferx")
     parser.add_argument("--preset", default="lite")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=0)
     parser.add_argument("--out", default=str(ROOT / "runs" / "align_sets"))
+    parser.add_argument("--data", default=str(DATA), help="the shared data folder (pairs.csv, clouds/)")
+    parser.add_argument("--report", action="store_true", help="print the table of what OUT holds")
     args = parser.parse_args(argv)
-    loaders = {"bunny": lambda: bunny_set(args.seed), "redkitchen": redkitchen_set, "kitti07": kitti07_set}
-    results = []
-    for name in args.sets.split(","):
-        summary = run_set(name, *loaders[name](), args)
-        results.append(summary)
-        sys.stdout.write(json.dumps(summary) + "\n")
-        sys.stdout.flush()
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    (Path(args.out) / "summary.json").write_text(json.dumps(results, indent=1))
+    DATA, CLOUDS = Path(args.data), Path(args.data) / "clouds"
+    if args.report:
+        sys.stdout.write(report(Path(args.out)) + "\n")
+        return 0
+    if not args.set:
+        parser.error("--set is required (or --report)")
+    names, scans, truth = LOADERS[args.set](args.seed)
+    if len(scans) < 2:
+        parser.error(f"{args.set}: found {len(scans)} scans under {DATA}")
+    summary = {"set": args.set, **RUNNERS[args.method](args.set, names, scans, truth, args)}
+    path = Path(args.out) / args.set / f"{args.method}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary, indent=1))
+    sys.stdout.write(json.dumps({k: v for k, v in summary.items() if k != "poses"}) + "\n")
     return 0
 
 

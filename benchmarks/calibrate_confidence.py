@@ -373,7 +373,8 @@ def usable(records: list[dict], split: str, hashes: dict[str, str] | None) -> li
 
 def feature_matrix(records: list[dict], features: tuple[str, ...], params: dict) -> np.ndarray:
     """Raw feature values (n, f); NaN where the evidence does not know one (imputed later)."""
-    from bufferx.confidence import FEATURES, Evidence
+    from bufferx.confidence import FEATURES
+    from bufferx.evidence import Evidence
 
     X = np.full((len(records), len(features)), np.nan)
     for i, r in enumerate(records):
@@ -469,7 +470,8 @@ def old_rule(records: list[dict]) -> np.ndarray:
 
 
 def fit_and_report(args, records_path: Path) -> dict:
-    from bufferx.confidence import ConfidenceModel, Evidence
+    from bufferx.confidence import ConfidenceModel
+    from bufferx.evidence import Evidence
 
     records = [r for r in read_records(records_path) if r.get("preset") in args.presets]
     hashes = None if args.any_config else {p: config_hash(p) for p in args.presets}

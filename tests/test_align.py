@@ -253,3 +253,60 @@ def test_real_scan_set_aligns_with_one_extraction_per_scan_and_scale(tmp_path):
         assert rre < 5.0 and rte < 0.05 * _diag(scan_set), (name, rte, rre)
     scales = 3
     assert summary["feature_cache"]["misses"] == len(files) * scales, summary["feature_cache"]
+
+
+# --------------------------------------------------------------------------- workers and Ray
+# Pairs registered in other processes must give the poses of one worker process: the same seed and the
+# same pinned settings; only the thread count differs (torch reductions), so within 1e-3 deg and 1e-5 of
+# the diagonal.
+PARALLEL_ROT_TOL_DEG = 1e-3
+PARALLEL_SHARE_TOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def small_real_run(tmp_path_factory):
+    """3 simulated scans registered by the real lite pipeline in one worker process: (scan_set, cfg, result)."""
+    from bufferx.synth.scan_sets import make_scan_set
+
+    cfg, _ = _small_config(tmp_path_factory.mktemp("cfg"))
+    scan_set = make_scan_set(0, "object", 3, resolution=0.5, step_deg=30)
+    result = align(scan_set.scans, config=cfg, workers=1, write_map=False)
+    return scan_set, cfg, result
+
+
+def _same_poses(a, b, scan_set):
+    assert sorted(a.poses) == sorted(b.poses) == [0, 1, 2]
+    for i in a.poses:
+        rte, rre = transform_errors(a.poses[i], b.poses[i])
+        assert rre < PARALLEL_ROT_TOL_DEG and rte < PARALLEL_SHARE_TOL * _diag(scan_set), (i, rte, rre)
+
+
+@pytest.mark.slow
+def test_two_worker_processes_give_the_poses_of_one(small_real_run, tmp_path):
+    scan_set, cfg, one = small_real_run
+    two = align(scan_set.scans, config=cfg, workers=2, out=tmp_path / "w2", write_map=False, write_html=False)
+    _same_poses(one, two, scan_set)
+    assert one.registrations["pairs"] == two.registrations["ran"] == 3
+    assert two.feature_cache["processes"] == 2  # 3 pairs in chunks of 1 over two processes
+    assert len(read_edges_csv(tmp_path / "w2" / "edges.csv")) == 3
+
+
+@pytest.mark.slow
+def test_ray_local_cluster_gives_the_poses_of_one_worker(small_real_run):
+    pytest.importorskip("ray")
+    scan_set, cfg, one = small_real_run
+    on_ray = align(scan_set.scans, config=cfg, ray="local", workers=2, write_map=False)
+    _same_poses(one, on_ray, scan_set)
+    assert on_ray.registrations["ran"] == 3 and on_ray.feature_cache["processes"] >= 1
+
+
+def test_a_triangle_that_cannot_tell_which_edge_is_wrong_attaches_nothing(scan_set):
+    """Scan 3 hangs on two edges that disagree and no other triangle decides: unaligned, not guessed by confidence."""
+    gt = scan_set.relative_poses(0)
+    edges = [Edge(i, j, invert_transform(gt[j]) @ gt[i], 0.9) for i in range(3) for j in range(i)]
+    wrong = make_transform(random_rotation(np.random.default_rng(4)), np.array([0.05, 0.0, 0.0])) @ gt[3]
+    edges += [Edge(3, 0, wrong, 0.95), Edge(3, 2, invert_transform(gt[2]) @ gt[3], 0.8)]
+    solution = solve_graph(4, edges, 0, GraphSettings().resolved(_diag(scan_set)))
+    assert solution.unaligned == [3]
+    assert all("neither is used" in e.reason for e in solution.edges if e.source == 3)
+    assert sum(e.used for e in solution.edges) == 3

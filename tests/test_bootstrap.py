@@ -5,18 +5,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bufferx import bootstrap
+from bufferx import patch_radii
 from bufferx.bootstrap import (
     CloudShape,
     analyse_shape,
     choose_mode,
-    estimate_radii,
+    estimate_up,
     radius_cap,
     run_bootstrap,
+    up_disagreement_deg,
     voxel_size_from_shape,
 )
 from bufferx.config import BootstrapConfig
 from bufferx.errors import ConfigError, PointCloudError
+from bufferx.patch_radii import estimate_radii
 from bufferx.geometry import random_rotation
 from bufferx.sampling import farthest_point_sampling
 
@@ -101,7 +103,7 @@ def brute_force_radii(points, shares, num_queries, seed, min_neighbours=0):
 @pytest.mark.parametrize("budget", [None, 700])
 def test_radii_equal_brute_force(monkeypatch, budget):
     if budget is not None:  # tiny pair budget: forces bisection and many chunks
-        monkeypatch.setattr(bootstrap, "_PAIR_BUDGET", budget)
+        monkeypatch.setattr(patch_radii, "_PAIR_BUDGET", budget)
     points = np.random.default_rng(1).uniform(size=(600, 3)) * [1.0, 2.0, 0.3]
     shares = (5.0, 2.0, 0.5, 37.3, 100.0)
     got = estimate_radii(points, shares, 50, np.random.default_rng(3))
@@ -259,3 +261,78 @@ def test_voxel_is_capped_by_the_cloud_size():
     big = analyse_shape(grid(41, 41, [0.0, 0.3]), 1.0, np.random.default_rng(0))
     assert voxel_size_from_shape(big, BootstrapConfig()) == voxel_size_from_shape(
         big, BootstrapConfig(voxel_max_diagonal_fraction=1e9))
+
+
+# --- the up-direction guard of gravity mode ------------------------------------------------------
+def _axis_rotation(axis, degrees: float) -> np.ndarray:
+    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    a = math.radians(degrees)
+    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
+
+
+def scan_like(seed: int, n: int = 8000) -> np.ndarray:
+    """A simulated level LiDAR scan: a 40 m ground disc (2 cm noise) with four walls up to 3 m."""
+    rng = np.random.default_rng(seed)
+    r, phi = 20.0 * np.sqrt(rng.uniform(size=n)), rng.uniform(0, 2 * math.pi, n)
+    ground = np.c_[r * np.cos(phi), r * np.sin(phi), rng.normal(0, 0.02, n)]
+    m = n // 8
+    walls = [np.c_[rng.uniform(-12, 12, m), np.full(m, y), rng.uniform(0, 3, m)] for y in (-12.0, 12.0)]
+    walls += [np.c_[np.full(m, x), rng.uniform(-12, 12, m), rng.uniform(0, 3, m)] for x in (-12.0, 12.0)]
+    return np.vstack([ground, *walls])
+
+
+def test_up_estimate_on_a_tilted_plane_and_walls_scene():
+    scene = scan_like(5)
+    for tilt, seed in ((0.0, 0), (7.0, 1), (10.0, 2), (15.0, 3)):
+        rng = np.random.default_rng(seed)
+        R = _axis_rotation(np.r_[rng.normal(size=2), 0.0], tilt) @ _axis_rotation([0, 0, 1], rng.uniform(0, 360))
+        points = scene @ R.T
+        truth = R[:, 2]
+        v3 = analyse_shape(points, 1.0, np.random.default_rng(0)).v3
+        up = estimate_up(points, v3)
+        assert np.linalg.norm(up) == pytest.approx(1.0) and up[2] > 0
+        error = math.degrees(math.acos(min(1.0, float(up @ truth))))
+        assert error < 0.2, (tilt, error)
+        v3_error = math.degrees(math.acos(min(1.0, abs(float(v3 @ truth)))))
+        assert error <= v3_error + 1e-9  # the walls (on one side more than the other) pull v3 off
+        assert up_disagreement_deg(up, np.array([0.0, 0.0, 1.0])) == pytest.approx(tilt, abs=0.2)
+
+
+def test_up_disagreement_ignores_yaw():
+    up = _axis_rotation([1, 0, 0], 4.0)[:, 2]
+    assert up_disagreement_deg(up, _axis_rotation([0, 0, 1], 90.0) @ up) == pytest.approx(0.0, abs=1e-9)
+    assert up_disagreement_deg(up, np.array([0.0, 0.0, 1.0])) == pytest.approx(4.0, abs=1e-9)
+
+
+def test_level_scan_pair_is_gravity_and_a_tilted_source_is_lrf_with_a_note():
+    source, target = scan_like(0), scan_like(1)
+    yaw = _axis_rotation([0, 0, 1], 40.0)
+    cfg = BootstrapConfig(radius_queries=100)
+    level = run_bootstrap(source @ yaw.T, target, cfg, np.random.default_rng(0))
+    assert level.mode == "gravity" and level.up_disagreement_deg < 0.3
+    assert not any("up directions" in n for n in level.notes)
+    assert set(level.up) == {"source", "target"}
+    tilt = _axis_rotation([1, 1, 0], 10.0) @ yaw  # within the 11.5 deg level test, 10 deg from the target
+    tilted = run_bootstrap(source @ tilt.T, target, cfg, np.random.default_rng(0))
+    assert tilted.shapes["source"].is_level(cfg.gravity_min_abs_cos)  # the old rule said gravity
+    assert choose_mode(tilted.shapes["source"], tilted.shapes["target"], cfg) == "gravity"
+    assert tilted.mode == "lrf"
+    assert tilted.up_disagreement_deg == pytest.approx(10.0, abs=0.3)
+    assert any("up directions differ by 10." in n and "LRF mode" in n for n in tilted.notes)
+    # the guard draws nothing: everything else is what the guard-off run gives
+    off = run_bootstrap(source @ tilt.T, target, replace(cfg, gravity_max_up_disagreement_deg=None),
+                        np.random.default_rng(0))
+    assert off.mode == "gravity" and off.radii == tilted.radii and off.voxel_size == tilted.voxel_size
+    # a pinned mode is kept
+    pinned = run_bootstrap(source @ tilt.T, target, replace(cfg, gravity_aligned=True), np.random.default_rng(0))
+    assert pinned.mode == "gravity" and not any("up directions" in n for n in pinned.notes)
+
+
+def test_mode_guard_threshold():
+    cfg = BootstrapConfig()
+    level = make_shape(1000, 0.01, 0.99)
+    assert choose_mode(level, level, cfg, up_disagreement=2.4) == "gravity"
+    assert choose_mode(level, level, cfg, up_disagreement=2.6) == "lrf"
+    assert choose_mode(level, level, replace(cfg, gravity_max_up_disagreement_deg=None), 30.0) == "gravity"
+    assert choose_mode(level, level, replace(cfg, gravity_aligned=True), 30.0) == "gravity"

@@ -1,4 +1,4 @@
-"""The calibrated success / confidence (bufferx.confidence, data/confidence.json)."""
+"""The calibrated success / confidence (bufferx.confidence, data/confidence.json) and its evidence (bufferx.evidence)."""
 from __future__ import annotations
 
 import dataclasses
@@ -13,12 +13,12 @@ from bufferx.confidence import (
     MODEL_PATH,
     ConfidenceModel,
     ConfidenceModelError,
-    Evidence,
-    ScaleMatches,
+    agreement_thresholds,
+    evidence_to_dict,
     judge,
     load_model,
-    scale_agreement_evidence,
 )
+from bufferx.evidence import Evidence, ScaleMatches, scale_agreement_evidence
 from bufferx.geometry import make_transform, rotation_z
 from bufferx.verification import aligned_overlap
 
@@ -107,10 +107,10 @@ def test_confidence_is_a_probability_and_monotone_in_the_evidence(model):
 
 def test_evidence_round_trips_as_strict_json():
     e = _evidence(scale_rotation_deg=(2.0, None), scale_shift_voxels=(1.0, None))
-    data = json.loads(json.dumps(e.to_dict(), allow_nan=False))
+    data = json.loads(json.dumps(evidence_to_dict(e), allow_nan=False))
     assert Evidence.from_dict(data) == e
     assert data["scale_agreement"] == 0.5 and data["inlier_ratio"] == pytest.approx(0.04)
-    assert _evidence(scale_rotation_deg=(1.0,), scale_shift_voxels=(1.0,)).scale_agreement() is None
+    assert _evidence(scale_rotation_deg=(1.0,), scale_shift_voxels=(1.0,)).scale_agreement(10.0, 5.0) is None
 
 
 # --------------------------------------------------------------------------- evidence functions
@@ -146,13 +146,13 @@ def test_scale_agreement_evidence_finds_the_scales_that_agree():
     assert shifts[2] > 5.0 and rotations[3] is None and shifts[3] is None
     assert agreement.consensus[:2] == (50, 50) and 1 <= agreement.consensus[2] < 50 and agreement.consensus[3] is None
     e = _evidence(scale_rotation_deg=rotations[:3], scale_shift_voxels=shifts[:3])
-    assert e.scale_agreement() == pytest.approx(2 / 3)
+    assert e.scale_agreement(*agreement_thresholds(load_model().params)) == pytest.approx(2 / 3)
     pooled = ScaleMatches.pool(scales)
     assert len(pooled) == 150 and np.array_equal(pooled.q[50:100], scales[1].q)
 
 
 def test_distinct_rival_is_the_best_supported_different_pose():
-    from bufferx.confidence import distinct_rival
+    from bufferx.evidence import distinct_rival
 
     rng = np.random.default_rng(2)
     T = make_transform(rotation_z(0.2), [0.5, 0.0, 0.0])

@@ -1,4 +1,4 @@
-"""`bufferx demo` and `bufferx synth` through the real entry point."""
+"""`bufferx demo` (the shipped real pair, its licence) and `bufferx synth` through the real entry point."""
 from __future__ import annotations
 
 import csv
@@ -7,18 +7,27 @@ from bufferx.tools.cli import main
 from bufferx.tools.demo import demo_pair
 
 
-def test_demo_pair_is_shipped_and_simulated():
+def test_demo_pair_is_the_real_fast_gicp_pair_with_its_licence():
+    from importlib import resources
+
+    from bufferx.tools.demo import ATTRIBUTION, demo_licence_text
+
     source, target, T, meta = demo_pair()
-    assert source.shape[1] == 3 and len(source) > 10_000 and len(target) > 10_000
-    assert T.shape == (4, 4) and meta["domain"].startswith("synthetic_")
+    assert source.shape[1] == 3 and len(source) > 30_000 and len(target) > 30_000
+    assert T.shape == (4, 4) and "fastgicp" in meta["case_id"] and meta["domain"] == "outdoor_lidar"
+    assert len(resources.files("bufferx").joinpath("data/demo_pair.npz").read_bytes()) < 1_000_000
+    notice = demo_licence_text()
+    assert "BSD 3-Clause License" in notice and "Copyright (c) 2020, SMRT-AIST" in notice
+    assert "fast_gicp" in ATTRIBUTION and "BSD-3-Clause" in ATTRIBUTION
 
 
 def test_demo_writes_a_png(tmp_path, capsys):
     png = tmp_path / "demo.png"
     assert main(["demo", "--plot", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    out = capsys.readouterr().out
-    assert "RTE" in out and "inliers" in out
+    out = " ".join(capsys.readouterr().out.split())  # rich wraps long lines at 80 columns off a terminal
+    assert "RTE" in out and "inliers" in out and "within the 2 m / 5 deg" in out
+    assert "fast_gicp" in out and "BSD-3-Clause" in out  # the one attribution line
 
 
 def test_synth_command_writes_the_shared_csv_format(tmp_path):

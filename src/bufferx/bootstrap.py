@@ -1,5 +1,6 @@
 """Geometric bootstrapping (ALGORITHM 1): voxel size from sphericity, patch radii from
-density, and the choice between the PCA local frame and gravity alignment.
+density, and the choice between the PCA local frame and gravity alignment. The radius search
+itself (an exact pooled-distance quantile) is ``patch_radii.estimate_radii``; the rules are here.
 
 Everything here is estimated from the two clouds alone, in their own units; values
 pinned in ``BootstrapConfig`` are used as given (and reported as pinned).
@@ -14,18 +15,16 @@ share of a tiny cloud rounded up) goes to ``BootstrapEstimate.notes``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from fractions import Fraction
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from scipy.spatial import cKDTree
-from scipy.spatial.distance import cdist
 
 from .config import SCALE_NAMES, BootstrapConfig
 from .errors import ConfigError, PointCloudError
 from .geometry import pca
-from .sampling import farthest_point_sampling, voxel_downsample
+from .patch_radii import check_cloud, estimate_radii
+from .sampling import voxel_downsample
 
 Mode = Literal["lrf", "gravity"]
 Role = Literal["source", "target"]
@@ -59,23 +58,12 @@ class CloudShape:
         return self.abs_cos_v3_z > min_abs_cos
 
 
-def _check_cloud(points: np.ndarray, name: str) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise PointCloudError(f"{name}: expected an (N, 3) array, got shape {points.shape}")
-    if len(points) < 3:
-        raise PointCloudError(f"{name}: needs at least 3 points for the shape analysis, got {len(points)}")
-    if not np.all(np.isfinite(points)):
-        raise PointCloudError(f"{name}: contains NaN or infinite coordinates")
-    return points
-
-
 def analyse_shape(points: np.ndarray, sample_ratio: float, rng: np.random.Generator, name: str = "cloud") -> CloudShape:
     """PCA on a seeded random ceil(ratio * N) sample (at least 3 points), extent on all points.
 
     points (N, 3), N >= 3 -> CloudShape.
     """
-    points = _check_cloud(points, name)
+    points = check_cloud(points, name)
     if not (0.0 < sample_ratio <= 1.0):
         raise ConfigError(f"bootstrap.sample_ratio must be in (0, 1], got {sample_ratio!r}")
     n = len(points)
@@ -110,153 +98,6 @@ def voxel_size_from_shape(shape: CloudShape, cfg: BootstrapConfig) -> float:
     return min(voxel, cap) if cap > 0 else voxel
 
 
-# --------------------------------------------------------------------------- #
-# Radii from density (ALGORITHM 1.2)
-# --------------------------------------------------------------------------- #
-# Pairs held in memory at once: a chunk of the pair search, and the collected shell.
-_PAIR_BUDGET = 1 << 21
-_GUESS_QUERIES = 64
-
-
-def _pair_count(tree: cKDTree, queries: np.ndarray, radius: float) -> int:
-    """Number of (query, point) pairs with distance <= radius (counting only, no lists)."""
-    return int(np.sum(tree.query_ball_point(queries, radius, return_length=True)))
-
-
-def _guess_radii(points: np.ndarray, queries: np.ndarray, shares: list[float]) -> list[float]:
-    """Pooled-distance quantiles over an evenly spread subset of the queries: starting guesses."""
-    subset = queries[:: max(1, len(queries) // _GUESS_QUERIES)][:_GUESS_QUERIES]
-    rows = max(1, (_PAIR_BUDGET // 4) // len(points))
-    dist = np.concatenate([cdist(subset[i : i + rows], points).ravel() for i in range(0, len(subset), rows)])
-    ranks = [min(len(dist) - 1, max(0, math.ceil(share * len(dist)) - 1)) for share in shares]
-    ordered = np.partition(dist, sorted(set(ranks)))
-    return [float(ordered[rank]) for rank in ranks]
-
-
-def _bracket(tree: cKDTree, queries: np.ndarray, target: int, guess: float, span: float) -> tuple[float, float] | None:
-    """Radii lo < hi with C(lo) < target <= C(hi) and a shell C(hi) - C(lo) within the pair budget.
-
-    C(r) = pairs with distance <= r. Returns None when C(0) >= target (the radius is 0).
-    """
-    c_lo = _pair_count(tree, queries, 0.0)
-    if c_lo >= target:
-        return None
-    lo, hi, c_hi = 0.0, span, len(queries) * tree.n
-
-    def probe(r: float) -> None:
-        nonlocal lo, hi, c_lo, c_hi
-        if lo < r < hi:
-            c = _pair_count(tree, queries, r)
-            if c >= target:
-                hi, c_hi = r, c
-            else:
-                lo, c_lo = r, c
-
-    # widen around the guess until it brackets the target (cheap: counts near the answer)
-    for factor in (1.05, 1.3, 2.0, 4.0):
-        if guess <= 0.0:
-            break
-        probe(guess / factor)
-        probe(guess * factor)
-        if lo >= guess / factor and hi <= guess * factor:
-            break
-    # narrow by bisection until the shell fits the budget (or the interval is at float resolution)
-    while c_hi - c_lo > _PAIR_BUDGET and hi - lo > 1e-12 * hi:
-        probe(0.5 * (lo + hi))
-    return lo, hi
-
-
-def _kth_pooled_distances(
-    tree: cKDTree, queries: np.ndarray, brackets: list[tuple[float, float]], targets: list[int]
-) -> list[float]:
-    """Exact target-th smallest pooled query-point distance for each bracket, in one pair pass.
-
-    Every pair with distance <= max(hi) is visited once, queries in chunks of about
-    _PAIR_BUDGET pairs; per bracket, pairs <= lo are only counted and pairs in (lo, hi]
-    are kept, so memory stays bounded. The counts come from the same distances as the
-    kept values, so the rank is consistent even at float ties.
-    """
-    max_hi = max(hi for _, hi in brackets)
-    spread = queries[:: max(1, len(queries) // _GUESS_QUERIES)]
-    per_query = max(1.0, _pair_count(tree, spread, max_hi) / len(spread))
-    chunk = max(1, int(_PAIR_BUDGET // per_query))
-    below = [0] * len(brackets)
-    shells: list[list[np.ndarray]] = [[] for _ in brackets]
-    for start in range(0, len(queries), chunk):
-        pairs = cKDTree(queries[start : start + chunk]).sparse_distance_matrix(tree, max_hi, output_type="ndarray")
-        dist = pairs["v"]  # includes the zero distance of each query to itself
-        for b, (lo, hi) in enumerate(brackets):
-            below[b] += int(np.count_nonzero(dist <= lo))
-            shells[b].append(dist[(dist > lo) & (dist <= hi)])
-    radii = []
-    for b, target in enumerate(targets):
-        shell = np.concatenate(shells[b])
-        rank = target - below[b]  # 1-based rank inside the shell
-        if not 1 <= rank <= len(shell):  # pragma: no cover - only if the tree's counts disagreed with its distances
-            raise PointCloudError("radius estimate: inconsistent pair counts (duplicate points at a bracket border?)")
-        radii.append(float(np.partition(shell, rank - 1)[rank - 1]))
-    return radii
-
-
-def estimate_radii(
-    points_down: np.ndarray,
-    shares_percent: tuple[float, ...],
-    num_queries: int,
-    rng: np.random.Generator,
-    min_neighbours: int = 0,
-    count_sample: int | None = None,
-) -> tuple[float, ...]:
-    """Patch radius per neighbourhood share tau (ALGORITHM 1.2), exact, one per share.
-
-    points_down (N, 3); queries = FPS of min(num_queries, N) of its points. r(tau) is the
-    smallest r at which a closed ball (distance <= r, the query itself included) holds
-    on average at least tau % of the N points, i.e. the K-th smallest of the Q * N
-    pooled query-point distances with K = ceil(tau / 100 * N * Q). Not rounded (the
-    reference bisects to +/- 0.01 points and rounds to 0.01) and not capped (``run_bootstrap``
-    applies ``radius_cap``).
-    ``min_neighbours`` > 0 raises K to at least (1 + min_neighbours) * Q, so tiny clouds
-    (tau % of N below one point) still get a ball that holds neighbours.
-    Memory: KD-tree counts plus at most ~2M pair distances at a time, never Q x N.
-    ``count_sample``: count the pairs against a uniform random subsample of this many points
-    instead of all N (the shares are fractions, so the radii agree in expectation; measured on the
-    shared pairs within ~1 %). The queries stay an FPS of all the points: an FPS of the subsample
-    would not (FPS favours sparse regions, and a subsample makes more of them; measured 15 % off).
-    """
-    points = _check_cloud(points_down, "estimate_radii points")
-    for tau in shares_percent:
-        if not (0.0 < tau <= 100.0):
-            raise ConfigError(f"bootstrap.scale_shares_percent: each share must be in (0, 100], got {tau!r}")
-    if num_queries < 1:
-        raise ConfigError(f"bootstrap.radius_queries must be >= 1, got {num_queries!r}")
-    queries = points[farthest_point_sampling(points, num_queries, rng)]
-    if count_sample is not None and len(points) > count_sample:
-        points = points[np.sort(rng.choice(len(points), size=count_sample, replace=False))]
-    n, q = len(points), len(queries)
-    tree = cKDTree(points)
-    span = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) * (1 + 1e-9) + 1e-300
-    # the integer pair count needed, in exact arithmetic on the decimal share (5 % of N * Q
-    # must not become one pair more because 0.05 is not a binary fraction)
-    floor = (1 + max(0, min_neighbours)) * q
-    targets = [
-        min(n * q, max(floor, math.ceil(Fraction(repr(float(tau))) * n * q / 100))) for tau in shares_percent
-    ]
-    radii: list[float | None] = [None] * len(targets)
-    brackets, open_targets, open_slots = [], [], []
-    guesses = _guess_radii(points, queries, [target / (n * q) for target in targets])
-    for slot, (target, guess) in enumerate(zip(targets, guesses)):
-        bracket = _bracket(tree, queries, target, guess, span)
-        if bracket is None:
-            radii[slot] = 0.0
-        else:
-            brackets.append(bracket)
-            open_targets.append(target)
-            open_slots.append(slot)
-    if brackets:
-        for slot, radius in zip(open_slots, _kth_pooled_distances(tree, queries, brackets, open_targets)):
-            radii[slot] = radius
-    return tuple(float(r) for r in radii)
-
-
 def radius_cap(cfg: BootstrapConfig, voxel_size: float) -> float | None:
     """The radius cap of ``cfg.radius_cap_rule``: 'absolute' (reference 5.0), 'voxel' (k * v), 'none'."""
     if cfg.radius_cap_rule == "absolute":
@@ -271,16 +112,60 @@ def radius_cap(cfg: BootstrapConfig, voxel_size: float) -> float | None:
 # --------------------------------------------------------------------------- #
 # Mode (ALGORITHM 3)
 # --------------------------------------------------------------------------- #
+def estimate_up(points: np.ndarray, v3: np.ndarray, lowest_share: float = 0.2, iterations: int = 3) -> np.ndarray:
+    """The cloud's up direction (unit, (3,)): the normal of the plane fitted (PCA) to its lowest points.
+
+    Start from ``v3`` turned to +z; ``iterations`` times: take the ``lowest_share`` of the points lowest
+    along the current up, and their smallest principal axis (turned to the current up) is the new up.
+    Deterministic (no draws) and rotation-equivariant while v3 is within 90 deg of +z. Use it on the
+    voxel-downsampled cloud (even density). Measured on the shared LiDAR pairs (benchmarks/tilted_lidar.py
+    --up-only): mapped through the ground-truth rotation, the source's up lands within 0.05-0.16 deg of
+    the target's (v3: 0.25-1.73 deg; mean of the local normals near v3: 0.09-0.78 deg).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    up = np.asarray(v3, dtype=np.float64)
+    up = up / np.linalg.norm(up)
+    if up[2] < 0:
+        up = -up
+    keep = max(3, math.ceil(lowest_share * len(points)))
+    if len(points) < 3 or keep >= len(points):
+        return up
+    for _ in range(iterations):
+        height = points @ up
+        lowest = points[np.argpartition(height, keep - 1)[:keep]]
+        _, axes = pca(lowest)
+        normal = axes[:, 2]
+        if not np.all(np.isfinite(normal)):
+            break
+        up = normal if normal @ up >= 0 else -normal
+    return up / np.linalg.norm(up)
+
+
+def up_disagreement_deg(up_source: np.ndarray, up_target: np.ndarray) -> float:
+    """The smallest angle (deg) between the two up directions over all yaws about z: |tilt_s - tilt_t|,
+    tilt = the angle of a cloud's up from its own z.
+
+    Mode B can only express a yaw, so its rotation is at least this far off; 0 when some yaw aligns the
+    two up directions (which it cannot confirm: equally tilted clouds, tilted different ways, give 0).
+    """
+    tilt_s = math.degrees(math.acos(min(1.0, abs(float(up_source[2])))))
+    tilt_t = math.degrees(math.acos(min(1.0, abs(float(up_target[2])))))
+    return abs(tilt_s - tilt_t)
+
+
 def _reference_role(num_source: int, num_target: int) -> Role:
     """The cloud with more points; ties go to the target."""
     return "source" if num_source > num_target else "target"
 
 
-def choose_mode(shape_source: CloudShape, shape_target: CloudShape, cfg: BootstrapConfig) -> Mode:
+def choose_mode(shape_source: CloudShape, shape_target: CloudShape, cfg: BootstrapConfig,
+                up_disagreement: float | None = None) -> Mode:
     """'gravity' (mode B) or 'lrf' (mode A); ``cfg.gravity_aligned`` pins it.
 
     Rule 'both' [ours]: gravity only when both clouds are disc-like and level.
     Rule 'reference_cloud': look only at the cloud with more raw points (ties: target).
+    Then [ours] the up-direction guard (either rule): never gravity when ``up_disagreement``
+    (deg, ``up_disagreement_deg``) exceeds ``cfg.gravity_max_up_disagreement_deg`` (None: no guard).
     """
     if cfg.gravity_aligned is not None:
         return "gravity" if cfg.gravity_aligned else "lrf"
@@ -295,7 +180,14 @@ def choose_mode(shape_source: CloudShape, shape_target: CloudShape, cfg: Bootstr
         looked_at = (shape_source if role == "source" else shape_target,)
     else:
         raise ConfigError(f"bootstrap.gravity_rule: {cfg.gravity_rule!r} is not one of both, reference_cloud")
-    return "gravity" if all(gravity_ok(s) for s in looked_at) else "lrf"
+    if not all(gravity_ok(s) for s in looked_at):
+        return "lrf"
+    return "lrf" if _up_guard_trips(up_disagreement, cfg) else "gravity"
+
+
+def _up_guard_trips(up_disagreement: float | None, cfg: BootstrapConfig) -> bool:
+    limit = cfg.gravity_max_up_disagreement_deg
+    return limit is not None and up_disagreement is not None and up_disagreement > limit
 
 
 # --------------------------------------------------------------------------- #
@@ -309,6 +201,7 @@ class BootstrapEstimate:
     source_down (K, 3), target_down (K', 3): the voxel-downsampled clouds.
     estimated: which of voxel_size / radii / mode were estimated (True) or pinned (False).
     warnings: what the user can act on; notes: what the rules decided (a radius capped, ...), informational.
+    up: source / target -> the cloud's estimated up direction; up_disagreement_deg: their disagreement.
     """
 
     voxel_size: float
@@ -323,6 +216,10 @@ class BootstrapEstimate:
     warnings: tuple[str, ...]
     estimated: dict[str, bool]
     notes: tuple[str, ...] = ()
+    # [ours] each cloud's up direction (estimate_up, unit (3,), working frame) and their disagreement
+    # (deg, up_disagreement_deg): what the mode's up-direction guard looked at
+    up: dict[str, np.ndarray] = field(default_factory=dict)
+    up_disagreement_deg: float | None = None
 
 
 def _positive_finite(value: float, where: str) -> float:
@@ -345,10 +242,10 @@ def run_bootstrap(
     """ALGORITHM 1 for a pair: shapes, voxel size, downsampled clouds, radii, mode.
 
     source (N, 3), target (M, 3) in the same units. Random draws, in order: source
-    PCA sample, target PCA sample, FPS start of the radius queries.
+    PCA sample, target PCA sample, FPS start of the radius queries (the up directions draw nothing).
     """
-    source = _check_cloud(source, "source")
-    target = _check_cloud(target, "target")
+    source = check_cloud(source, "source")
+    target = check_cloud(target, "target")
     pinned_voxel = None if cfg.voxel_size is None else _positive_finite(cfg.voxel_size, "bootstrap.voxel_size")
     pinned_radii = _pinned_radii(cfg)
     if len(cfg.scale_shares_percent) != len(SCALE_NAMES):
@@ -399,10 +296,23 @@ def run_bootstrap(
                     f"the {density_reference} cloud has coincident points after downsampling ({len(dense)} "
                     f"points): the {name} patch radius is 0; pin bootstrap.radii or a smaller bootstrap.voxel_size"
                 )
+    # the up-direction guard of mode B: deterministic, no draws (the other stages' draws are unchanged)
+    ups = {role: estimate_up(down, shapes[role].v3, cfg.up_lowest_share)
+           for role, down in (("source", source_down), ("target", target_down))}
+    disagreement = up_disagreement_deg(ups["source"], ups["target"])
+    mode = choose_mode(shapes["source"], shapes["target"], cfg, disagreement)
+    if mode == "lrf" and choose_mode(shapes["source"], shapes["target"], cfg) == "gravity":
+        notes.append(
+            f"the clouds' up directions differ by {disagreement:.1f} deg (no yaw aligns them; limit "
+            f"bootstrap.gravity_max_up_disagreement_deg = {cfg.gravity_max_up_disagreement_deg:g}): "
+            f"solved in LRF mode, not gravity mode"
+        )
+    for up in ups.values():
+        up.flags.writeable = False
     return BootstrapEstimate(
         voxel_size=float(voxel),
         radii=dict(zip(SCALE_NAMES, (float(r) for r in radii))),
-        mode=choose_mode(shapes["source"], shapes["target"], cfg),
+        mode=mode,
         shapes=shapes,
         reference=reference,
         density_reference=density_reference,
@@ -416,4 +326,6 @@ def run_bootstrap(
             "radii": pinned_radii is None,
             "mode": cfg.gravity_aligned is None,
         },
+        up=ups,
+        up_disagreement_deg=float(disagreement),
     )

@@ -56,6 +56,13 @@ class BootstrapConfig:
     # [ours] "both": gravity only if both clouds are disc-like and level; "reference_cloud": look at the larger cloud only
     gravity_rule: Literal["both", "reference_cloud"] = "both"
     gravity_min_abs_cos: float = 0.98
+    # [ours] the up-direction guard: never gravity when the clouds' up directions (bootstrap.estimate_up)
+    # are more than this many degrees apart over all yaws (None: no guard, the reference). Measured
+    # (BENCHMARKS.md "Tilted sensors"): at most 0.64 deg on the shared level LiDAR pairs, 2.6-4.8 deg
+    # with a level KITTI source tilted 5 deg; 2.5 leaves 4x the level maximum and stays at half the 5 deg
+    # success bound, so gravity mode's least rotation error cannot alone make a pair fail
+    gravity_max_up_disagreement_deg: float | None = 2.5
+    up_lowest_share: float = 0.2  # share of the lowest points whose plane gives a cloud's up direction
 
 
 @dataclass(frozen=True)

@@ -8,18 +8,47 @@ spend most of their time building index lists. Measured on this project's 2-core
 0.05 s here, with bit-identical output.
 
 Every kernel is compiled on first use and cached on disk (``cache=True``), so only the
-first run on a machine pays the compile time (a few seconds).
+first run on a machine pays the compile time (10-20 s on a 2-core AVX2 CPU, BENCHMARKS.md
+"First call"); later runs load them from the cache. The cache goes where numba puts
+it: ``__pycache__`` beside this file, else numba's per-user cache folder, or ``NUMBA_CACHE_DIR``
+when set; when none of them is writable (a read-only install and home), a folder in the temp
+directory.
+A background warm-up thread was tried and not kept: on 2 loaded cores it saved 0-2 s of a 20 s cold
+first call, within noise (BENCHMARKS.md "First call").
 """
 from __future__ import annotations
 
+import os
+import tempfile
 from typing import NamedTuple
 
 import numba
 import numpy as np
 
-_JIT = dict(cache=True, nogil=True)
 # OpenMP first: numba's default tries TBB first and warns when the installed TBB is too old
 numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+
+
+def _can_cache() -> bool:
+    """Whether numba finds a writable cache location for this file (its own check, no compile)."""
+    def probe():  # pragma: no cover - never called, only decorated
+        return 0
+
+    try:
+        numba.njit(cache=True)(probe)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return False
+    return True
+
+
+def _cache_option() -> bool:
+    if _can_cache():
+        return True
+    numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), "bufferx-numba-cache")
+    return _can_cache()  # else compile on every run rather than fail on import
+
+
+_JIT = dict(cache=_cache_option(), nogil=True)
 
 
 class HashGrid(NamedTuple):

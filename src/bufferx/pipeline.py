@@ -24,8 +24,9 @@ from . import bootstrap as bootstrap_stage
 from . import consensus, matching
 from .bootstrap import BootstrapEstimate
 from .config import BufferXConfig
-from .confidence import Evidence, ScaleMatches, distinct_rival, judge, scale_agreement_evidence
+from .confidence import evidence_to_dict, judge
 from .errors import ConfigError
+from .evidence import Evidence, ScaleMatches, distinct_rival, scale_agreement_evidence
 from .feature_cache import CloudFeatures, FeatureCache, FeatureSettings, stream_rng
 from .geometry import make_transform
 from .inputs import PreparedPair, prepare_pair
@@ -78,7 +79,7 @@ class _Solution:
 
     evidence: what the solve knows (the overlaps and the verification come from ``check_pose``);
     failure_reason: set when there were no matches or no valid solver result; T_rival (4, 4): the
-    best distinct rival pose (confidence.distinct_rival) or None; scale_consensus: per pooled scale,
+    best distinct rival pose (evidence.distinct_rival) or None; scale_consensus: per pooled scale,
     the inliers of its own best hypothesis (None without matches).
     """
 
@@ -194,7 +195,7 @@ class BufferX:
                         "source_downsampled": len(boot.source_down), "target_downsampled": len(boot.target_down)},
             config=cfg.to_dict(),
             refinement=refinement,
-            evidence=evidence.to_dict(),
+            evidence=evidence_to_dict(evidence),
             verification=None if verified is None else {
                 **verified.to_dict(),
                 "T_target_source_global": prepared.to_input_frame(solution.T_target_source).tolist()},

@@ -113,8 +113,8 @@ class RegistrationResult:
     num_points: dict[str, int] = field(default_factory=dict)
     config: dict[str, Any] = field(default_factory=dict)
     refinement: Refinement | None = None  # set when config.refine.method is not "none"
-    # what success / confidence were judged on (bufferx.confidence.Evidence.to_dict()): inlier counts and
-    # ratios, consensus margin, agreement across scales, overlap of the aligned clouds
+    # what success / confidence were judged on (bufferx.confidence.evidence_to_dict of an evidence.Evidence):
+    # inlier counts and ratios, consensus margin, agreement across scales, overlap of the aligned clouds
     evidence: dict[str, Any] = field(default_factory=dict)
     # the local verification of the global pose (bufferx.verification.Verification.to_dict(): accepted,
     # rotation_deg, shift_voxels, overlap, constraint, iterations; and T_target_source_global, the pose

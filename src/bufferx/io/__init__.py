@@ -7,7 +7,8 @@ are atomic: every file bufferx writes goes through ``atomic_write``.
 One module per format: ``ply`` (ascii / binary little / big endian), ``pcd`` (ascii / binary /
 binary_compressed, with ``lzf_decompress``), ``text`` (.xyz .txt .csv .pts, header-aware),
 ``arrays`` (.npy / .npz), ``kitti`` (float32 .bin: x, y, z, reflectance), and the optional
-``las`` (.las / .laz, laspy) and ``e57`` (pye57). Besides: ``transforms`` (4 x 4 transforms as
+``las`` (.las / .laz, laspy) and ``e57`` (pye57); ``rosbag`` reads the PointCloud2 messages of a
+ROS 1 / ROS 2 bag (many clouds, so not a ``read_points`` extension). Besides: ``transforms`` (4 x 4 transforms as
 text), ``atomic`` (the one atomic writer), ``interop`` (``to_open3d`` / ``from_open3d``) and
 ``common`` (what the readers share).
 """

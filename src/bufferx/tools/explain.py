@@ -1,6 +1,6 @@
 """Why a registration was judged unsuccessful, in plain words, with what to try.
 
-``plain_reason(result)`` reads ``result.evidence`` (``confidence.Evidence.to_dict()``) and
+``plain_reason(result)`` reads ``result.evidence`` (``confidence.evidence_to_dict``) and
 ``result.failure_reason`` (the model's own, technical message, left as it is) and returns one or
 two sentences for a person: what the evidence says about the clouds and what to do next. Pure:
 no I/O, no model. A finding counts when the failure reason names it (the calibrated model's

@@ -36,12 +36,14 @@ def inspect_pair(source: Any, target: Any | None = None, *, config: BufferXConfi
             "sphericity": float(shape.sphericity),
             "abs_cos_v3_z": float(shape.abs_cos_v3_z),
             "extent_v3": prepared.to_input_length(shape.extent_v3),
+            "up": [float(x) for x in boot.up[role]] if role in boot.up else None,
         }
     return {
         "clouds": clouds,
         "voxel_size": prepared.to_input_length(boot.voxel_size),
         "radii": {k: prepared.to_input_length(v) for k, v in boot.radii.items()},
         "mode": boot.mode,
+        "up_disagreement_deg": boot.up_disagreement_deg,
         "reference": boot.reference,
         "units": prepared.units,
         "spacing": float(prepared.spacing),

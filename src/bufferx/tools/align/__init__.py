@@ -2,7 +2,7 @@
 
 Modules: ``run`` (the verb, resumable), ``candidates`` (which pairs), ``graph`` (cycle check, robust
 pose graph), ``outputs`` (poses.csv, edges.csv, map.ply, align.html, KITTI / TUM), ``scans`` (files,
-arrays, bag messages, loaded on demand), ``rosbag`` (PointCloud2 from ROS 1 / ROS 2 bags).
+arrays, bag messages via ``bufferx.io.rosbag``, loaded on demand).
 """
 from __future__ import annotations
 

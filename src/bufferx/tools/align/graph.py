@@ -10,8 +10,10 @@ The order of judgement, each step saying why an edge was dropped (``Edge.reason`
    is not used.
 2. ``cycle_check``: for every triangle of used edges the composed transform is compared with the
    identity. A triangle off by more than ``rotation_tol_deg`` / ``translation_tol`` is inconsistent;
-   the edge that is in more inconsistent than consistent triangles (the worst one first, lower
-   confidence breaking ties) is rejected and the triangles are counted again. An inconsistent triangle
+   the edge that is in more inconsistent than consistent triangles (the worst one first) is rejected
+   and the triangles are counted again; when another edge of its inconsistent triangle is as much to
+   blame, the triangles cannot tell which one is wrong and both are rejected (never a guess by
+   confidence: a scan they alone attach is reported unaligned). An inconsistent triangle
    whose edges are all explained by as many consistent triangles is left to the robust kernel.
 3. ``optimise``: the poses minimising the robust (Cauchy) cost of all used edges, with gtsam
    (``bufferx[align]``) or a small SciPy fallback (``scipy.optimize.least_squares``, loss "cauchy").
@@ -202,10 +204,18 @@ def cycle_check(edges: Sequence[Edge], settings: GraphSettings) -> tuple[list[Ed
                     if edges[k].reason == "used":
                         edges[k] = replace(edges[k], reason="used (in an inconsistent triangle: left to the robust kernel)")
             break
-        e = edges[worst]
-        edges[worst] = replace(e, used=False, reason=(
-            f"cycle check: in {bad_count[worst]} inconsistent triangle(s), {good_count.get(worst, 0)} consistent"))
-        rejected += 1
+        blame = bad_count[worst] - good_count.get(worst, 0)
+        # an edge of the worst one's inconsistent triangles blamed as much: the triangles cannot tell which
+        # of them is wrong, so none of them is trusted (a scan they alone attach is then reported unaligned)
+        tied = {k for ids, ok, _, _ in bad if worst in ids for k in ids
+                if bad_count.get(k, 0) - good_count.get(k, 0) == blame}
+        for k in sorted(tied):
+            e = edges[k]
+            why = (f"cycle check: in {bad_count[k]} inconsistent triangle(s), {good_count.get(k, 0)} consistent"
+                   + ("; as much to blame as another edge of the triangle, so neither is used" if len(tied) > 1
+                      else ""))
+            edges[k] = replace(e, used=False, reason=why)
+            rejected += 1
     tris = _triangles(edges, settings)
     return edges, {"triangles": len(tris), "inconsistent_left": sum(not t[1] for t in tris),
                    "rejected_by_cycles": rejected}

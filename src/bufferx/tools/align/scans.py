@@ -34,7 +34,7 @@ class ScanRef:
 def scan_refs(scans: Sequence[Any], *, topic: str | None = None, every: int = 1,
               names: Sequence[str] | None = None) -> list[ScanRef]:
     """Scans as given (paths, arrays, ...; a bag path with ``topic`` expands to its messages) -> ScanRefs."""
-    from .rosbag import bag_scans, is_bag, scan_name
+    from ...io.rosbag import bag_scans, is_bag, scan_name
 
     refs: list[ScanRef] = []
     for k, scan in enumerate(scans):
@@ -97,7 +97,7 @@ class ScanStore:
 
     def preload_bag(self, indices: Sequence[int]) -> None:
         """Read the bag messages of ``indices`` in one pass per bag (decoding one message at a time is a pass each)."""
-        from .rosbag import read_bag_scans
+        from ...io.rosbag import read_bag_scans
 
         by_bag: dict[tuple[str, str], list[int]] = {}
         for i in indices:
@@ -115,7 +115,7 @@ class ScanStore:
         if ref.path is not None:
             return _validated(Path(ref.path), ref.name)
         if ref.bag is not None:
-            from .rosbag import read_bag_scan
+            from ...io.rosbag import read_bag_scan
 
             return _validated(read_bag_scan(*ref.bag), ref.name)
         return _validated(ref.array, ref.name)

@@ -14,7 +14,8 @@ def demo_command(
     preset: PresetName = typer.Option("default", "--preset", help="default, or lite (faster)"),
     seed: int = typer.Option(0, "--seed", help="random seed; the same seed gives the same transform"),
 ) -> None:
-    """Register the simulated pair shipped with the package, print the result, write a before/after PNG."""
+    """Register the real outdoor LiDAR pair shipped with the package (fast_gicp scans, BSD-3), print the result
+    and its error against the reference pose, write a before/after PNG. On a terminal a spinner names the stage."""
     check_outputs([Output("--plot", plot, (".png",))])  # before the registration: a bad path costs nothing
     from ..demo import run_demo
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from typing import Optional
 
@@ -42,10 +43,14 @@ def inspect_command(
     table.add_row("sphericity", *[f"{c['sphericity']:.4f}" for c in clouds])
     table.add_row("|v3 . z|", *[f"{c['abs_cos_v3_z']:.3f}" for c in clouds])
     table.add_row("extent along v3", *[f"{c['extent_v3']:.3f}" for c in clouds])
+    table.add_row("up tilt from z (deg)", *["-" if c.get("up") is None else
+                                            f"{math.degrees(math.acos(min(1.0, abs(c['up'][2])))):.2f}" for c in clouds])
     Console().print(table)
     radii = ", ".join(f"{k} {v:.3f}" for k, v in report["radii"].items())
     reference = f"  (reference cloud: {report['reference']})" if target is not None else ""  # one cloud: no pair
     units = f"  units {report['units']}" if report["units"] else ""
+    if target is not None and report.get("up_disagreement_deg") is not None:
+        reference += f"  up directions {report['up_disagreement_deg']:.2f} deg apart"
     Console().print(f"voxel {report['voxel_size']:.4f}  radii {radii}  mode {report['mode']}{reference}  "
                     f"median point spacing {report['spacing']:.4g}{units}")
     err = Console(stderr=True)

@@ -51,8 +51,12 @@ def register_command(
     from ...config import load_config
     from ...api import register as register_api
 
+    from ..progress import stage_spinner
+
     cfg = load_config(preset, config_file, units=units)
-    result = register_api(source, target, config=cfg, seed=seed, weights=weights, device=device, refine=refine)
+    with stage_spinner(enabled=not json_output, label="bufferx register") as progress:  # a terminal only
+        result = register_api(source, target, config=cfg, seed=seed, weights=weights, device=device, refine=refine,
+                              progress=progress)
     written = write_together(_writers(source, target, result, outputs))
     for path in written:
         sys.stderr.write(f"wrote {path}\n")  # plain write: a path is not rich markup

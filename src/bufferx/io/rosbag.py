@@ -4,10 +4,8 @@ Needs the ``rosbags`` package (``pip install 'bufferx[ros]'``). ``bag_scans(path
 lists the messages on a topic (every N-th one), ``read_bag_scan(path, topic, index)`` decodes one:
 its x, y, z fields as (K, 3) float64 (FLOAT32 or FLOAT64, either byte order; NaN rows are left for
 the input stage to drop). A scan is named ``BAG:TOPIC@INDEX`` (INDEX counts the topic's messages
-from 0), the spec ``bufferx register`` will accept later.
-
-Lives in tools/align/ because src/bufferx/io/ was not a package yet when it was written; it belongs
-in bufferx.io.rosbag once it is.
+from 0), the spec ``bufferx register`` will accept later. Used by ``bufferx align``
+(tools/align/scans.py); not one of ``read_points``' extensions, since a bag holds many clouds.
 """
 from __future__ import annotations
 
@@ -16,7 +14,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ...errors import InputFileError, PointCloudError, require
+from ..errors import InputFileError, PointCloudError, require
 
 __all__ = ["BAG_SUFFIXES", "bag_scans", "is_bag", "pointcloud2_to_xyz", "read_bag_scan", "scan_name"]
 
