@@ -251,14 +251,12 @@ def run_false_edge(set_name, names, scans, truth, args) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     for f in ("settings.json", "edges.csv"):
         shutil.copy(source_dir / f, folder / f)
-    rows = {(r["source"], r["target"]): r for r in _edge_rows(source_dir)}
     rng = np.random.default_rng(args.seed + 99)
     s, t = len(names) - 1, 0  # the last scan onto the first, with confidence 0.99
     wrong = make_transform(random_rotation(rng), rng.normal(0, 0.3 * diagonal_of(scans, truth), 3))
     result = align(scans, names=names, out=folder, preset=args.preset, seed=args.seed, write_map=False,
                    write_html=False, extra_edges=[(s, t, wrong, 0.99)])
     given = [e for e in result.edges if e.origin == "given"][0]
-    del rows
     return {"method": "bufferx align + a false edge", "false_edge": [names[s], names[t]], "false_edge_used": given.used,
             "false_edge_reason": given.reason, "registrations": result.registrations,
             "align": score(set_name, names, scans, truth, result.poses)}

@@ -300,13 +300,27 @@ def test_ray_local_cluster_gives_the_poses_of_one_worker(small_real_run):
     assert on_ray.registrations["ran"] == 3 and on_ray.feature_cache["processes"] >= 1
 
 
-def test_a_triangle_that_cannot_tell_which_edge_is_wrong_attaches_nothing(scan_set):
-    """Scan 3 hangs on two edges that disagree and no other triangle decides: unaligned, not guessed by confidence."""
+def _disputed_scan_3(scan_set, wrong_confidence, right_confidence):
+    """Scans 0-2 consistent; scan 3 hangs on a wrong 3 -> 0 and a right 3 -> 2 edge (one triangle, 2 -> 0 cleared)."""
     gt = scan_set.relative_poses(0)
     edges = [Edge(i, j, invert_transform(gt[j]) @ gt[i], 0.9) for i in range(3) for j in range(i)]
     wrong = make_transform(random_rotation(np.random.default_rng(4)), np.array([0.05, 0.0, 0.0])) @ gt[3]
-    edges += [Edge(3, 0, wrong, 0.95), Edge(3, 2, invert_transform(gt[2]) @ gt[3], 0.8)]
-    solution = solve_graph(4, edges, 0, GraphSettings().resolved(_diag(scan_set)))
+    edges += [Edge(3, 0, wrong, wrong_confidence), Edge(3, 2, invert_transform(gt[2]) @ gt[3], right_confidence)]
+    return gt, solve_graph(4, edges, 0, GraphSettings().resolved(_diag(scan_set)))
+
+
+def test_a_triangle_that_cannot_tell_which_edge_is_wrong_attaches_nothing(scan_set):
+    """Confidences 0.95 (wrong) and 0.8 (right) do not decide: scan 3 is unaligned, not guessed."""
+    _, solution = _disputed_scan_3(scan_set, 0.95, 0.8)
     assert solution.unaligned == [3]
-    assert all("neither is used" in e.reason for e in solution.edges if e.source == 3)
+    assert all("none of them is used" in e.reason for e in solution.edges if e.source == 3)
     assert sum(e.used for e in solution.edges) == 3
+
+
+def test_equally_blamed_edges_the_clearly_less_confident_one_goes_alone(scan_set):
+    """The wrong edge 35 times likelier the wrong one (confidence 0.35 against 0.95): it alone goes."""
+    gt, solution = _disputed_scan_3(scan_set, 0.35, 0.95)
+    assert not solution.unaligned
+    assert [e.used for e in solution.edges[-2:]] == [False, True]
+    rte, rre = transform_errors(solution.poses[3], gt[3])
+    assert rre < 0.5 and rte < 1e-3

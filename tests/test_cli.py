@@ -201,3 +201,24 @@ def test_register_many_counts_one_good_and_one_bad_pair(tmp_path, capsys, monkey
     summary = stdout.splitlines()[0]
     assert summary.startswith("2 pairs: 1 registered (1 successful), 1 error"), summary
     assert "this run: 2 run, 0 already in" in summary
+
+
+def test_a_header_ordered_csv_reads_its_xyz_columns_through_the_cli(tmp_path, capsys):
+    # issue 16: "r,g,b,x,y,z" used to be read with the colours as coordinates
+    xyz = np.column_stack([np.random.default_rng(1).uniform(0, 4, (400, 2)), np.zeros(400)]) + [0, 0, 0.5]
+    xyz[:, 2] += 0.05 * np.sin(xyz[:, 0] * 3)  # a gently curved floor, not a plane
+    colours = np.random.default_rng(2).integers(0, 256, (400, 3))
+    csv_path = tmp_path / "coloured.csv"
+    np.savetxt(csv_path, np.column_stack([colours, xyz]), delimiter=",", header="r,g,b,x,y,z", comments="",
+               fmt=["%d", "%d", "%d", "%.6f", "%.6f", "%.6f"])
+    npy_path = tmp_path / "plain.npy"
+    np.save(npy_path, xyz)
+    reports = []
+    for path in (csv_path, npy_path):
+        code, out, _ = _main(capsys, "inspect", str(path), "--json")
+        assert code == 0
+        reports.append(json.loads(out))
+    from_csv, from_npy = (r["clouds"]["source"] for r in reports)
+    assert from_csv["points"] == from_npy["points"] == 400
+    assert from_csv["sphericity"] == pytest.approx(from_npy["sphericity"], rel=1e-6)
+    assert reports[0]["voxel_size"] == pytest.approx(reports[1]["voxel_size"], rel=1e-6)

@@ -11,10 +11,14 @@ The order of judgement, each step saying why an edge was dropped (``Edge.reason`
 2. ``cycle_check``: for every triangle of used edges the composed transform is compared with the
    identity. A triangle off by more than ``rotation_tol_deg`` / ``translation_tol`` is inconsistent;
    the edge that is in more inconsistent than consistent triangles (the worst one first) is rejected
-   and the triangles are counted again; when another edge of its inconsistent triangle is as much to
-   blame, the triangles cannot tell which one is wrong and both are rejected (never a guess by
-   confidence: a scan they alone attach is reported unaligned). An inconsistent triangle
-   whose edges are all explained by as many consistent triangles is left to the robust kernel.
+   and the triangles are counted again. When other edges of its inconsistent triangle are as much to
+   blame while the triangle's remaining edge is cleared by consistent triangles, the least confident
+   one alone is rejected if the calibrated confidences make it at least ``tie_odds`` (10) times
+   likelier the wrong one (odds ratio); otherwise the triangles cannot tell which one is wrong and all
+   of them are rejected (a scan they alone attach is reported unaligned). A triangle no other triangle
+   informs (all three edges equally blamed) loses its least confident edge.
+   An inconsistent triangle whose edges are all explained by as many consistent triangles is left to
+   the robust kernel.
 3. ``optimise``: the poses minimising the robust (Cauchy) cost of all used edges, with gtsam
    (``bufferx[align]``) or a small SciPy fallback (``scipy.optimize.least_squares``, loss "cauchy").
    An edge whose residual at the optimum exceeds the tolerances is rejected and the graph solved
@@ -76,6 +80,7 @@ class GraphSettings:
     sigma_translation: float | None = None  # None: translation_tol / 6
     robust_kernel: str = "cauchy"
     kernel_width: float = 3.0  # in sigmas
+    tie_odds: float = 10.0  # cycle check: equally blamed edges, the least confident alone goes at this odds ratio
     backend: str = "auto"  # "auto" (gtsam if installed), "gtsam", "scipy"
 
     def resolved(self, diagonal: float) -> "GraphSettings":
@@ -183,6 +188,22 @@ def _triangles(edges: Sequence[Edge], settings: GraphSettings):
     return out
 
 
+def _odds(confidence: float) -> float:
+    c = min(max(float(confidence), 1e-6), 1.0 - 1e-6)
+    return c / (1.0 - c)
+
+
+def _clearly_least_confident(tied: set[int], edges: Sequence[Edge], tie_odds: float) -> set[int]:
+    """Of edges equally blamed, the least confident alone when it is ``tie_odds`` times likelier the wrong one
+    (calibrated confidences: P(a wrong, b right) / P(b wrong, a right) = odds(b) / odds(a)), else all."""
+    if len(tied) < 2:
+        return tied
+    order = sorted(tied, key=lambda k: edges[k].confidence)
+    if _odds(edges[order[1]].confidence) >= tie_odds * _odds(edges[order[0]].confidence):
+        return {order[0]}
+    return tied
+
+
 def cycle_check(edges: Sequence[Edge], settings: GraphSettings) -> tuple[list[Edge], dict[str, int]]:
     """Reject edges that inconsistent triangles blame (module docstring, step 2); -> (edges, counts)."""
     edges = list(edges)
@@ -205,15 +226,20 @@ def cycle_check(edges: Sequence[Edge], settings: GraphSettings) -> tuple[list[Ed
                         edges[k] = replace(edges[k], reason="used (in an inconsistent triangle: left to the robust kernel)")
             break
         blame = bad_count[worst] - good_count.get(worst, 0)
-        # an edge of the worst one's inconsistent triangles blamed as much: the triangles cannot tell which
-        # of them is wrong, so none of them is trusted (a scan they alone attach is then reported unaligned)
+        # edges of the worst one's inconsistent triangles blamed as much. When another edge of such a triangle
+        # is cleared by consistent triangles, the fault is pinned to the tied ones: the least confident goes
+        # alone only when the confidences clearly say so, else all of them go. A triangle no other triangle
+        # informs (all three tied) loses its least confident edge, the residual check still watching the rest.
         tied = {k for ids, ok, _, _ in bad if worst in ids for k in ids
                 if bad_count.get(k, 0) - good_count.get(k, 0) == blame}
+        pinned = any(worst in ids and any(k not in tied for k in ids) for ids, _, _, _ in bad)
+        tied = _clearly_least_confident(tied, edges, settings.tie_odds) if pinned else {min(
+            tied, key=lambda k: edges[k].confidence)}
         for k in sorted(tied):
             e = edges[k]
-            why = (f"cycle check: in {bad_count[k]} inconsistent triangle(s), {good_count.get(k, 0)} consistent"
-                   + ("; as much to blame as another edge of the triangle, so neither is used" if len(tied) > 1
-                      else ""))
+            why = f"cycle check: in {bad_count[k]} inconsistent triangle(s), {good_count.get(k, 0)} consistent"
+            if len(tied) > 1:
+                why += "; as much to blame as another edge of the triangle and not clearly less confident: none of them is used"
             edges[k] = replace(e, used=False, reason=why)
             rejected += 1
     tris = _triangles(edges, settings)
