@@ -324,3 +324,21 @@ def test_equally_blamed_edges_the_clearly_less_confident_one_goes_alone(scan_set
     assert [e.used for e in solution.edges[-2:]] == [False, True]
     rte, rre = transform_errors(solution.poses[3], gt[3])
     assert rre < 0.5 and rte < 1e-3
+
+
+@pytest.mark.parametrize("version", ["ros1", "mcap"])
+def test_a_bag_message_is_a_cloud_for_every_command(scan_set, tmp_path, version, capsys):
+    from bufferx.io import read_points, write_points
+    from bufferx.tools.cli import main
+
+    bag = tmp_path / ("scans.bag" if version == "ros1" else "scans_bag")
+    _write_bag(bag, scan_set.scans, version)
+    name = f"{bag}:/points@2"
+    np.testing.assert_array_equal(read_points(name), scan_set.scans[2])
+    reports = []
+    for cloud in (name, str(write_points(tmp_path / "scan_2.npy", scan_set.scans[2]))):
+        assert main(["inspect", cloud, "--json"]) == 0
+        reports.append(json.loads(capsys.readouterr().out))
+    assert reports[0]["voxel_size"] == reports[1]["voxel_size"] and reports[0]["mode"] == reports[1]["mode"]
+    assert main(["inspect", f"{bag}:/points@99"]) == 2
+    assert "has no message 99" in capsys.readouterr().err

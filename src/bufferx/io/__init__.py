@@ -78,8 +78,14 @@ def read_points(path: str | os.PathLike, *, bin_columns: int = KITTI_BIN_COLUMNS
 
     The format follows the extension, case-insensitively: see ``READ_EXTENSIONS``.
     ``bin_columns``: float32 values per point of a .bin file (4: KITTI x, y, z, reflectance;
-    3: x, y, z). Raises ``InputFileError`` naming the file and the problem.
+    3: x, y, z). ``BAG:TOPIC@INDEX`` reads message INDEX (from 0) of a PointCloud2 topic of a ROS bag
+    (``bufferx[ros]``, see ``io/rosbag.py``). Raises ``InputFileError`` naming the file and the problem.
     """
+    from .rosbag import parse_scan_name, read_bag_scan  # rosbags itself is imported only to read a bag
+
+    bag_message = parse_scan_name(str(path))
+    if bag_message is not None:
+        return np.ascontiguousarray(read_bag_scan(*bag_message), dtype=np.float64)
     path = Path(path)
     check_readable_file(path, "point-cloud file")
     suffix = path.suffix.lower()

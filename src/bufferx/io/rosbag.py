@@ -4,11 +4,12 @@ Needs the ``rosbags`` package (``pip install 'bufferx[ros]'``). ``bag_scans(path
 lists the messages on a topic (every N-th one), ``read_bag_scan(path, topic, index)`` decodes one:
 its x, y, z fields as (K, 3) float64 (FLOAT32 or FLOAT64, either byte order; NaN rows are left for
 the input stage to drop). A scan is named ``BAG:TOPIC@INDEX`` (INDEX counts the topic's messages
-from 0), the spec ``bufferx register`` will accept later. Used by ``bufferx align``
+from 0), the spec every reader accepts (``bufferx.io.read_points``, so ``bufferx register BAG:/points@3 ...``). Used by ``bufferx align``
 (tools/align/scans.py); not one of ``read_points``' extensions, since a bag holds many clouds.
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Iterator
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from ..errors import InputFileError, PointCloudError, require
 
-__all__ = ["BAG_SUFFIXES", "bag_scans", "is_bag", "pointcloud2_to_xyz", "read_bag_scan", "scan_name"]
+__all__ = ["BAG_SUFFIXES", "bag_scans", "is_bag", "parse_scan_name", "pointcloud2_to_xyz", "read_bag_scan", "scan_name"]
 
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 _POINTCLOUD2 = ("sensor_msgs/msg/PointCloud2", "sensor_msgs/PointCloud2")
@@ -31,6 +32,18 @@ def is_bag(path: str | Path) -> bool:
 
 def scan_name(path: str | Path, topic: str, index: int) -> str:
     return f"{path}:{topic}@{index}"
+
+
+# BAG:TOPIC@INDEX with a ROS topic (starts with "/") and a message index; the bag part is checked by is_bag
+_SCAN_NAME = re.compile(r"^(?P<bag>.+?):(?P<topic>/[^@]*)@(?P<index>\d+)$")
+
+
+def parse_scan_name(text: str) -> tuple[Path, str, int] | None:
+    """``"run.bag:/points@3"`` -> (Path("run.bag"), "/points", 3); None when ``text`` names no bag message."""
+    match = _SCAN_NAME.match(str(text))
+    if match is None or not is_bag(match["bag"]):
+        return None
+    return Path(match["bag"]), match["topic"], int(match["index"])
 
 
 def _bag_dir(path: Path) -> Path:
