@@ -14,7 +14,8 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from .graph import Edge
-from .outputs import edge_row, parse_matrix, read_edges_csv, write_edges_csv
+from ...io import parse_transform_text
+from .outputs import edge_row, read_edges_csv, write_edges_csv
 
 __all__ = ["EdgeRows", "final_rows", "given_edges"]
 
@@ -65,7 +66,7 @@ def _edge_from_row(row: dict, s: int, t: int, where: str) -> Edge:
     if row.get("status") != "ok":
         return Edge(s, t, np.full((4, 4), np.nan), 0.0, success=False, used=False,
                     reason=f"error: {row.get('error', '')}", origin=row.get("origin") or "registered")
-    T = parse_matrix(row.get("T_target_source", ""), where)
+    T = parse_transform_text(row.get("T_target_source", ""), where)
     return Edge(s, t, T, float(row.get("confidence") or 0.0), success=row.get("success") == "1",
                 origin=row.get("origin") or "registered", reason=row.get("reason", ""))
 

@@ -13,20 +13,20 @@
 from __future__ import annotations
 
 import base64
-import csv
 import html
-import io as _stringio
 import json
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from ...errors import InputFileError
+from ...datasets.results_csv import ResultsCsv
+from ...io import atomic_write, parse_transform_text
+from ...io.common import check_readable_file
 from .graph import Edge
 
 __all__ = ["EDGE_COLUMNS", "read_edges_csv", "write_edges_csv", "write_poses_csv", "read_poses_csv", "write_kitti",
-           "write_tum", "write_map_ply", "read_map_ply", "viewer_page", "format_matrix", "parse_matrix"]
+           "write_tum", "write_map_ply", "read_map_ply", "viewer_page", "format_matrix"]
 
 EDGE_COLUMNS = ("source", "target", "T_target_source", "confidence", "used", "reason",
                 "status", "success", "num_inliers", "seconds", "origin", "error")
@@ -36,40 +36,10 @@ def format_matrix(T: np.ndarray) -> str:
     return " ".join(repr(float(v)) for v in np.asarray(T, dtype=np.float64).ravel())
 
 
-def parse_matrix(text: str, where: str) -> np.ndarray | None:
-    if not (text or "").strip():
-        return None
-    try:
-        values = [float(v) for v in text.split()]
-    except ValueError:
-        raise InputFileError(f"{where}: the transform is not numeric") from None
-    if len(values) != 16:
-        raise InputFileError(f"{where}: the transform holds {len(values)} numbers, expected 16 (row-major 4x4)")
-    return np.array(values).reshape(4, 4)
-
-
-def _write_csv(path: Path, columns: Sequence[str], rows: Sequence[dict[str, str]]) -> None:
-    from ...io import atomic_write
-
-    buffer = _stringio.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write(path, buffer.getvalue())
-
-
-def _read_csv(path: Path, required: Sequence[str]) -> list[dict[str, str]]:
-    try:
-        with path.open(newline="", encoding="utf-8") as handle:
-            reader = csv.DictReader(handle)
-            rows = list(reader)
-            columns = reader.fieldnames or []
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise InputFileError(f"{path}: cannot read it: {exc}") from None
-    if any(c not in columns for c in required):
-        raise InputFileError(f"{path}: not a bufferx align file (columns {columns}, expected {list(required)}); "
-                             "choose another --out")
-    return rows
+# Both files are results CSVs (bufferx.datasets.results_csv): one reader / writer for every such file.
+EDGES_CSV = ResultsCsv("bufferx align edges file", EDGE_COLUMNS, key=("source", "target"),
+                       required=("source", "target", "T_target_source", "status"))
+POSES_CSV = ResultsCsv("bufferx align poses file", ("scan", "T_world_scan"), key=("scan",))
 
 
 # --------------------------------------------------------------------------- #
@@ -85,36 +55,32 @@ def edge_row(edge: Edge, names: Sequence[str], extra: dict[str, str] | None = No
 
 
 def write_edges_csv(path: Path, rows: Sequence[dict[str, str]]) -> None:
-    _write_csv(path, EDGE_COLUMNS, rows)
+    EDGES_CSV.write(path, rows)
 
 
 def read_edges_csv(path: Path) -> list[dict[str, str]]:
     """Rows of an existing edges.csv ([] when there is none); refuses a file that is not one."""
-    return _read_csv(path, ("source", "target", "T_target_source", "status")) if path.exists() else []
+    return EDGES_CSV.read(path)
 
 
 def write_poses_csv(path: Path, names: Sequence[str], poses: dict[int, np.ndarray]) -> None:
-    rows = [{"scan": names[i], "T_world_scan": format_matrix(poses[i])} for i in sorted(poses)]
-    _write_csv(path, ("scan", "T_world_scan"), rows)
+    POSES_CSV.write(path, [{"scan": names[i], "T_world_scan": format_matrix(poses[i])} for i in sorted(poses)])
 
 
 def read_poses_csv(path: str | Path) -> dict[str, np.ndarray]:
     """{scan name: T_world_scan (4, 4)} of a poses.csv (align's output, or a scan set's ground truth)."""
     path = Path(path)
-    return {row["scan"]: parse_matrix(row["T_world_scan"], f"{path}: scan {row['scan']}")
-            for row in _read_csv(path, ("scan", "T_world_scan"))}
+    check_readable_file(path, "poses file")  # a missing ground truth is an error, not an empty set
+    return {row["scan"]: parse_transform_text(row["T_world_scan"], f"{path}: scan {row['scan']}")
+            for row in POSES_CSV.read(path)}
 
 
 def write_kitti(path: Path, poses: dict[int, np.ndarray]) -> None:
-    from ...io import atomic_write
-
     atomic_write(path, "".join(" ".join(f"{v:.9e}" for v in poses[i][:3].ravel()) + "\n" for i in sorted(poses)))
 
 
 def write_tum(path: Path, poses: dict[int, np.ndarray], stamps: dict[int, float]) -> None:
     from scipy.spatial.transform import Rotation
-
-    from ...io import atomic_write
 
     lines = []
     for i in sorted(poses):
@@ -139,8 +105,6 @@ def voxel_first(points: np.ndarray, labels: np.ndarray, voxel: float) -> tuple[n
 
 def write_map_ply(path: Path, points: np.ndarray, scan_index: np.ndarray) -> None:
     """Binary little-endian PLY: float x, y, z and int scan per vertex."""
-    from ...io import atomic_write
-
     records = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("scan", "<i4")])
     for k, axis in enumerate("xyz"):
         records[axis] = points[:, k]
