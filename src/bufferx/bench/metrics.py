@@ -17,6 +17,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from ..datasets.thresholds import is_success  # noqa: F401  (the one success rule, re-exported for the harness)
 from ..geometry import invert_transform, transform_errors
 
 __all__ = [
@@ -33,11 +34,6 @@ RMSE_RECALL_THRESHOLD = 0.2  # metres; compared as p <= 0.2 ** 2
 def registration_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     """(RTE in cloud units, RRE in degrees) of an estimate (4, 4) against the ground truth (4, 4)."""
     return transform_errors(np.asarray(T_est, dtype=np.float64), np.asarray(T_gt, dtype=np.float64))
-
-
-def is_success(rte: float, rre: float, thresholds: tuple[float, float]) -> bool:
-    """RTE < tau_t and RRE < tau_r (strict, as the protocol writes it)."""
-    return bool(rte < thresholds[0] and rre < thresholds[1])
 
 
 def _quaternion_wxyz(R: np.ndarray) -> np.ndarray:

@@ -12,6 +12,11 @@ from __future__ import annotations
 
 from ..errors import InputFileError
 
+def is_success(rte: float, rre: float, thresholds: tuple[float, float]) -> bool:
+    """RTE < tau_t and RRE < tau_r (strict, as the protocol writes it)."""
+    return bool(rte < thresholds[0] and rre < thresholds[1])
+
+
 # (RTE metres, RRE degrees) per protocol family.
 THRESHOLDS: dict[str, tuple[float, float]] = {
     "rgbd": (0.3, 15.0),

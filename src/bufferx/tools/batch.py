@@ -29,6 +29,7 @@ import numpy as np
 
 from ..config import BufferXConfig, resolve_config
 from ..datasets import PairRow, ResultsCsv, read_pairs_csv
+from ..datasets.thresholds import is_success
 from ..errors import BufferXError, ConfigError
 from ..geometry import transform_errors
 from ..io import read_points
@@ -238,7 +239,7 @@ def _run_one(pipeline: Any, pair: BatchPair, clouds: CloudCache, seed: int) -> d
         rte, rre = transform_errors(T, pair.T_target_source_gt)
         row.update(rte=f"{rte:.6g}", rre_deg=f"{rre:.4f}")
         if pair.thresholds is not None:
-            row["gt_success"] = "1" if (rte < pair.thresholds[0] and rre < pair.thresholds[1]) else "0"
+            row["gt_success"] = "1" if is_success(rte, rre, pair.thresholds) else "0"
     return row
 
 
