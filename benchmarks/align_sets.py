@@ -4,6 +4,8 @@ Open3D's multiway registration (pose graph + ``global_optimization``) fed by FPF
     python benchmarks/align_sets.py --set bunny --method bufferx      [--preset lite] [--out runs/align_sets]
     python benchmarks/align_sets.py --set bunny --method o3d-multiway
     python benchmarks/align_sets.py --set bunny --method false-edge   (after --method bufferx: its edges.csv)
+    python benchmarks/align_sets.py --set kitti07 --method regraph    (after --method bufferx: its edges.csv
+                                                                       through the current graph code)
     python benchmarks/align_sets.py --report                          (the tables of BENCHMARKS.md)
 
 One set and one method per process (the machine is shared): each writes ``OUT/SET/METHOD.json``; bufferx
@@ -18,6 +20,10 @@ Sets (../shared/data/clouds):
   Thresholds (objects): 15 deg and 5 % of the object's bounding-box diagonal.
 * ``redkitchen``: the 3DMatch 7-scenes-redkitchen fragments with pairs.csv ground truth: cloud_bin_0, 1
   and 4 (rows 1 -> 0, 4 -> 0, 4 -> 1). Thresholds (RGB-D): 0.3 m, 15 deg.
+* ``redkitchen6``: fragments 0, 1, 4 (as above), 6 (geotr_demo, 2.5 cm voxelised), 21 and 34 (predator, the
+  OverlapPredator demo pair). ../shared has no ground truth for 6, 21, 34: it comes from the benchmark's
+  3DMatch and 3DLoMatch gt.log of 7-scenes-redkitchen (put in runs/redkitchen6/gt/, see ``redkitchen6_set``),
+  chained from fragment 0 (0-1, 0-4, 0-6 3DMatch; 0-34 3DLoMatch; 6-21 3DMatch). Thresholds (RGB-D).
 * ``kitti07``: the 5 KITTI 07 frames of gtsam_points_kitti07 (frames 10, 25, 41, 56, 71). Reference poses:
   data/kitti_07_dump/graph.txt of the gtsam_points repository (koide3/gtsam_points, the poses its tests
   use; ``v_i tx ty tz qx qy qz qw``), checked here by the overlap they give. Thresholds (LiDAR): 2 m, 5 deg.
@@ -45,11 +51,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 CLOUDS = DATA / "clouds"
-SETS = ("bunny", "redkitchen", "kitti07")
-METHODS = ("bufferx", "o3d-multiway", "false-edge")
+SETS = ("bunny", "redkitchen", "kitti07", "redkitchen6")
+METHODS = ("bufferx", "o3d-multiway", "false-edge", "regraph")
 # (rotation deg, translation in metres or, objects, as a share of the diagonal)
-THRESHOLDS = {"bunny": (15.0, None, 0.05), "redkitchen": (15.0, 0.3, None), "kitti07": (5.0, 2.0, None)}
-DOMAIN = {"bunny": "object_scan", "redkitchen": "indoor_rgbd_3dmatch", "kitti07": "kitti"}
+THRESHOLDS = {"bunny": (15.0, None, 0.05), "redkitchen": (15.0, 0.3, None), "kitti07": (5.0, 2.0, None),
+              "redkitchen6": (15.0, 0.3, None)}
+DOMAIN = {"bunny": "object_scan", "redkitchen": "indoor_rgbd_3dmatch", "kitti07": "kitti",
+          "redkitchen6": "indoor_rgbd_3dmatch"}
 # koide3/gtsam_points data/kitti_07_dump/graph.txt: v_i tx ty tz qx qy qz qw (T_world_frame)
 KITTI07_GRAPH = """\
 v0 1.24762 0.168291 0.0144288 0.000325552 -0.00262572 0.0660858 0.99781
@@ -115,7 +123,54 @@ def kitti07_set(seed: int):
     return [f.stem for f in files], [read_points(f) for f in files], truth
 
 
-LOADERS = {"bunny": bunny_set, "redkitchen": redkitchen_set, "kitti07": kitti07_set}
+REDKITCHEN6 = {0: "teaser_fpfh/cloud_bin_0.ply", 1: "smoothnet_demo/cloud_bin_1.ply", 4: "teaser_fpfh/cloud_bin_4.ply",
+               6: "geotr_demo/src_cloud_bin_6.ply", 21: "predator/cloud_bin_21.ply", 34: "predator/cloud_bin_34.ply"}
+# where --gt-log looks by default: the 3DMatch and 3DLoMatch gt.log of 7-scenes-redkitchen (not in ../shared)
+GT_LOG_DIR = ROOT / "runs" / "redkitchen6" / "gt"
+
+
+def read_gt_log(path: Path) -> dict[tuple[int, int], np.ndarray]:
+    """3DMatch gt.log: "i j n" then 4 rows of T_i_j (maps fragment j into fragment i's frame; its 0 1 entry is
+    pairs.csv's rgbd_3dm_redkitchen_1_to_0)."""
+    lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
+    out = {}
+    for k in range(0, len(lines) - 4, 5):
+        i, j = int(lines[k][0]), int(lines[k][1])
+        T = np.array([[float(v) for v in row] for row in lines[k + 1: k + 5]])
+        U, _, Vt = np.linalg.svd(T[:3, :3])  # the files' rotations are orthonormal to ~1e-5 only: 0.3-2 deg of
+        T[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt  # arccos noise in the RRE, so project
+        out[(i, j)] = T
+    return out
+
+
+def redkitchen6_set(seed: int):
+    """Fragments 0, 1, 4, 6, 21, 34 of 7-scenes-redkitchen; ground truth chained from 0 over the 3DMatch and
+    3DLoMatch gt.log (GT_LOG_DIR/3DMatch_gt.log, 3DLoMatch_gt.log: the files of the benchmark, e.g. as copied in
+    OverlapPredator's configs/benchmarks/*/7-scenes-redkitchen/)."""
+    from bufferx.io import read_points
+
+    logs = {}
+    for name in ("3DMatch_gt.log", "3DLoMatch_gt.log"):
+        if (GT_LOG_DIR / name).exists():
+            logs.update(read_gt_log(GT_LOG_DIR / name))
+    ids = list(REDKITCHEN6)
+    poses = {0: np.eye(4)}  # T_0_fragment, breadth-first over the gt.log pairs among these fragments
+    while True:
+        grown = False
+        for (i, j), T in logs.items():
+            if i in ids and j in ids and (i in poses) != (j in poses):
+                if i in poses:
+                    poses[j] = poses[i] @ T
+                else:
+                    poses[i] = poses[j] @ np.linalg.inv(T)
+                grown = True
+        if not grown:
+            break
+    truth = [poses.get(i) for i in ids]
+    return [f"cloud_bin_{i}" for i in ids], [read_points(CLOUDS / REDKITCHEN6[i]) for i in ids], truth
+
+
+LOADERS = {"bunny": bunny_set, "redkitchen": redkitchen_set, "kitti07": kitti07_set, "redkitchen6": redkitchen6_set}
 
 
 def gt_overlap(scans, truth, voxel: float) -> list[float]:
@@ -325,7 +380,39 @@ class _Link:
         self.source, self.target, self.T_target_source = source, target, T
 
 
-RUNNERS = {"bufferx": run_bufferx, "o3d-multiway": run_o3d, "false-edge": run_false_edge}
+def run_regraph(set_name, names, scans, truth, args) -> dict:
+    """The bufferx run's registrations (``OUT/SET/align/edges.csv``) through the current graph code, with the
+    map tie breaker (``tools/align/verify.py``) as ``bufferx align`` uses it: registers nothing, so it needs
+    no settings fingerprint of the tree that registered them."""
+    from bufferx.tools.align.graph import Edge, GraphSettings, solve_graph
+    from bufferx.tools.align.verify import MapTieBreaker
+
+    folder = Path(args.out) / set_name / "align"
+    settings = json.loads((folder / "settings.json").read_text())
+    edges = []
+    for row in _edge_rows(folder):
+        T = row["T_target_source"]
+        T = np.array([float(v) for v in T.split()]).reshape(4, 4) if isinstance(T, str) else np.asarray(T)
+        edges.append(Edge(names.index(row["source"]), names.index(row["target"]), T, float(row["confidence"]),
+                          success=str(row.get("success", "1")) in ("1", "True", "true")))
+    gsettings = GraphSettings().resolved(settings["median_diagonal"])
+    breaker = MapTieBreaker(len(scans), lambda i: scans[i], gsettings, settings["voxel_size"])
+    start = time.perf_counter()
+    solution = solve_graph(len(scans), edges, 0, gsettings, breaker)
+    seconds = time.perf_counter() - start
+    return {"method": "bufferx align (graph again on the saved registrations)", "graph_seconds": round(seconds, 1),
+            "edges": len(solution.edges), "edges_used": sum(e.used for e in solution.edges),
+            "rejected": [(names[e.source], names[e.target], e.reason) for e in solution.edges if not e.used],
+            "kept_by_map": [(names[e.source], names[e.target], e.reason) for e in solution.edges
+                            if "tie broken by the map" in e.reason],
+            "tie_decisions": [{**d, "kept": [names[i] for i in d["kept"]] if d["kept"] else None}
+                              for d in breaker.decisions],
+            "unaligned": [names[i] for i in solution.unaligned], "triangles": solution.triangles,
+            "align": score(set_name, names, scans, truth, solution.poses),
+            "poses": {names[i]: T.tolist() for i, T in solution.poses.items()}}
+
+
+RUNNERS = {"bufferx": run_bufferx, "o3d-multiway": run_o3d, "false-edge": run_false_edge, "regraph": run_regraph}
 
 
 # --------------------------------------------------------------------------- the report

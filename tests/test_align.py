@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -130,6 +131,7 @@ def test_outputs_exist_parse_and_resume_redoes_nothing(scan_set, tmp_path):
     assert len(points) > 1000 and set(scan.tolist()) == {0, 1, 2, 3}
     page = (out / "align.html").read_text()
     assert page.count('type="checkbox"') == 0 and "scan_003" in page  # toggles are built by the page script
+    assert "freeArea()" in page and page.count('type="application/octet-stream"') == 4  # the viewer's page, N clouds
     summary = json.loads((out / "summary.json").read_text())
     assert summary["aligned"] == 4 and summary["registrations"]["ran"] == 6
     assert len((tmp_path / "k.txt").read_text().splitlines()) == 4
@@ -315,6 +317,31 @@ def test_a_triangle_that_cannot_tell_which_edge_is_wrong_attaches_nothing(scan_s
     assert solution.unaligned == [3]
     assert all("none of them is used" in e.reason for e in solution.edges if e.source == 3)
     assert sum(e.used for e in solution.edges) == 3
+
+
+def test_the_map_breaks_a_tie_between_edges_that_attach_one_scan(scan_set):
+    """The same undecided triangle, with the scans at hand (verify.MapTieBreaker): the right 3 -> 2 fits the
+    other scans, the wrong 3 -> 0 does not, so 3 -> 2 is kept (GICP-polished) and scan 3 is aligned."""
+    from bufferx.tools.align.verify import MapTieBreaker
+
+    gt = scan_set.relative_poses(0)
+    edges = [Edge(i, j, invert_transform(gt[j]) @ gt[i], 0.9) for i in range(3) for j in range(i)]
+    wrong = make_transform(random_rotation(np.random.default_rng(4)), np.array([0.05, 0.0, 0.0])) @ gt[3]
+    edges += [Edge(3, 0, wrong, 0.95), Edge(3, 2, invert_transform(gt[2]) @ gt[3], 0.8)]
+    settings = GraphSettings().resolved(_diag(scan_set))
+    from scipy.spatial import cKDTree
+
+    spacing = float(np.median(cKDTree(scan_set.scans[0]).query(scan_set.scans[0], k=2)[0][:, 1]))
+    breaker = MapTieBreaker(4, lambda i: scan_set.scans[i], settings, spacing)
+    solution = solve_graph(4, edges, 0, settings, breaker)
+    assert not solution.unaligned and solution.triangles["ties_broken_by_map"] == 1
+    assert [e.used for e in solution.edges[-2:]] == [False, True]
+    assert "tie broken by the map" in solution.edges[-1].reason
+    rte, rre = transform_errors(solution.poses[3], gt[3])
+    assert rre < 0.5 and rte < 0.01 * _diag(scan_set)
+    off_settings = replace(settings, tie_map_ratio=0.0)
+    off = solve_graph(4, edges, 0, off_settings, MapTieBreaker(4, lambda i: scan_set.scans[i], off_settings, spacing))
+    assert off.unaligned == [3]
 
 
 def test_equally_blamed_edges_the_clearly_less_confident_one_goes_alone(scan_set):

@@ -200,3 +200,56 @@ def test_chromium_page_without_points_is_blank(tmp_path):
     page = write_registration_viewer(tmp_path / "empty.html", np.zeros((0, 3)), np.zeros((0, 3)), np.eye(4))
     counts = _pixels_per_role(_screenshot(tmp_path, page))
     assert max(counts.values()) < BLANK_PIXELS, counts
+
+
+# ---------------------------------------------------------------------------
+# N clouds in one frame (bufferx align's align.html): the same page and script
+# ---------------------------------------------------------------------------
+def _three_clouds():
+    rng = np.random.default_rng(5)
+    utm = np.array([500_000.0, 5_000_000.0, 300.0])  # georeferenced: millimetres must survive
+    return [(f"scan_{k}", utm + np.array([4.0 * k, 0.0, 0.0]) + rng.uniform(-1, 1, (3000, 3))) for k in range(3)]
+
+
+def _cloud_points(meta: dict, blobs: dict[str, np.ndarray], role: str) -> np.ndarray:
+    cloud = next(c for c in meta["clouds"] if c["role"] == role)
+    affine = np.array(cloud["affine"]).reshape(3, 4)
+    return blobs[cloud["blob"]].astype(np.float64) @ affine[:, :3].T + affine[:, 3] + meta["view_offset"]
+
+
+def test_n_cloud_page_places_every_cloud_and_is_the_same_page():
+    from bufferx.tools.viewer import clouds_html, distinct_colours
+
+    clouds = _three_clouds()
+    page = clouds_html(clouds, title="three </script> scans", max_points_per_cloud=5000)
+    meta, blobs = _embedded(page)
+    assert "://" not in page and not re.search(r"<script[^>]*\ssrc=|<link\b|<img\b|@import", page)
+    assert [c["role"] for c in meta["clouds"]] == ["scan_0", "scan_1", "scan_2"] and len(blobs) == 3
+    for name, points in clouds:
+        assert np.abs(_cloud_points(meta, blobs, name) - points).max() < 1e-3
+    assert [c["rgb"] for c in meta["clouds"]] == distinct_colours(3)
+    assert len({tuple(c) for c in distinct_colours(12)}) == 12
+    assert "<b>" not in page and "three &lt;/script&gt; scans" in page
+    assert "freeArea()" in page and 'id="collapse"' in page  # the registration viewer's script and panel
+    thinned, _ = _embedded(clouds_html(clouds, max_points_per_cloud=1000))
+    assert [(c["shown"], c["total"]) for c in thinned["clouds"]] == [(1000, 3000)] * 3 and thinned["cap"] == 1000
+
+
+def _colour_pixels(rgb: np.ndarray, colour) -> int:
+    pixels = rgb.astype(np.float64)
+    brightness = pixels.sum(axis=2)
+    chroma = pixels / np.maximum(brightness, 1.0)[..., None]
+    reference = np.array(colour, dtype=np.float64) / sum(colour)
+    return int(((np.abs(chroma - reference).max(axis=2) < 0.03) & (brightness > 120)).sum())
+
+
+@needs_chromium
+def test_chromium_draws_n_clouds_and_the_fragment_picks_them(tmp_path):
+    from bufferx.tools.viewer import distinct_colours, write_clouds_viewer
+
+    page = write_clouds_viewer(tmp_path / "n.html", _three_clouds(), title="three scans")
+    colours = distinct_colours(3)
+    every = [_colour_pixels(_screenshot(tmp_path, page), c) for c in colours]
+    assert min(every) > DRAWN_PIXELS, every
+    one = [_colour_pixels(_screenshot(tmp_path, page, fragment="show=scan_1&view=top"), c) for c in colours]
+    assert one[1] > DRAWN_PIXELS and one[0] < BLANK_PIXELS and one[2] < BLANK_PIXELS, one

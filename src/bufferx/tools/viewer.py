@@ -14,6 +14,10 @@ Each cloud is stored relative to its own bounding-box centre, subtracted in floa
 before the cast to float32, so georeferenced clouds (UTM coordinates of 10^6 m)
 keep millimetres; the page shows everything in the target frame shifted by the
 target's bounding-box centre (stated on the page).
+
+``clouds_html(clouds)`` / ``write_clouds_viewer(path, clouds)``: the same page for N clouds already in one
+frame (``bufferx align``'s ``align.html``), one colour and one checkbox each, ``#show=NAME,NAME`` in the URL
+fragment. Both kinds of page are one template and one script (``_page``), so there is one HTML writer.
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ import base64
 import html
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -92,27 +96,105 @@ def viewer_html(
         ("aligned", shown_source - source_offset, affine(R, R @ source_offset + t - view_offset), len(source_points)),
         ("source", shown_source - source_offset, affine(np.eye(3), source_offset - view_offset), len(source_points)),
     ]
-    data = {
-        "title": title,
-        "cap": int(max_points_per_cloud),
-        "T_target_source": T.tolist(),
-        "view_offset": view_offset.tolist(),
-        "clouds": [
-            {"role": role, "label": _LABELS[role], "rgb": list(CLOUD_COLOURS_RGB[role]), "affine": matrix,
-             "shown": int(len(points)), "total": int(total), "blob": blob}
-            for (role, points, matrix, total), blob in zip(clouds, ("target_blob", "source_blob", "source_blob"))
-        ],
-    }
+    counts = (f"showing {len(shown_target):,} of {len(target_points):,} target and {len(shown_source):,} of "
+              f"{len(source_points):,} source points (random subsample, cap {max_points_per_cloud:,} points per cloud)")
+    matrix = "\n".join(" ".join(f"{v:.6f}".rjust(11) for v in row) for row in T)
+    details = (f"T_target_source (maps source into target):\n{matrix}\n"
+               f"view origin (target frame): {', '.join(f'{v:.3f}' for v in view_offset)}")
+    meta_clouds = [
+        {"role": role, "label": _LABELS[role], "rgb": list(CLOUD_COLOURS_RGB[role]), "affine": matrix_,
+         "shown": int(len(points)), "total": int(total), "blob": blob, "visible": role != "source"}
+        for (role, points, matrix_, total), blob in zip(clouds, ("target_blob", "source_blob", "source_blob"))
+    ]
     # The aligned source reuses the source's stored points with its own affine: the source is embedded once.
     blobs = {"target_blob": _encode(clouds[0][1]), "source_blob": _encode(clouds[2][1])}
+    return _page(title or "bufferx registration", meta_clouds, blobs, cap=max_points_per_cloud, counts=counts,
+                 details_summary="T_target_source", details=details,
+                 extra={"T_target_source": T.tolist(), "view_offset": view_offset.tolist()})
+
+
+def _page(title: str, meta_clouds: list[dict], blobs: dict[str, str], *, cap: int, counts: str,
+          details_summary: str, details: str, extra: dict | None = None) -> str:
+    """The one page template: clouds (role, label, rgb, affine into the page frame, shown, total, blob, visible),
+    their base64 blobs by id, the counts line and a folded details block (plain text)."""
+    data = {"title": title, "cap": int(cap), "counts": counts, "details": details, "clouds": meta_clouds,
+            **(extra or {})}
     # "</" inside a <script> would end it early; JSON allows the escaped form.
     meta_json = json.dumps(data).replace("</", "<\\/")
     blob_tags = "\n".join(f'<script type="application/octet-stream" id="{key}">{value}</script>'
                           for key, value in blobs.items())
-    return (_PAGE.replace("__TITLE__", html.escape(title or "bufferx registration"))
+    return (_PAGE.replace("__TITLE__", html.escape(title))
+                 .replace("__SUMMARY__", html.escape(details_summary))
                  .replace("__BLOBS__", blob_tags)
                  .replace("__META__", meta_json)
                  .replace("__SCRIPT__", _SCRIPT))
+
+
+def distinct_colours(n: int) -> list[list[int]]:
+    """n well-separated RGB colours (golden-ratio hues), the same for the same index in every page."""
+    import colorsys
+
+    return [[int(255 * c) for c in colorsys.hsv_to_rgb((k * 0.618034) % 1.0, 0.75, 0.95)] for k in range(n)]
+
+
+def clouds_html(
+    clouds: Sequence[tuple[str, Any]],
+    *,
+    title: str = "",
+    max_points_per_cloud: int = DEFAULT_MAX_POINTS_PER_CLOUD,
+    seed: int = 0,
+    frame: str = "the clouds' common frame",
+) -> str:
+    """The page for N clouds already in one frame: (name, (N, 3) points) each, one colour and one checkbox each.
+
+    Each cloud is thinned to ``max_points_per_cloud`` (uniform random, ``seed``) and stored relative to its
+    own bounding-box centre; the page shows the frame shifted by the bounding-box centre of all clouds.
+    ``frame`` names that frame on the page. The URL fragment ``#show=NAME,NAME`` starts with those shown.
+    """
+    if max_points_per_cloud < 1:
+        raise PointCloudError(f"max_points_per_cloud must be >= 1, got {max_points_per_cloud}")
+    arrays = [(str(name), _cloud_array(points, str(name))) for name, points in clouds]
+    non_empty = [p for _, p in arrays if len(p)]
+    if non_empty:
+        view_offset = (np.min([p.min(axis=0) for p in non_empty], axis=0)
+                       + np.max([p.max(axis=0) for p in non_empty], axis=0)) / 2.0
+    else:
+        view_offset = np.zeros(3)
+    rng = np.random.default_rng(seed)
+    meta_clouds, blobs = [], {}
+    for k, ((name, points), rgb) in enumerate(zip(arrays, distinct_colours(len(arrays)))):
+        shown = thin_points(points, max_points_per_cloud, rng)
+        offset = _bbox_centre(points)
+        blobs[f"b{k}"] = _encode(shown - offset)
+        affine = np.hstack([np.eye(3), (offset - view_offset)[:, None]]).ravel().tolist()
+        meta_clouds.append({"role": name, "label": f"{name} ({len(shown):,} of {len(points):,} points)", "rgb": rgb,
+                            "affine": affine, "shown": int(len(shown)), "total": int(len(points)), "blob": f"b{k}",
+                            "visible": True})
+    shown_total = sum(c["shown"] for c in meta_clouds)
+    counts = (f"{len(arrays)} clouds, showing {shown_total:,} of {sum(c['total'] for c in meta_clouds):,} points "
+              f"(random subsample, cap {max_points_per_cloud:,} points per cloud)")
+    details = f"frame: {frame}\nview origin (in it): {', '.join(f'{v:.3f}' for v in view_offset)}"
+    return _page(title or "bufferx clouds", meta_clouds, blobs, cap=max_points_per_cloud, counts=counts,
+                 details_summary="frame", details=details, extra={"view_offset": view_offset.tolist()})
+
+
+def write_clouds_viewer(
+    path: str | Path,
+    clouds: Sequence[tuple[str, Any]],
+    *,
+    title: str = "",
+    max_points_per_cloud: int = DEFAULT_MAX_POINTS_PER_CLOUD,
+    seed: int = 0,
+    frame: str = "the clouds' common frame",
+) -> Path:
+    """Write the N-cloud page (see ``clouds_html``) atomically to ``path``; returns the path."""
+    from ..io import atomic_write
+
+    page = clouds_html(clouds, title=title, max_points_per_cloud=max_points_per_cloud, seed=seed,
+                       frame=frame).encode("utf-8")
+    path = Path(path)
+    atomic_write(path, page)
+    return path
 
 
 def write_registration_viewer(
@@ -176,7 +258,7 @@ _PAGE = """<!DOCTYPE html>
     </div>
     <div class="muted">drag: orbit &middot; shift- or right-drag: pan &middot; wheel: zoom</div>
     <div class="muted" id="counts"></div>
-    <details><summary>T_target_source</summary><pre id="matrix"></pre></details>
+    <details><summary>__SUMMARY__</summary><pre id="matrix"></pre></details>
   </div>
 </div>
 __BLOBS__
@@ -219,7 +301,7 @@ const clouds = meta.clouds.map((c) => {
     const [r, g, b] = c.rgb.map((v) => Math.round(v * f));
     shades[s] = (255 << 24 | b << 16 | g << 8 | r) >>> 0;
   }
-  return { ...c, xyz, n, shades, visible: c.role !== "source" };
+  return { ...c, xyz, n, shades, visible: c.visible !== false };
 });
 
 // Start state from the URL fragment, e.g. #show=target,source&view=top&panel=closed
@@ -349,15 +431,8 @@ for (const c of clouds) {
   label.append(box, swatch, c.label);
   toggles.append(label, document.createElement("br"));
 }
-const shownTarget = clouds[0], shownSource = clouds[2];
-document.getElementById("counts").textContent =
-  "showing " + shownTarget.shown.toLocaleString("en") + " of " + shownTarget.total.toLocaleString("en") +
-  " target and " + shownSource.shown.toLocaleString("en") + " of " + shownSource.total.toLocaleString("en") +
-  " source points (random subsample, cap " + meta.cap.toLocaleString("en") + " points per cloud)";
-document.getElementById("matrix").textContent =
-  "T_target_source (maps source into target):\n" +
-  meta.T_target_source.map((row) => row.map((v) => v.toFixed(6).padStart(11)).join(" ")).join("\n") +
-  "\nview origin (target frame): " + meta.view_offset.map((v) => v.toFixed(3)).join(", ");
+document.getElementById("counts").textContent = meta.counts;
+document.getElementById("matrix").textContent = meta.details;
 
 document.querySelectorAll("button[data-view]").forEach((b) =>
   b.addEventListener("click", () => { setView(b.dataset.view); requestRender(); }));

@@ -15,8 +15,11 @@ The order of judgement, each step saying why an edge was dropped (``Edge.reason`
    blame while the triangle's remaining edge is cleared by consistent triangles, the least confident
    one alone is rejected if the calibrated confidences make it at least ``tie_odds`` (10) times
    likelier the wrong one (odds ratio); otherwise the triangles cannot tell which one is wrong and all
-   of them are rejected (a scan they alone attach is reported unaligned). A triangle no other triangle
-   informs (all three edges equally blamed) loses its least confident edge.
+   of them are rejected (a scan they alone attach is reported unaligned). Before rejecting them all,
+   ``solve_graph``'s ``tie_breaker`` (``bufferx align``: ``verify.MapTieBreaker``, the scans themselves)
+   may keep one: the tied edges that all attach one scan are each its placement against the map of
+   the other scans, and one that clearly fits that map better is kept and the others go.
+   A triangle no other triangle informs (all three edges equally blamed) loses its least confident edge.
    An inconsistent triangle whose edges are all explained by as many consistent triangles is left to
    the robust kernel.
 3. ``optimise``: the poses minimising the robust (Cauchy) cost of all used edges, with gtsam
@@ -32,7 +35,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field, replace
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -41,7 +44,7 @@ from ...errors import ConfigError
 from ...geometry import invert_transform, make_transform
 
 __all__ = ["Edge", "GraphSettings", "GraphSolution", "solve_graph", "select_edges", "cycle_check", "optimise",
-           "components", "edge_residual"]
+           "components", "edge_residual", "spanning_poses"]
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,9 @@ class GraphSettings:
     robust_kernel: str = "cauchy"
     kernel_width: float = 3.0  # in sigmas
     tie_odds: float = 10.0  # cycle check: equally blamed edges, the least confident alone goes at this odds ratio
+    # cycle check, tied edges attaching one scan (verify.MapTieBreaker): one is kept when its map-refined placement
+    # has at least this many times the runner-up's share of points on the map; 0: never (reject them all)
+    tie_map_ratio: float = 1.25
     backend: str = "auto"  # "auto" (gtsam if installed), "gtsam", "scipy"
 
     def resolved(self, diagonal: float) -> "GraphSettings":
@@ -204,10 +210,16 @@ def _clearly_least_confident(tied: set[int], edges: Sequence[Edge], tie_odds: fl
     return tied
 
 
-def cycle_check(edges: Sequence[Edge], settings: GraphSettings) -> tuple[list[Edge], dict[str, int]]:
-    """Reject edges that inconsistent triangles blame (module docstring, step 2); -> (edges, counts)."""
+def cycle_check(edges: Sequence[Edge], settings: GraphSettings,
+                tie_breaker: Callable[[list[Edge], set[int]], tuple[int, Edge] | None] | None = None
+                ) -> tuple[list[Edge], dict[str, int]]:
+    """Reject edges that inconsistent triangles blame (module docstring, step 2); -> (edges, counts).
+
+    ``tie_breaker(edges, tied)``: asked when tied edges would all be rejected; returns (index kept, its edge,
+    possibly with a new pose and reason) or None (reject them all)."""
     edges = list(edges)
     rejected = 0
+    ties_broken = 0
     while True:
         tris = _triangles(edges, settings)
         bad = [t for t in tris if not t[1]]
@@ -235,22 +247,30 @@ def cycle_check(edges: Sequence[Edge], settings: GraphSettings) -> tuple[list[Ed
         pinned = any(worst in ids and any(k not in tied for k in ids) for ids, _, _, _ in bad)
         tied = _clearly_least_confident(tied, edges, settings.tie_odds) if pinned else {min(
             tied, key=lambda k: edges[k].confidence)}
+        kept = tie_breaker(edges, set(tied)) if len(tied) > 1 and tie_breaker is not None else None
+        if kept is not None:
+            edges[kept[0]] = kept[1]
+            tied = tied - {kept[0]}
+            ties_broken += 1
         for k in sorted(tied):
             e = edges[k]
             why = f"cycle check: in {bad_count[k]} inconsistent triangle(s), {good_count.get(k, 0)} consistent"
-            if len(tied) > 1:
+            if kept is not None:
+                why += (f"; as much to blame as {edges[kept[0]].source} -> {edges[kept[0]].target}, which fits the "
+                        "other scans better (map check)")
+            elif len(tied) > 1:
                 why += "; as much to blame as another edge of the triangle and not clearly less confident: none of them is used"
             edges[k] = replace(e, used=False, reason=why)
             rejected += 1
     tris = _triangles(edges, settings)
     return edges, {"triangles": len(tris), "inconsistent_left": sum(not t[1] for t in tris),
-                   "rejected_by_cycles": rejected}
+                   "rejected_by_cycles": rejected, "ties_broken_by_map": ties_broken}
 
 
 # --------------------------------------------------------------------------- #
 # 3. the robust pose graph
 # --------------------------------------------------------------------------- #
-def _spanning_poses(n: int, edges: Sequence[Edge], reference: int) -> dict[int, np.ndarray]:
+def spanning_poses(n: int, edges: Sequence[Edge], reference: int) -> dict[int, np.ndarray]:
     """Initial poses by chaining the most confident edges outward from the reference (a maximum spanning tree)."""
     poses = {reference: np.eye(4)}
     used = [e for e in edges if e.used]
@@ -348,7 +368,7 @@ def _backend(name: str):
 
 def optimise(n: int, edges: Sequence[Edge], reference: int, settings: GraphSettings) -> tuple[dict[int, np.ndarray], str]:
     """Robust poses of the reference's component -> ({scan: T_world_scan}, backend name)."""
-    poses = _spanning_poses(n, edges, reference)
+    poses = spanning_poses(n, edges, reference)
     inside = [e for e in edges if e.used and e.source in poses and e.target in poses]
     if len(poses) == 1 or not inside:
         return poses, "none"
@@ -358,12 +378,13 @@ def optimise(n: int, edges: Sequence[Edge], reference: int, settings: GraphSetti
     return _optimise_scipy(poses, inside, reference, settings), "scipy"
 
 
-def solve_graph(n: int, edges: Sequence[Edge], reference: int, settings: GraphSettings) -> GraphSolution:
+def solve_graph(n: int, edges: Sequence[Edge], reference: int, settings: GraphSettings,
+                tie_breaker: Callable[[list[Edge], set[int]], tuple[int, Edge] | None] | None = None) -> GraphSolution:
     """Steps 1-3 of the module docstring on ``n`` scans -> poses, judged edges, unaligned scans."""
     if not 0 <= reference < n:
         raise ConfigError(f"align: reference scan {reference} is not among the {n} scans")
     edges = select_edges(edges, settings)
-    edges, counts = cycle_check(edges, settings)
+    edges, counts = cycle_check(edges, settings, tie_breaker)
     poses, backend = optimise(n, edges, reference, settings)
     # residual check at the optimum: an edge the other edges disagree with is rejected, then solve again
     outliers = 0

@@ -7,14 +7,12 @@
   a rerun needs (``status,success,num_inliers,seconds,origin,error``).
 * ``map.ply``: every aligned scan in the world, voxel-downsampled, with a ``scan`` (int32) property
   holding the scan's index (its row in the summary's ``scans``).
-* ``align.html``: one self-contained page, one colour and one toggle per scan (see ``viewer_page``).
+* ``align.html``: one self-contained page, one colour and one toggle per scan: the registration viewer's
+  page for N clouds (``bufferx.tools.viewer.write_clouds_viewer``), at most ``HTML_POINTS_PER_SCAN`` a scan.
 * KITTI (``T_world_scan``'s top 3 rows, 12 numbers a line) and TUM (``t tx ty tz qx qy qz qw``).
 """
 from __future__ import annotations
 
-import base64
-import html
-import json
 from pathlib import Path
 from typing import Sequence
 
@@ -26,7 +24,9 @@ from ...io.common import check_readable_file
 from .graph import Edge
 
 __all__ = ["EDGE_COLUMNS", "read_edges_csv", "write_edges_csv", "write_poses_csv", "read_poses_csv", "write_kitti",
-           "write_tum", "write_map_ply", "read_map_ply", "viewer_page", "format_matrix"]
+           "write_tum", "write_map_ply", "read_map_ply", "format_matrix", "HTML_POINTS_PER_SCAN"]
+
+HTML_POINTS_PER_SCAN = 50_000  # align.html: each scan thinned to this many points (the page says so)
 
 EDGE_COLUMNS = ("source", "target", "T_target_source", "confidence", "used", "reason",
                 "status", "success", "num_inliers", "seconds", "origin", "error")
@@ -124,110 +124,3 @@ def read_map_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     records = np.frombuffer(data[end:], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("scan", "<i4")],
                             count=count)
     return np.stack([records[a].astype(np.float64) for a in "xyz"], 1), records["scan"].astype(int)
-
-
-# --------------------------------------------------------------------------- #
-# the N-cloud page
-# --------------------------------------------------------------------------- #
-def _colours(n: int) -> list[list[int]]:
-    import colorsys
-
-    return [[int(255 * c) for c in colorsys.hsv_to_rgb((k * 0.618034) % 1.0, 0.75, 0.95)] for k in range(n)]
-
-
-def viewer_page(clouds: Sequence[tuple[str, np.ndarray]], *, title: str = "bufferx align",
-                max_points_per_cloud: int = 50_000, seed: int = 0) -> str:
-    """One self-contained HTML page: (name, (N, 3) world points) per scan, a colour and a checkbox each.
-
-    Each cloud is thinned to ``max_points_per_cloud`` (uniform random; the cap is stated on the page)
-    and stored as base64 float32 relative to the map's bounding-box centre. Canvas 2D, no WebGL, no
-    network. Drag: orbit; shift-drag: pan; wheel: zoom.
-    """
-    rng = np.random.default_rng(seed)
-    non_empty = [p for _, p in clouds if len(p)]
-    allp = np.concatenate(non_empty) if non_empty else np.zeros((1, 3))
-    centre = (allp.min(0) + allp.max(0)) / 2
-    meta, blobs = [], []
-    for k, ((name, points), rgb) in enumerate(zip(clouds, _colours(len(clouds)))):
-        shown = points if len(points) <= max_points_per_cloud else points[
-            np.sort(rng.choice(len(points), max_points_per_cloud, replace=False))]
-        blob = base64.b64encode(np.ascontiguousarray(shown - centre, dtype="<f4").tobytes()).decode("ascii")
-        blobs.append(f'<script type="application/octet-stream" id="b{k}">{blob}</script>')
-        meta.append({"name": name, "rgb": rgb, "blob": f"b{k}", "shown": int(len(shown)), "total": int(len(points))})
-    data = json.dumps({"title": title, "cap": max_points_per_cloud, "centre": centre.tolist(), "clouds": meta})
-    return (_PAGE.replace("__TITLE__", html.escape(title)).replace("__BLOBS__", "\n".join(blobs))
-            .replace("__META__", data.replace("</", "<\\/")))
-
-
-_PAGE = """<!DOCTYPE html>
-<html><head><meta charset="utf-8"><title>__TITLE__</title>
-<style>body{margin:0;font:13px sans-serif;background:#111;color:#ddd;overflow:hidden}
-#panel{position:absolute;top:8px;left:8px;background:rgba(0,0,0,.6);padding:8px;max-height:90vh;overflow:auto}
-canvas{display:block}</style></head><body>
-<canvas id="c"></canvas><div id="panel"><b id="title"></b><div id="toggles"></div><div id="note"></div></div>
-__BLOBS__
-<script id="meta" type="application/json">__META__</script>
-<script>
-const meta = JSON.parse(document.getElementById("meta").textContent);
-function decode(id) {
-  const s = atob(document.getElementById(id).textContent.trim()), b = new Uint8Array(s.length);
-  for (let i = 0; i < s.length; i++) b[i] = s.charCodeAt(i);
-  return new Float32Array(b.buffer);
-}
-const clouds = meta.clouds.map((c) => ({...c, xyz: decode(c.blob), visible: true}));
-let ext = 1e-9;
-for (const c of clouds) for (let i = 0; i < c.xyz.length; i++) ext = Math.max(ext, Math.abs(c.xyz[i]));
-let yaw = 0.6, pitch = -0.9, zoom = 1, panX = 0, panY = 0;
-const cv = document.getElementById("c"), ctx = cv.getContext("2d");
-function render() {
-  cv.width = innerWidth; cv.height = innerHeight;
-  const W = cv.width, H = cv.height, img = ctx.createImageData(W, H), depth = new Float32Array(W * H).fill(Infinity);
-  const cy = Math.cos(yaw), sy = Math.sin(yaw), cp = Math.cos(pitch), sp = Math.sin(pitch);
-  const s = zoom * 0.45 * Math.min(W, H) / ext;
-  for (const c of clouds) {
-    if (!c.visible) continue;
-    const p = c.xyz;
-    for (let i = 0; i < p.length; i += 3) {
-      const x1 = cy * p[i] - sy * p[i + 1], y1 = sy * p[i] + cy * p[i + 1], z = p[i + 2];
-      const y2 = cp * y1 - sp * z, z2 = sp * y1 + cp * z;
-      const u = Math.round(W / 2 + panX + s * x1), v = Math.round(H / 2 + panY - s * z2);
-      if (u < 0 || v < 0 || u >= W || v >= H) continue;
-      const k = v * W + u;
-      if (y2 >= depth[k]) continue;
-      depth[k] = y2;
-      const shade = 0.55 + 0.45 * Math.max(0, Math.min(1, 0.5 - y2 / (2 * ext)));
-      img.data[4 * k] = c.rgb[0] * shade; img.data[4 * k + 1] = c.rgb[1] * shade;
-      img.data[4 * k + 2] = c.rgb[2] * shade; img.data[4 * k + 3] = 255;
-    }
-  }
-  ctx.fillStyle = "#111"; ctx.fillRect(0, 0, W, H); ctx.putImageData(img, 0, 0);
-}
-document.getElementById("title").textContent = meta.title;
-const toggles = document.getElementById("toggles");
-for (const c of clouds) {
-  const label = document.createElement("label"), box = document.createElement("input");
-  box.type = "checkbox"; box.checked = true;
-  box.onchange = () => { c.visible = box.checked; render(); };
-  const sw = document.createElement("span");
-  sw.textContent = " \\u25A0 "; sw.style.color = `rgb(${c.rgb.join(",")})`;
-  label.append(box, sw, document.createTextNode(`${c.name} (${c.shown.toLocaleString()} of ${c.total.toLocaleString()} points)`));
-  toggles.append(label, document.createElement("br"));
-}
-document.getElementById("note").textContent =
-  `world = the reference scan's frame, shifted by (${meta.centre.map((v) => v.toPrecision(6)).join(", ")}); at most ${meta.cap.toLocaleString()} points per scan shown`;
-let drag = null;
-cv.onmousedown = (e) => { drag = {x: e.clientX, y: e.clientY, pan: e.shiftKey || e.button === 2}; };
-onmouseup = () => { drag = null; };
-onmousemove = (e) => {
-  if (!drag) return;
-  const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
-  drag.x = e.clientX; drag.y = e.clientY;
-  if (drag.pan) { panX += dx; panY += dy; } else { yaw += dx * 0.01; pitch += dy * 0.01; }
-  render();
-};
-cv.oncontextmenu = (e) => e.preventDefault();
-cv.onwheel = (e) => { e.preventDefault(); zoom *= Math.exp(-e.deltaY * 0.001); render(); };
-onresize = render;
-render();
-</script></body></html>
-"""

@@ -8,7 +8,8 @@ The steps, each resumable from ``out`` (a rerun redoes nothing that finished):
    candidates near in the first-pass poses for longer sequences; O(N) pairs.
 3. Pairwise registration (``registration.py``): one loaded model in this process, in ``workers``
    processes or on Ray actors; each finished pair is a row of ``DIR/edges.csv`` (``edge_rows.py``).
-4. The pose graph (``graph.py``): confidence-weighted edges, cycle check, robust optimisation.
+4. The pose graph (``graph.py``): confidence-weighted edges, cycle check (its ties between edges that
+   attach one scan broken, when the scans clearly say so, by ``verify.py``), robust optimisation.
 5. Optional ``refine="icp"``: GICP (``bufferx.refinement.refine_icp``) on every used edge from the
    graph's relative pose, then the graph again.
 6. Outputs (``outputs.py``).
@@ -177,23 +178,24 @@ def align(
 
     gsettings = (graph or GraphSettings()).resolved(settings["median_diagonal"])
     given = given_edges(extra_edges, name_list)
+    ties = _tie_breaker(n, store, gsettings, settings["voxel_size"])
     with bar:
         t1 = time.perf_counter()
         register(cand.first_pass_pairs(n, all_pairs_max=all_pairs_max, neighbours=neighbours))
         if sequence:
-            solution = solve_graph(n, book.edges() + given, ref_index, gsettings)
+            solution = solve_graph(n, book.edges() + given, ref_index, gsettings, ties)
             centres = cand.scan_centres(solution.poses, [np.asarray(c) for c in settings["centres"]])
             radius = loop_radius if loop_radius is not None else 0.5 * settings["median_diagonal"]
             register(cand.loop_pairs(n, centres, book.done_pairs(), neighbours=neighbours, loop_radius=radius,
                                      max_loops_per_scan=max_loops_per_scan))
         timings["register"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-    solution = solve_graph(n, book.edges() + given, ref_index, gsettings)
+    solution = solve_graph(n, book.edges() + given, ref_index, gsettings, ties)
     timings["graph"] = time.perf_counter() - t2
     if refine == "icp":
         t3 = time.perf_counter()
         refined = _refine_edges(solution, store, cfg, settings["voxel_size"])
-        solution = solve_graph(n, refined, ref_index, gsettings)
+        solution = solve_graph(n, refined, ref_index, gsettings, ties)
         timings["refine"] = time.perf_counter() - t3
 
     result = AlignmentResult(
@@ -213,6 +215,19 @@ def align(
 
         atomic_write(out_dir / "summary.json", json.dumps(result.to_dict(), indent=1))
     return result
+
+
+def _tie_breaker(n: int, store: ScanStore, gsettings: GraphSettings, voxel: float):
+    """The cycle check's map tie breaker (``verify.py``), None without Open3D or with ``tie_map_ratio`` 0."""
+    if not gsettings.tie_map_ratio > 0:
+        return None
+    import importlib.util
+
+    if importlib.util.find_spec("open3d") is None:
+        return None
+    from .verify import MapTieBreaker
+
+    return MapTieBreaker(n, store.load, gsettings, voxel)
 
 
 def _reference_index(reference: int | str, names: list[str]) -> int:
@@ -263,8 +278,8 @@ def _refine_edges(solution, store: ScanStore, cfg: BufferXConfig, voxel: float) 
 # --------------------------------------------------------------------------- #
 def _write_outputs(result: AlignmentResult, store: ScanStore, out_dir: Path, rows: dict, map_voxel: float,
                    write_map: bool, write_html: bool, kitti, tum) -> None:
-    from .outputs import viewer_page, voxel_first, write_edges_csv, write_kitti, write_map_ply, write_poses_csv, \
-        write_tum
+    from .outputs import HTML_POINTS_PER_SCAN, voxel_first, write_edges_csv, write_kitti, write_map_ply, \
+        write_poses_csv, write_tum
 
     names = result.names
     write_edges_csv(out_dir / "edges.csv", final_rows(result.edges, names, rows))
@@ -287,10 +302,11 @@ def _write_outputs(result: AlignmentResult, store: ScanStore, out_dir: Path, row
             merged, merged_label = voxel_first(points, label, map_voxel)
             write_map_ply(out_dir / "map.ply", merged, merged_label)
         if write_html:
-            from ...io import atomic_write
+            from ..viewer import write_clouds_viewer
 
             title = f"bufferx align: {len(result.poses)} of {len(names)} scans in {names[result.reference]}'s frame"
-            atomic_write(out_dir / "align.html", viewer_page(per_scan, title=title))
+            write_clouds_viewer(out_dir / "align.html", per_scan, title=title, max_points_per_cloud=HTML_POINTS_PER_SCAN,
+                                frame=f"the reference scan {names[result.reference]}'s frame")
 
 
 class _Progress:
