@@ -3,9 +3,10 @@
     python benchmarks/ablation.py --csv ../shared/data/pairs.csv \
         --variant default: --variant correlation-yaw:network.yaw_method=correlation
 
-Each variant is NAME:key=value,key=value on top of the default preset (values parsed as JSON when
-they parse, else strings). Prints success counts, median RTE/RRE over successes and median seconds
-per variant, as Markdown.
+Each variant is NAME:key=value,key=value on top of the preset (values parsed as JSON when they
+parse, else strings). Prints per variant the success counts, how many wrong poses were flagged
+``success``, median RTE/RRE over successes and median seconds, as Markdown. ``--out`` keeps one JSON
+line per registration and skips those already there (a killed run resumes).
 """
 from __future__ import annotations
 
@@ -38,34 +39,58 @@ def parse_variant(text: str):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--csv", required=True)
+    parser.add_argument("--csv", action="append", required=True, help="pairs CSV (repeat: pooled)")
+    parser.add_argument("--case", action="append", default=None, help="keep cases containing this (repeat)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None, help="JSON lines, one per registration; resumes")
     parser.add_argument("--variant", action="append", required=True)
     parser.add_argument("--preset", default="default")
     parser.add_argument("--limit", type=int, default=None)
     args = parser.parse_args()
-    dataset = get_dataset("pairs", root=args.csv)
-    pairs = [dataset[i] for i in range(len(dataset) if args.limit is None else min(args.limit, len(dataset)))]
-    clouds = [(load_cloud(p.source), load_cloud(p.target)) for p in pairs]
-    print("| variant | success | median RTE | median RRE (deg) | median s |")
-    print("|---|---|---|---|---|")
+    pairs = []
+    for csv in args.csv:
+        dataset = get_dataset("pairs", root=csv)
+        pairs += [(csv, dataset[i]) for i in range(len(dataset))]
+    if args.case:
+        pairs = [(csv, p) for csv, p in pairs if any(c in p.case_id for c in args.case)]
+    pairs = pairs[: args.limit]
+    done = {}
+    if args.out is not None and args.out.exists():
+        for line in args.out.read_text().splitlines():
+            row = json.loads(line)
+            done[(row["variant"], row["csv"], row["case"], row["seed"])] = row
+    print("| variant | success | wrong claimed | median RTE | median RRE (deg) | median s |")
+    print("|---|---|---|---|---|---|")
     for text in args.variant:
         name, overrides = parse_variant(text)
         pipeline = BufferX(get_preset(args.preset).replace(**overrides)).load()
-        ok, rtes, rres, secs = 0, [], [], []
-        for pair, (source, target) in zip(pairs, clouds):
-            start = time.perf_counter()
-            result = pipeline.register(source, target, seed=0)
-            secs.append(time.perf_counter() - start)
-            rte, rre = registration_errors(result.T_target_source, pair.T_target_source_gt)
-            good = is_success(rte, rre, pair.thresholds)
-            ok += good
-            if good:
-                rtes.append(rte)
-                rres.append(rre)
-            print(f"{name} {pair.case_id}: {'ok ' if good else 'FAIL'} rte {rte:.3f} rre {rre:.2f} "
-                  f"inliers {result.num_inliers} {secs[-1]:.1f}s", file=sys.stderr)
+        ok, wrong_claimed, rtes, rres, secs = 0, 0, [], [], []
+        for csv, pair in pairs:
+            key = (name, csv, pair.case_id, args.seed)
+            if key not in done:
+                start = time.perf_counter()
+                result = pipeline.register(load_cloud(pair.source), load_cloud(pair.target), seed=args.seed)
+                rte, rre = registration_errors(result.T_target_source, pair.T_target_source_gt)
+                done[key] = {"variant": name, "csv": csv, "case": pair.case_id, "seed": args.seed,
+                             "rte": rte, "rre": rre, "good": bool(is_success(rte, rre, pair.thresholds)),
+                             "success": bool(result.success), "inliers": result.num_inliers,
+                             "confidence": result.confidence, "seconds": time.perf_counter() - start}
+                if args.out is not None:
+                    with args.out.open("a") as f:
+                        f.write(json.dumps(done[key]) + "\n")
+            row = done[key]
+            secs.append(row["seconds"])
+            ok += row["good"]
+            wrong_claimed += row["success"] and not row["good"]
+            if row["good"]:
+                rtes.append(row["rte"])
+                rres.append(row["rre"])
+            print(f"{name} {pair.case_id}: {'ok ' if row['good'] else 'FAIL'} rte {row['rte']:.3f} "
+                  f"rre {row['rre']:.2f} inliers {row['inliers']} conf {row['confidence']:.2f} "
+                  f"{row['seconds']:.1f}s", file=sys.stderr)
         med = lambda xs: f"{statistics.median(xs):.3f}" if xs else "-"
-        print(f"| {name} | {ok}/{len(pairs)} | {med(rtes)} | {med(rres)} | {statistics.median(secs):.1f} |")
+        print(f"| {name} | {ok}/{len(pairs)} | {wrong_claimed} | {med(rtes)} | {med(rres)} | "
+              f"{statistics.median(secs):.1f} |")
         sys.stdout.flush()
 
 

@@ -11,10 +11,12 @@ from bufferx.bootstrap import (
     analyse_shape,
     choose_mode,
     estimate_up,
+    estimate_viewpoint,
     radius_cap,
     run_bootstrap,
     up_disagreement_deg,
     voxel_size_from_shape,
+    whole_clouds,
 )
 from bufferx.config import BootstrapConfig
 from bufferx.errors import ConfigError, PointCloudError
@@ -336,3 +338,78 @@ def test_mode_guard_threshold():
     assert choose_mode(level, level, cfg, up_disagreement=2.6) == "lrf"
     assert choose_mode(level, level, replace(cfg, gravity_max_up_disagreement_deg=None), 30.0) == "gravity"
     assert choose_mode(level, level, replace(cfg, gravity_aligned=True), 30.0) == "gravity"
+
+
+# --- overlap region [ours] ------------------------------------------------------------------------
+def ring_scan(sensor, max_range: float, seed: int, rings: int = 24, per_ring: int = 600,
+              steepest_beam_deg: float = 60.0) -> np.ndarray:
+    """A spinning sensor 1.8 m above a flat ground at ``sensor`` (x, y): one ring of returns per beam, so
+    the points thin out with range as a real scan's do; plus posts (vertical structure) up to max_range."""
+    rng = np.random.default_rng(seed)
+    elevations = np.linspace(math.radians(steepest_beam_deg), math.atan(1.8 / max_range), rings)  # even in angle
+    ranges = 1.8 / np.tan(elevations)
+    phi = rng.uniform(0, 2 * math.pi, (rings, per_ring))
+    r = ranges[:, None] * (1 + rng.normal(0, 0.003, phi.shape))
+    ground = np.c_[(r * np.cos(phi)).ravel(), (r * np.sin(phi)).ravel(), rng.normal(0, 0.02, phi.size)]
+    num_posts = max(10, per_ring // 10)
+    posts = np.c_[rng.uniform(-max_range, max_range, (num_posts, 2)).repeat(30, axis=0),
+                  np.tile(np.linspace(0, 3, 30), num_posts)]
+    posts = posts[np.linalg.norm(posts[:, :2], axis=1) < max_range]
+    return np.vstack([ground, posts]) + np.r_[sensor[0], sensor[1], 0.0]
+
+
+def test_viewpoint_is_where_the_scan_is_densest_and_moves_with_the_cloud():
+    scan = ring_scan((7.0, -3.0), 60.0, 0)
+    viewpoint = estimate_viewpoint(scan)
+    assert np.linalg.norm(viewpoint[:2] - [7.0, -3.0]) < 0.05 * 120  # within one viewpoint cell
+    R, t = random_rotation(np.random.default_rng(1)), np.array([40.0, -12.0, 5.0])
+    moved = estimate_viewpoint(scan @ R.T + t)
+    assert np.linalg.norm(moved - (R @ viewpoint + t)) < 0.05 * 120
+    # a cloud of even density (a fused or CAD cloud) has no single scanner: no viewpoint
+    even = np.random.default_rng(2).uniform(-1, 1, (20000, 3))
+    assert estimate_viewpoint(even) is None and estimate_viewpoint(np.ones((10, 3))) is None
+
+
+def test_overlap_region_fires_for_a_near_field_scan_beside_a_long_range_one():
+    near, far = ring_scan((0.0, 0.0), 15.0, 1, per_ring=300), ring_scan((1.0, 0.5), 100.0, 2, per_ring=3000)
+    R, t = random_rotation(np.random.default_rng(3)), np.array([30.0, 20.0, -4.0])
+    source = near @ R.T + t  # the near scan anywhere: the rule reads no frame origin
+    cfg = BootstrapConfig(radius_queries=200)
+    est = run_bootstrap(source, far, cfg, np.random.default_rng(0))
+    region = est.region
+    assert region is not None and region.far_role == "target" and region.near_role == "source"
+    assert region.reach["target"] > cfg.overlap_min_reach_ratio * region.reach["source"]
+    assert region.radius == pytest.approx(cfg.overlap_margin * region.reach["source"])
+    assert est.keypoint_region("source") is None
+    ball = est.keypoint_region("target")
+    assert np.linalg.norm(np.asarray(ball[:2]) - [1.0, 0.5]) < 6.0 and 15.0 < ball[3] < 25.0
+    assert any("overlap region" in note for note in est.notes)
+    # the radii serve the region: smaller than from the whole long-range cloud (the reference)
+    whole = run_bootstrap(source, far, replace(cfg, overlap_region="whole"), np.random.default_rng(0))
+    assert whole.region is None and whole.keypoint_region("target") is None
+    assert all(est.radii[k] <= whole.radii[k] for k in est.radii)  # (the voxel cap binds on the global radius)
+    assert est.radii["local"] < 0.5 * whole.radii["local"]
+    assert whole.voxel_size == est.voxel_size and whole.mode == est.mode
+    # whole_clouds gives the reference estimate back from the region's (same draws after the shapes)
+    again = whole_clouds(est, cfg, _rng_after_shapes(source, far, cfg))
+    assert again.region is None and again.radii == pytest.approx(whole.radii)
+    assert not any("overlap region" in note for note in again.notes)
+
+
+def test_overlap_region_stays_off_for_scans_of_similar_reach_and_when_switched_off():
+    a, b = ring_scan((0.0, 0.0), 40.0, 4), ring_scan((3.0, 0.0), 45.0, 5)
+    assert run_bootstrap(a, b, BootstrapConfig(radius_queries=200), np.random.default_rng(0)).region is None
+    near, far = ring_scan((0.0, 0.0), 15.0, 1), ring_scan((1.0, 0.5), 100.0, 2)
+    off = BootstrapConfig(radius_queries=200, overlap_region="whole")
+    assert run_bootstrap(near, far, off, np.random.default_rng(0)).region is None
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"overlap_region": "crop"}, "overlap_region"),
+    ({"overlap_margin": 0.5}, "overlap_margin"),
+    ({"overlap_min_reach_ratio": float("nan")}, "overlap_min_reach_ratio"),
+])
+def test_overlap_region_refuses_bad_settings(changes, message):
+    near, far = ring_scan((0.0, 0.0), 15.0, 1), ring_scan((1.0, 0.5), 100.0, 2)
+    with pytest.raises(ConfigError, match=message):
+        run_bootstrap(near, far, BootstrapConfig(radius_queries=200, **changes), np.random.default_rng(0))

@@ -61,6 +61,13 @@ def test_voxel_threshold_is_constant():
     np.testing.assert_allclose(eps, np.full(4, 0.1))
 
 
+def test_scanner_threshold_is_the_larger_of_range_and_voxel():
+    origin = np.array([1.0, 2.0, 3.0])
+    p = origin + np.array([[0.5, 0.0, 0.0], [0.0, 30.0, 0.0]])
+    eps = inlier_thresholds(p, "scanner", voxel_size=0.05, voxel_factor=5.0, range_lambda=1 / 3, origin=origin)
+    np.testing.assert_allclose(eps, [0.25, 30 * np.pi / 20 / 3])
+
+
 def test_threshold_rule_errors():
     with pytest.raises(ConfigError, match="threshold_rule"):
         inlier_thresholds(np.zeros((2, 3)), "nearest")

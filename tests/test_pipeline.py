@@ -219,3 +219,73 @@ def test_inference_costnet_equals_costnet_in_float32():
         half = InferenceCostNet(networks.costnet, torch.bfloat16)(maps[:12], maps[12:])
     np.testing.assert_allclose(fast.numpy(), plain.numpy(), atol=1e-4)
     assert (half.argmax(dim=1) == plain.argmax(dim=1)).float().mean() >= 0.9
+
+
+class RandomRecorder:
+    """PatchEncoder with random descriptors (nothing matches right) that records each batch's keypoints."""
+
+    def __init__(self):
+        self.keypoints: list[tuple[str, np.ndarray]] = []
+        self.rng = np.random.default_rng(0)
+
+    def encode(self, batch: PatchBatch):
+        self.keypoints.append((batch.role, batch.keypoints.copy()))
+        m = len(batch.keypoints)
+        descriptors = self.rng.normal(size=(m, 32)).astype(np.float32)
+        eqv = torch.from_numpy(self.rng.normal(size=(m, 32, 7, 20))).float()
+        return descriptors / np.linalg.norm(descriptors, axis=1, keepdims=True), eqv / eqv.norm(dim=1, keepdim=True)
+
+
+def test_overlap_region_draws_the_far_keypoints_near_its_viewpoint_and_a_failed_pose_retries_on_the_whole_clouds():
+    from test_bootstrap import ring_scan
+
+    near, far = ring_scan((0.0, 0.0), 15.0, 1, per_ring=300), ring_scan((1.0, 0.5), 100.0, 2, per_ring=3000)
+    config = BufferXConfig().replace(keypoints={"num_keypoints": 200}, scales=("middle",))
+    recorder = RandomRecorder()
+    stages: list[str] = []
+    result = BufferX(config, encoder=recorder, yaw=CorrelationYaw()).register(near, far, seed=0,
+                                                                              progress=stages.append)
+    assert not result.success and stages.count("bootstrap") == 2
+    assert any("solved again on the whole clouds" in note for note in result.notes)
+    targets = [k for role, k in recorder.keypoints if role == "target"]
+    assert len(targets) == 2  # the region's run, then the whole clouds'
+    offset = far.mean(axis=0)  # the working frame's offset (the target's centroid)
+    reach_in_region = np.linalg.norm(targets[0] + offset - [1.0, 0.5, 0.0], axis=1).max()
+    reach_whole = np.linalg.norm(targets[1] + offset - [1.0, 0.5, 0.0], axis=1).max()
+    assert reach_in_region < 25.0 < 60.0 < reach_whole
+
+
+class FrameRecorder(RandomRecorder):
+    """RandomRecorder that also keeps each batch's local frames."""
+
+    def __init__(self):
+        super().__init__()
+        self.frames: list[tuple[str, np.ndarray]] = []
+
+    def encode(self, batch: PatchBatch):
+        self.frames.append((batch.role, batch.frames.copy()))
+        return super().encode(batch)
+
+
+@pytest.mark.parametrize("rule", ["origin", "estimated"])
+def test_local_frames_face_the_view_point_of_bootstrap_viewpoint(rule):
+    from test_bootstrap import ring_scan
+
+    from bufferx.bootstrap import estimate_viewpoint
+    from bufferx.geometry import random_rotation
+
+    scan = ring_scan((0.0, 0.0), 30.0, 6, per_ring=600)
+    R, t = random_rotation(np.random.default_rng(4)), np.array([25.0, -30.0, 12.0])
+    source = scan @ R.T + t  # the scan given in another pose: its sensor is no longer at the origin
+    config = BufferXConfig().replace(keypoints={"num_keypoints": 150}, scales=("middle",),
+                                     bootstrap={"viewpoint": rule, "gravity_aligned": False})
+    recorder = FrameRecorder()
+    BufferX(config, encoder=recorder, yaw=CorrelationYaw()).register(source, scan, seed=0)
+    offset = scan.mean(axis=0)  # the working frame's offset (the target's centroid)
+    (_, keypoints), = [(r, k) for r, k in recorder.keypoints if r == "source"][:1]
+    (_, frames), = [(r, f) for r, f in recorder.frames if r == "source"][:1]
+    z = frames[:, 2, :]  # A @ z = +Z, so z is A's last row
+    view = estimate_viewpoint(source) if rule == "estimated" else np.zeros(3)
+    facing = np.einsum("mi,mi->m", z, keypoints + offset - view)
+    assert np.all(facing <= 1e-9)
+    assert np.linalg.norm(estimate_viewpoint(source) - t) < 0.05 * 80  # the true sensor: R @ 0 + t

@@ -14,6 +14,7 @@ share of a tiny cloud rounded up) goes to ``BootstrapEstimate.notes``.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -191,6 +192,108 @@ def _up_guard_trips(up_disagreement: float | None, cfg: BootstrapConfig) -> bool
 
 
 # --------------------------------------------------------------------------- #
+# Overlap region [ours] (config.bootstrap.overlap_region)
+# --------------------------------------------------------------------------- #
+REACH_QUANTILE = 0.99  # a cloud's reach: this quantile of its downsampled points' distances from its viewpoint
+VIEWPOINT_CELL_FRACTION = 0.05  # viewpoint cells: this share of the bounding-box diagonal (at most 21 a side)
+VIEWPOINT_CELLS = 5  # the viewpoint: the median of the raw points in this many densest cells
+
+
+VIEWPOINT_MIN_SHARE = 0.25  # a scanner's cloud: its densest cells hold at least this share of the points
+
+
+def estimate_viewpoint(points: np.ndarray) -> np.ndarray | None:
+    """Where a scanning sensor stood, from its raw points alone: (N, 3) -> (3,), or None for a cloud of
+    even density (no single scanner: fused RGB-D, CAD, an object merged from views).
+
+    A scanner's returns thin out with range (about 1 / r^2), so its raw points are densest next to it: the
+    median of the points in the ``VIEWPOINT_CELLS`` fullest cells of a grid of ``VIEWPOINT_CELL_FRACTION`` x
+    the bounding-box diagonal, when those cells hold at least ``VIEWPOINT_MIN_SHARE`` of the points. Reads no
+    frame origin, so it moves with the cloud (any pose). Measured on the 25 shared clouds: the 14 LiDAR scans'
+    densest 5 cells hold 41-73 % of their points and the estimate lies 0.2-5.8 m (at most 1.3 % of the
+    diagonal) from the true sensor; the bunny, CAD and RGB-D clouds' hold 5-7 %.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    diagonal = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    if not diagonal > 0.0:
+        return None
+    keys = np.floor((points - points.min(axis=0)) / (VIEWPOINT_CELL_FRACTION * diagonal)).astype(np.int64)
+    cell = (keys[:, 0] * 32 + keys[:, 1]) * 32 + keys[:, 2]  # cells per axis <= 1 / fraction + 1 = 21
+    counts = np.bincount(cell, minlength=32**3)
+    densest = np.argsort(-counts, kind="stable")[:VIEWPOINT_CELLS]
+    if counts[densest].sum() < VIEWPOINT_MIN_SHARE * len(points):
+        return None
+    return np.median(points[np.isin(cell, densest)], axis=0)
+
+
+@dataclass(frozen=True)
+class OverlapRegion:
+    """Where two scans taken from one place can overlap (working frame; [ours], bootstrap.overlap_region).
+
+    far_role: the cloud that reaches farther; its keypoints (and the radius estimate) come from its points
+    within ``radius`` of its viewpoint (``centre``). viewpoint / reach: per role, the estimated viewpoint
+    (``estimate_viewpoint``) and the 99th percentile of the downsampled cloud's distances from it.
+    """
+
+    far_role: Role
+    radius: float
+    viewpoint: dict[str, np.ndarray]
+    reach: dict[str, float]
+
+    @property
+    def near_role(self) -> Role:
+        return "target" if self.far_role == "source" else "source"
+
+    @property
+    def centre(self) -> np.ndarray:
+        return self.viewpoint[self.far_role]
+
+    def keypoint_region(self, role: Role) -> tuple[float, float, float, float] | None:
+        """(x, y, z, radius): the ball ``role``'s keypoints are drawn in; None: anywhere."""
+        return (*(float(c) for c in self.centre), float(self.radius)) if role == self.far_role else None
+
+    def describe(self) -> str:
+        return (f"overlap region: the {self.far_role} reaches {self.reach[self.far_role]:.3g} from its viewpoint, "
+                f"the {self.near_role} {self.reach[self.near_role]:.3g}, so the {self.far_role}'s keypoints and "
+                f"the patch radii come from its points within {self.radius:.3g} of its viewpoint "
+                f"(bootstrap.overlap_region)")
+
+
+def overlap_region(viewpoint: dict[str, np.ndarray], source_down: np.ndarray, target_down: np.ndarray,
+                   cfg: BootstrapConfig) -> OverlapRegion | None:
+    """The co-located-scan region of ``cfg.overlap_region`` (None: keypoints over the whole clouds).
+
+    viewpoint: source / target -> (3,) ``estimate_viewpoint`` of the raw cloud (None: no scanner, and the
+    rule does not fire); source_down, target_down: downsampled (even density, so a dense shell of returns from the sensor's own platform
+    counts by its area, not its points). Fires when one cloud's reach is at least
+    ``overlap_min_reach_ratio`` times the other's: if the two sensors stood together (one rig, one
+    place), nothing of the far cloud beyond ``overlap_margin`` x the near reach of its viewpoint can
+    overlap. Deterministic, no draws, and independent of the input poses.
+    """
+    if cfg.overlap_region == "whole":
+        return None
+    if cfg.overlap_region != "co_located":
+        raise ConfigError(f"bootstrap.overlap_region: {cfg.overlap_region!r} is not one of co_located, whole")
+    for name in ("overlap_min_reach_ratio", "overlap_margin"):
+        if _positive_finite(getattr(cfg, name), f"bootstrap.{name}") < 1.0:
+            raise ConfigError(f"bootstrap.{name} must be at least 1, got {getattr(cfg, name)!r}")
+    if any(point is None for point in viewpoint.values()):
+        return None
+    reach = {role: float(np.quantile(np.linalg.norm(down - viewpoint[role], axis=1), REACH_QUANTILE))
+             for role, down in (("source", source_down), ("target", target_down))}
+    far: Role = "source" if reach["source"] > reach["target"] else "target"
+    near: Role = "target" if far == "source" else "source"
+    if not reach[near] > 0.0 or reach[far] < cfg.overlap_min_reach_ratio * reach[near]:
+        return None
+    return OverlapRegion(far, cfg.overlap_margin * reach[near], viewpoint, reach)
+
+
+def in_ball(points: np.ndarray, ball: tuple[float, float, float, float]) -> np.ndarray:
+    """(N, 3) -> (N,) bool: within ball = (x, y, z, radius)."""
+    return np.linalg.norm(np.asarray(points) - np.asarray(ball[:3]), axis=1) <= ball[3]
+
+
+# --------------------------------------------------------------------------- #
 # The whole stage
 # --------------------------------------------------------------------------- #
 @dataclass(frozen=True, eq=False)
@@ -220,6 +323,15 @@ class BootstrapEstimate:
     # (deg, up_disagreement_deg): what the mode's up-direction guard looked at
     up: dict[str, np.ndarray] = field(default_factory=dict)
     up_disagreement_deg: float | None = None
+    # [ours] where the keypoints go (overlap_region); None: over the whole clouds
+    region: OverlapRegion | None = None
+    # per role, estimate_viewpoint (working frame; None: no single scanner)
+    viewpoint: dict[str, np.ndarray | None] = field(default_factory=dict)
+    radius_notes: tuple[str, ...] = ()  # the notes of the radius estimate (also in notes)
+
+    def keypoint_region(self, role: Role) -> tuple[float, float, float, float] | None:
+        """(x, y, z, radius): the ball ``role``'s keypoints are drawn in; None: anywhere."""
+        return None if self.region is None else self.region.keypoint_region(role)
 
 
 def _positive_finite(value: float, where: str) -> float:
@@ -236,13 +348,56 @@ def _pinned_radii(cfg: BootstrapConfig) -> tuple[float, ...] | None:
     return tuple(_positive_finite(r, f"bootstrap.radii[{i}]") for i, r in enumerate(cfg.radii))
 
 
+def _radii(source_down: np.ndarray, target_down: np.ndarray, region: OverlapRegion | None, cfg: BootstrapConfig, cap: float | None, rng: np.random.Generator
+           ) -> tuple[tuple[float, ...], Role, list[str]]:
+    """ALGORITHM 1.2 on the denser downsampled cloud, within its keypoint region when there is one.
+
+    -> (radii per scale, the density reference role, notes). Draws: the FPS start of the radius queries.
+    """
+    clouds = {"source": source_down, "target": target_down}
+    if region is not None:  # the radii serve where the keypoints go: the far cloud within its region
+        far = clouds[region.far_role]
+        clouds[region.far_role] = far[in_ball(far, region.keypoint_region(region.far_role))]
+    density_reference = _reference_role(len(clouds["source"]), len(clouds["target"]))
+    dense = clouds[density_reference]
+    if len(dense) < 3:
+        raise PointCloudError(
+            f"the {density_reference} cloud has {len(dense)} point(s) after voxel downsampling; too few to "
+            f"estimate patch radii (pin bootstrap.voxel_size smaller)"
+        )
+    # min_neighbours=1: a ball must hold at least one neighbour besides the query
+    uncapped = estimate_radii(
+        dense, cfg.scale_shares_percent, cfg.radius_queries, rng, min_neighbours=1,
+        count_sample=cfg.radius_sample_points,
+    )
+    radii = tuple(r if cap is None else min(r, cap) for r in uncapped)
+    notes: list[str] = []
+    for name, tau, r_free, r in zip(SCALE_NAMES, cfg.scale_shares_percent, uncapped, radii):
+        if tau / 100.0 * len(dense) < 2.0:
+            notes.append(
+                f"the {density_reference} cloud has only {len(dense)} points after downsampling: {tau:g} % of "
+                f"them is under 2 points, so the {name} radius holds 2 points on average instead"
+            )
+        if r < r_free:
+            notes.append(
+                f"the {name} patch radius {r_free:.4g} was capped at {r:.4g} "
+                f"(bootstrap.radius_cap_rule = {cfg.radius_cap_rule!r})"
+            )
+        if r <= 0.0:
+            raise PointCloudError(
+                f"the {density_reference} cloud has coincident points after downsampling ({len(dense)} "
+                f"points): the {name} patch radius is 0; pin bootstrap.radii or a smaller bootstrap.voxel_size"
+            )
+    return radii, density_reference, notes
+
+
 def run_bootstrap(
     source: np.ndarray, target: np.ndarray, cfg: BootstrapConfig, rng: np.random.Generator
 ) -> BootstrapEstimate:
-    """ALGORITHM 1 for a pair: shapes, voxel size, downsampled clouds, radii, mode.
+    """ALGORITHM 1 for a pair: shapes, voxel size, downsampled clouds, overlap region, radii, mode.
 
-    source (N, 3), target (M, 3) in the same units. Random draws, in order: source
-    PCA sample, target PCA sample, FPS start of the radius queries (the up directions draw nothing).
+    source (N, 3), target (M, 3) in the same units. Random draws, in order: source PCA sample, target PCA
+    sample, FPS start of the radius queries (the overlap region and the up directions draw nothing).
     """
     source = check_cloud(source, "source")
     target = check_cloud(target, "target")
@@ -258,44 +413,22 @@ def run_bootstrap(
         "target": analyse_shape(target, cfg.sample_ratio, rng, name="target"),
     }
     reference = _reference_role(len(source), len(target))
-    notes: list[str] = []
     voxel = pinned_voxel if pinned_voxel is not None else voxel_size_from_shape(shapes[reference], cfg)
 
     source_down = voxel_downsample(source, voxel)
     target_down = voxel_downsample(target, voxel)
-    density_reference = _reference_role(len(source_down), len(target_down))
+    viewpoint = {"source": estimate_viewpoint(source), "target": estimate_viewpoint(target)}
+    for point in viewpoint.values():
+        if point is not None:
+            point.flags.writeable = False
+    region = overlap_region(viewpoint, source_down, target_down, cfg)
     cap = radius_cap(cfg, voxel)
+    radius_notes: list[str] = []
     if pinned_radii is not None:
-        radii = pinned_radii
+        radii, density_reference = pinned_radii, _reference_role(len(source_down), len(target_down))
     else:
-        dense = source_down if density_reference == "source" else target_down
-        if len(dense) < 3:
-            raise PointCloudError(
-                f"the {density_reference} cloud has {len(dense)} point(s) after voxel downsampling with "
-                f"v = {voxel:.4g}; too few to estimate patch radii (pin bootstrap.voxel_size smaller)"
-            )
-        # min_neighbours=1: a ball must hold at least one neighbour besides the query
-        uncapped = estimate_radii(
-            dense, cfg.scale_shares_percent, cfg.radius_queries, rng, min_neighbours=1,
-            count_sample=cfg.radius_sample_points,
-        )
-        radii = tuple(r if cap is None else min(r, cap) for r in uncapped)
-        for name, tau, r_free, r in zip(SCALE_NAMES, cfg.scale_shares_percent, uncapped, radii):
-            if tau / 100.0 * len(dense) < 2.0:
-                notes.append(
-                    f"the {density_reference} cloud has only {len(dense)} points after downsampling: {tau:g} % of "
-                    f"them is under 2 points, so the {name} radius holds 2 points on average instead"
-                )
-            if r < r_free:
-                notes.append(
-                    f"the {name} patch radius {r_free:.4g} was capped at {r:.4g} "
-                    f"(bootstrap.radius_cap_rule = {cfg.radius_cap_rule!r})"
-                )
-            if r <= 0.0:
-                raise PointCloudError(
-                    f"the {density_reference} cloud has coincident points after downsampling ({len(dense)} "
-                    f"points): the {name} patch radius is 0; pin bootstrap.radii or a smaller bootstrap.voxel_size"
-                )
+        radii, density_reference, radius_notes = _radii(source_down, target_down, region, cfg, cap, rng)
+    notes = ([region.describe()] if region is not None else []) + radius_notes
     # the up-direction guard of mode B: deterministic, no draws (the other stages' draws are unchanged)
     ups = {role: estimate_up(down, shapes[role].v3, cfg.up_lowest_share)
            for role, down in (("source", source_down), ("target", target_down))}
@@ -328,4 +461,23 @@ def run_bootstrap(
         },
         up=ups,
         up_disagreement_deg=float(disagreement),
+        region=region,
+        viewpoint=viewpoint,
+        radius_notes=tuple(radius_notes),
     )
+
+
+def whole_clouds(boot: BootstrapEstimate, cfg: BootstrapConfig, rng: np.random.Generator) -> BootstrapEstimate:
+    """The same estimate with no overlap region: keypoints anywhere, radii from the whole denser cloud
+    (the reference). ``boot`` itself when it has no region. Draws: the FPS start of the radius queries."""
+    if boot.region is None:
+        return boot
+    if not boot.estimated["radii"]:
+        radii, density_reference, notes = tuple(boot.radii.values()), boot.density_reference, []
+    else:
+        radii, density_reference, notes = _radii(boot.source_down, boot.target_down, None, cfg, boot.radius_cap, rng)
+    dropped = {boot.region.describe(), *boot.radius_notes}
+    kept = tuple(n for n in boot.notes if n not in dropped)
+    return dataclasses.replace(boot, radii=dict(zip(SCALE_NAMES, (float(r) for r in radii))),
+                               density_reference=density_reference, region=None, notes=kept + tuple(notes),
+                               radius_notes=tuple(notes))

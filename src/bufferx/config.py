@@ -63,6 +63,22 @@ class BootstrapConfig:
     # success bound, so gravity mode's least rotation error cannot alone make a pair fail
     gravity_max_up_disagreement_deg: float | None = 2.5
     up_lowest_share: float = 0.2  # share of the lowest points whose plane gives a cloud's up direction
+    # [ours] overlap-aware sampling (bootstrap.overlap_region; "whole" = the reference: keypoints and radii
+    # from the whole clouds). "co_located": when one cloud reaches overlap_min_reach_ratio times farther from
+    # its viewpoint than the other (a near-field sensor beside a long-range one, a scan in a corridor against
+    # one in a hall), the far cloud's keypoints and the radius estimate come from its points within
+    # overlap_margin x the near reach of its viewpoint; a pair so treated whose pose is not judged a success
+    # is solved again on the whole clouds. Viewpoint: where the raw points are densest (estimate_viewpoint).
+    # where each cloud's sensor stood, which orients the local frames (z toward it, ALGORITHM 3) and centres
+    # the "range" consensus threshold: "origin" (reference): the frame origin; [ours] "estimated": a scan's
+    # estimated viewpoint (estimate_viewpoint; the origin for a cloud without one), which moves with the
+    # cloud, so a scan given in any pose gets the frames it has in its sensor's frame
+    # Measured (BENCHMARKS.md "Overlap region and view points"): with consensus "auto", shared pairs moved by a
+    # random motion 14 -> 16 / 18, simulated 13 -> 15 / 18, no wrong pose claimed
+    viewpoint: Literal["origin", "estimated"] = "estimated"
+    overlap_region: Literal["co_located", "whole"] = "co_located"
+    overlap_min_reach_ratio: float = 2.0
+    overlap_margin: float = 1.25
 
 
 @dataclass(frozen=True)
@@ -92,12 +108,21 @@ class NetworkConfig:
     # "auto": bfloat16 where the device runs it natively (CPUs with AVX512-BF16/AMX, recent GPUs), else
     # float32. Measured (BENCHMARKS.md): same successes on the shared pairs, Mini-SpinNet ~3x faster here.
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
+    # "spinnet" (reference): Mini-SpinNet from ``weights``; "compact" [ours]: CompactSpinNet (nn/compact.py,
+    # 1/8.8 of the multiply-adds, distilled from Mini-SpinNet) from ``compact_weights``; pair it with
+    # yaw_method="correlation". Measured (BENCHMARKS.md "Compact descriptor network", lite, correlation yaw):
+    # 17/18 shared and 15/18 simulated vs 18/18 and 14/18, fewer right poses flagged, descriptor stage
+    # ~3.5x faster. One seed, one pair either way, so the default stays with the reference network.
+    architecture: Literal["spinnet", "compact"] = "spinnet"
+    compact_weights: str | None = None  # None: the compact weights shipped in the package (weights/compact.pt)
 
 
 @dataclass(frozen=True)
 class ConsensusConfig:
-    # "range" (reference): eps_m = |p_m| * pi / W * range_lambda; "voxel" [ours]: eps = voxel_factor * v
-    threshold_rule: Literal["range", "voxel"] = "voxel"
+    # "range" (reference): eps_m = |p_m| * pi / W * range_lambda; "voxel" [ours]: eps = voxel_factor * v;
+    # "auto" [ours]: max of the two, the range measured from the source's estimated viewpoint, when the source
+    # has one (a scanner's cloud, bootstrap.estimate_viewpoint), else "voxel"
+    threshold_rule: Literal["range", "voxel", "auto"] = "auto"
     range_lambda: float = 1.0 / 3.0
     voxel_factor: float = 5.0
     chunk_size: int = 256  # hypotheses per block of the N x N check

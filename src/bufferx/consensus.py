@@ -61,8 +61,14 @@ def inlier_thresholds(
     displacement a half-bin yaw error causes at the point's range; ``origin`` is
     the sensor origin expressed in the working (offset-subtracted) frame.
     "voxel" [ours]: eps_m = voxel_factor * voxel_size for every match.
+    "scanner" [ours]: the larger of the two, for a source taken by one scanner from ``origin`` (its
+    keypoints thin out with range, and so do the true matches' position errors).
     """
     p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+    if rule == "scanner":
+        return np.maximum(
+            inlier_thresholds(p, "range", range_lambda=range_lambda, origin=origin, num_azimuth_bins=num_azimuth_bins),
+            inlier_thresholds(p, "voxel", voxel_size=voxel_size, voxel_factor=voxel_factor))
     if rule == "range":
         if range_lambda is None or not range_lambda > 0:
             raise ConfigError(f"consensus.range_lambda must be a positive number for the 'range' rule, got {range_lambda!r}")
@@ -74,7 +80,8 @@ def inlier_thresholds(
         if voxel_size is None or not voxel_size > 0:
             raise ConfigError(f"the 'voxel' consensus rule needs a positive voxel size, got {voxel_size!r}")
         return np.full(len(p), float(voxel_factor) * float(voxel_size))
-    raise ConfigError(f"consensus.threshold_rule {rule!r} is not one of ['range', 'voxel']")
+    # the pipeline resolves consensus.threshold_rule "auto" to "scanner" or "voxel" before calling here
+    raise ConfigError(f"consensus.threshold_rule {rule!r} is not one of ['range', 'voxel', 'scanner']")
 
 
 def count_inliers(

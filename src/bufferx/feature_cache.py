@@ -101,6 +101,7 @@ class FeatureKey:
     scale: str
     radius: float
     encoder: str
+    region: Ball | None = None
 
 
 def cloud_fingerprint(points: np.ndarray) -> str:
@@ -116,10 +117,22 @@ def _encoder_identity(encoder: Any) -> str:
     return f"{type(encoder).__name__}@{id(encoder):x}"
 
 
-def select_keypoints(points_down: np.ndarray, settings: FeatureSettings, scale: str) -> np.ndarray:
-    """(K, 3) -> (min(num_keypoints, K), 3) farthest-point keypoints from the scale's keypoint stream."""
+Ball = tuple[float, float, float, float]  # (x, y, z, radius) in the working frame
+
+
+def select_keypoints(points_down: np.ndarray, settings: FeatureSettings, scale: str, region: Ball | None = None
+                     ) -> np.ndarray:
+    """(K, 3) -> (min(num_keypoints, K'), 3) farthest-point keypoints from the scale's keypoint stream.
+
+    region: only the K' points within this ball are candidates (the bootstrap's overlap region); None:
+    all K. An empty ball falls back to all points.
+    """
     rng = stream_rng(settings.seed, "keypoints", settings.keypoint_draw(scale))
-    return points_down[sampling.farthest_point_sampling(points_down, settings.num_keypoints, rng)]
+    candidates = points_down
+    if region is not None:
+        inside = points_down[np.linalg.norm(points_down - np.asarray(region[:3]), axis=1) <= region[3]]
+        candidates = inside if len(inside) else points_down
+    return candidates[sampling.farthest_point_sampling(candidates, settings.num_keypoints, rng)]
 
 
 def scale_features(
@@ -131,6 +144,7 @@ def scale_features(
     *,
     role: str,
     keypoints: np.ndarray | None = None,
+    region: Ball | None = None,
     timer: StageTimer = _untimed,
 ) -> ScaleFeatures:
     """One cloud's features at one scale: keypoints -> framed patches -> descriptors, equivariant maps.
@@ -138,14 +152,15 @@ def scale_features(
     points_down (K, 3): the downsampled cloud in the working frame; scale: a SCALE_NAMES name (its
     position numbers the patch stream); radius: the patch radius. role ("source" / "target") only
     reaches the encoder (``PatchBatch.role``). keypoints (M, 3): ``select_keypoints(points_down,
-    settings, scale)`` when already drawn (scales share them), else drawn here. ``timer(stage)``: a
+    settings, scale, region)`` when already drawn (scales share them), else drawn here (region: where they
+    may lie, ``select_keypoints``; patches take their points from the whole cloud). ``timer(stage)``: a
     context manager timing "keypoints", "patches" and "descriptor".
     """
     from .nn.encoders import PatchBatch
 
     if keypoints is None:
         with timer("keypoints"):
-            keypoints = select_keypoints(points_down, settings, scale)
+            keypoints = select_keypoints(points_down, settings, scale, region)
     with timer("patches"):
         framed = patches.framed_patches(points_down, keypoints, radius, settings.points_per_patch, settings.mode,
                                         np.asarray(settings.sensor_origin),
@@ -202,8 +217,8 @@ class CloudFeatures:
     are drawn once per keypoint stream, and each scale's features come from ``cache`` when given."""
 
     def __init__(self, points_down: np.ndarray, role: str, settings: FeatureSettings, encoder: "PatchEncoder",
-                 cache: FeatureCache | None = None, timer: StageTimer = _untimed) -> None:
-        self.points_down, self.role, self.settings = points_down, role, settings
+                 cache: FeatureCache | None = None, timer: StageTimer = _untimed, region: Ball | None = None) -> None:
+        self.points_down, self.role, self.settings, self.region = points_down, role, settings, region
         self.encoder, self.cache, self.timer = encoder, cache, timer
         self._keypoints: dict[int, np.ndarray] = {}
         self._fingerprint: str | None = None
@@ -213,12 +228,13 @@ class CloudFeatures:
             return self._compute(scale, radius)
         if self._fingerprint is None:
             self._fingerprint = cloud_fingerprint(self.points_down)
-        key = FeatureKey(self._fingerprint, self.settings, scale, float(radius), _encoder_identity(self.encoder))
+        key = FeatureKey(self._fingerprint, self.settings, scale, float(radius), _encoder_identity(self.encoder),
+                         self.region)
         return self.cache.get_or_compute(key, lambda: self._compute(scale, radius))
 
     def _compute(self, scale: str, radius: float) -> ScaleFeatures:
         draw = self.settings.keypoint_draw(scale)
         features = scale_features(self.points_down, self.settings, scale, radius, self.encoder, role=self.role,
-                                  keypoints=self._keypoints.get(draw), timer=self.timer)
+                                  keypoints=self._keypoints.get(draw), region=self.region, timer=self.timer)
         self._keypoints[draw] = features.keypoints
         return features

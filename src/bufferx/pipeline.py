@@ -162,9 +162,27 @@ class BufferX:
         run.warnings += prepared.warnings
         models = self._models()
         run.warnings += models.warnings
-        with run.stage("bootstrap"):  # 1. voxel size, radii, mode
+        with run.stage("bootstrap"):  # 1. voxel size, overlap region, radii, mode
             boot = bootstrap_stage.run_bootstrap(prepared.source, prepared.target, cfg.bootstrap, rng)
         run.warnings += boot.warnings
+        result = self._register_from(boot, prepared, models, seed, run)
+        if boot.region is not None and not result.success:
+            # the region assumes the scans were taken together; when its pose is not judged right, the whole clouds
+            with run.stage("bootstrap"):
+                whole = bootstrap_stage.whole_clouds(boot, cfg.bootstrap, rng)
+            retry = self._register_from(whole, prepared, models, seed, run)
+            kept, which = (retry, "the whole clouds'") if retry.confidence > result.confidence else (
+                result, "the region's")
+            note = (f"the pose from the overlap region was not judged a success (confidence {result.confidence:.2f}); "
+                    f"solved again on the whole clouds (confidence {retry.confidence:.2f}): kept {which}")
+            result = dataclasses.replace(kept, notes=kept.notes + (note,))
+        return dataclasses.replace(result, timings={**run.seconds, "total": run.elapsed()},
+                                   warnings=tuple(dict.fromkeys(run.warnings)))
+
+    def _register_from(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: _Run
+                       ) -> RegistrationResult:
+        """Steps 2-9 on one bootstrap estimate -> the result (timings and warnings: so far)."""
+        cfg = self.config
         # 2-7. per scale: features, matches, hypotheses; consensus and solver (early exit after the first)
         solution, check, trace = self._solve_scales(boot, prepared, models, seed, run)
         # 8. the local verification's pose, then the optional dense refinement (config.refine)
@@ -214,7 +232,8 @@ class BufferX:
         cfg = self.config
         settings = FeatureSettings(boot.mode, tuple(float(v) for v in prepared.sensor_origin), int(seed),
                                    cfg.keypoints.num_keypoints, cfg.keypoints.per_scale, cfg.patches.points_per_patch)
-        clouds = [CloudFeatures(points, role, settings, models.encoder, self.feature_cache, run.timed)
+        clouds = [CloudFeatures(points, role, self._cloud_settings(settings, boot, role), models.encoder,
+                                self.feature_cache, run.timed, region=boot.keypoint_region(role))
                   for role, points in (("source", boot.source_down), ("target", boot.target_down))]
         order = _scale_order(cfg)
         scales: list[ScaleMatches] = []
@@ -225,7 +244,8 @@ class BufferX:
             scales.append(matches)
             trace.append(step)
             if cfg.early_exit.enabled and index == 0 and len(order) > 1:
-                solution = self._solve(scales, boot, prepared.sensor_origin, seed, run)
+                solution = self._solve(scales, boot, self._view_point(boot, "source", prepared.sensor_origin), seed,
+                                       run)
                 exited, check = self._exits_early(solution, boot, run)
                 trace[-1] = dataclasses.replace(
                     step, T_target_source=prepared.to_input_frame(solution.T_target_source),
@@ -234,13 +254,27 @@ class BufferX:
                     break
                 check = None  # it checked the first scale's pose, not the pooled one
         else:
-            solution = self._solve(scales, boot, prepared.sensor_origin, seed, run)
+            solution = self._solve(scales, boot, self._view_point(boot, "source", prepared.sensor_origin), seed, run)
             trace[-1] = dataclasses.replace(trace[-1], elapsed_s=run.elapsed())
         if check is None:
             check = self._check_pose(solution, boot, run)
         trace = [dataclasses.replace(step, num_consensus=n, radius=prepared.to_input_length(step.radius))
                  for step, n in zip(trace, solution.scale_consensus)]
         return solution, check, tuple(trace)
+
+    def _cloud_settings(self, settings: FeatureSettings, boot: BootstrapEstimate, role: str) -> FeatureSettings:
+        """The settings of one cloud: ``settings`` with the cloud's own view point (``_view_point``)."""
+        view = self._view_point(boot, role, np.asarray(settings.sensor_origin))
+        return dataclasses.replace(settings, sensor_origin=tuple(float(v) for v in view))
+
+    def _view_point(self, boot: BootstrapEstimate, role: str, origin: np.ndarray) -> np.ndarray:
+        """Where ``role``'s sensor stood (working frame), per ``bootstrap.viewpoint``: the sensor origin, or the
+        cloud's estimated viewpoint when it has one."""
+        rule = self.config.bootstrap.viewpoint
+        if rule not in ("origin", "estimated"):
+            raise ConfigError(f"bootstrap.viewpoint: {rule!r} is not one of origin, estimated")
+        estimate = boot.viewpoint.get(role)
+        return origin if rule == "origin" or estimate is None else estimate
 
     def _match_scale(self, scale: str, radius: float, clouds: list[CloudFeatures], yaw: YawEstimator, run: _Run
                      ) -> tuple[ScaleMatches, ScaleTrace]:
@@ -259,9 +293,11 @@ class BufferX:
                           elapsed_s=run.elapsed())
         return ScaleMatches(source.keypoints[i], target.keypoints[j], R, t), step
 
-    def _solve(self, scales: list[ScaleMatches], boot: BootstrapEstimate, sensor_origin: np.ndarray, seed: int,
+    def _solve(self, scales: list[ScaleMatches], boot: BootstrapEstimate, source_view: np.ndarray, seed: int,
                run: _Run) -> _Solution:
         """Consensus over the pooled hypotheses, the solver on the winner's inliers, the evidence of the pose.
+
+        source_view (3,): where the source's sensor stood (the "range" threshold grows with the distance from it).
 
         The solver draws from its own stream (numbered by how many scales are pooled).
         """
@@ -274,8 +310,8 @@ class BufferX:
             return _Solution(np.eye(4), solver.name, nothing, "no mutual matches between the clouds", None, unknown)
         with run.stage("consensus"):
             eps = consensus.inlier_thresholds(
-                pooled.p, cfg.consensus.threshold_rule, voxel_size=voxel, range_lambda=cfg.consensus.range_lambda,
-                voxel_factor=cfg.consensus.voxel_factor, origin=sensor_origin)
+                pooled.p, self._threshold_rule(boot), voxel_size=voxel, range_lambda=cfg.consensus.range_lambda,
+                voxel_factor=cfg.consensus.voxel_factor, origin=source_view)
             best, mask, counts = consensus.best_hypothesis(pooled.R, pooled.t, pooled.p, pooled.q, eps,
                                                            cfg.consensus.chunk_size)
             margin = consensus.consensus_margin(counts, mask)
@@ -295,6 +331,13 @@ class BufferX:
                             float(margin), agreement.rotation_deg, agreement.shift_voxels, rival_support=rival_support,
                             mode=boot.mode)
         return _Solution(T, solver.name, evidence, reason, T_rival, agreement.consensus)
+
+    def _threshold_rule(self, boot: BootstrapEstimate) -> str:
+        """consensus.threshold_rule, with "auto" resolved: "scanner" for a source with an estimated viewpoint."""
+        rule = self.config.consensus.threshold_rule
+        if rule != "auto":
+            return rule
+        return "scanner" if boot.viewpoint.get("source") is not None else "voxel"
 
     def _exits_early(self, solution: _Solution, boot: BootstrapEstimate, run: _Run) -> tuple[bool, PoseCheck | None]:
         """Is the first scale's pose good enough to stop (config.early_exit.rule)?

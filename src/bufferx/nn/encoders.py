@@ -134,6 +134,8 @@ def load_models(cfg: NetworkConfig, encoder: PatchEncoder | None = None, yaw: Ya
     ``cfg.yaw_method == "costnet"``; ``"correlation"`` needs none.
     """
     warnings: tuple[str, ...] = ()
+    if encoder is None and cfg.architecture == "compact":
+        encoder, warnings = _compact_encoder(cfg)
     if encoder is None or (yaw is None and cfg.yaw_method == "costnet"):
         from .inference import InferenceCostNet, InferenceSpinNet, resolve_precision
         from .weights import load_networks
@@ -141,7 +143,7 @@ def load_models(cfg: NetworkConfig, encoder: PatchEncoder | None = None, yaw: Ya
         networks = load_networks(cfg.weights, device=cfg.device)
         precision = resolve_precision(cfg.precision, networks.device)
         if not networks.trained:
-            warnings = (
+            warnings += (
                 f"no trained weights found ({networks.source}); the networks are randomly initialised "
                 "and registration will not be meaningful — pass weights=PATH",
             )
@@ -152,6 +154,24 @@ def load_models(cfg: NetworkConfig, encoder: PatchEncoder | None = None, yaw: Ya
             yaw = CostNetYaw(InferenceCostNet(networks.costnet, precision, networks.device),
                              networks.device, cfg.batch_size, cfg.yaw_expectation)
     return Models(encoder, yaw if yaw is not None else CorrelationYaw(), warnings)
+
+
+def _compact_encoder(cfg: NetworkConfig) -> tuple[NetworkEncoder, tuple[str, ...]]:
+    """``network.architecture == "compact"``: CompactSpinNet's frozen copy from ``cfg.compact_weights``
+    (None: the shipped weights/compact.pt). A CostNet yaw head, if asked for, still comes from
+    ``cfg.weights`` (it was trained on Mini-SpinNet's maps, which the compact network imitates)."""
+    from .compact import InferenceCompactSpinNet
+    from .inference import resolve_precision
+    from .weights import load_compact
+
+    compact = load_compact(cfg.compact_weights, device=cfg.device)
+    precision = resolve_precision(cfg.precision, compact.device)
+    warnings: tuple[str, ...] = ()
+    if not compact.trained:
+        warnings = (f"no trained compact weights found ({compact.source}); the compact network is randomly "
+                    "initialised and registration will not be meaningful — pass network.compact_weights=PATH",)
+    encoder = NetworkEncoder(InferenceCompactSpinNet(compact.net, precision, compact.device), compact.device, cfg.batch_size)
+    return encoder, warnings
 
 
 def thread_probe(encoder: PatchEncoder) -> Callable[[], None] | None:

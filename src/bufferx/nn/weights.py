@@ -32,6 +32,8 @@ FORMAT_NAME = "bufferx-weights"
 FORMAT_VERSION = 1
 RANDOM_INIT_SEED = 0
 SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "bufferx.pt"
+SHIPPED_COMPACT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "compact.pt"
+COMPACT_FORMAT_NAME = "bufferx-compact-weights"
 
 # reference key prefix -> (network, our prefix)
 _REFERENCE_PREFIXES = {
@@ -301,6 +303,81 @@ def save_networks(path: str | Path, spinnet: MiniSpinNet, costnet: CostNet, meta
         "version": FORMAT_VERSION,
         "spinnet": {k: v.detach().cpu().clone() for k, v in spinnet.state_dict().items()},
         "costnet": {k: v.detach().cpu().clone() for k, v in costnet.state_dict().items()},
+        "meta": meta_plain,
+    }
+    from ..errors import InputFileError
+    from ..io import atomic_write
+
+    try:
+        atomic_write(path, lambda handle: torch.save(payload, handle))
+    except InputFileError as exc:
+        raise WeightsError(f"cannot write weights file '{path}': {exc}") from exc
+    return path
+
+
+# ---------------------------------------------------------------- the compact network (nn/compact.py)
+
+@dataclass(frozen=True)
+class CompactNetwork:
+    """CompactSpinNet in eval mode on ``device``; ``source`` says where the weights came from."""
+
+    net: nn.Module
+    device: torch.device
+    source: str
+    trained: bool
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def load_compact(path: str | Path | None = None, device: str | torch.device = "auto") -> CompactNetwork:
+    """Load CompactSpinNet from a ``bufferx-compact-weights`` file (tensors-only ``torch.load``).
+
+    ``path`` None: the shipped ``bufferx/weights/compact.pt``; if the package has none, a randomly
+    initialised network (seed ``RANDOM_INIT_SEED``) with ``trained=False``. The file records the
+    network's widths (``config``), so other widths load too. Raises WeightsError for a missing,
+    unreadable or ill-fitting file.
+    """
+    from .compact import CompactConfig, CompactSpinNet
+
+    target_device = resolve_device(device)
+    if path is None and not SHIPPED_COMPACT_WEIGHTS.is_file():
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(RANDOM_INIT_SEED)
+            net = CompactSpinNet()
+        return CompactNetwork(net.to(target_device).eval(), target_device,
+                              f"random initialisation (seed {RANDOM_INIT_SEED}; no shipped weights at {SHIPPED_COMPACT_WEIGHTS})",
+                              False)
+    weights_path = Path(path).expanduser() if path is not None else SHIPPED_COMPACT_WEIGHTS
+    source = f"'{weights_path}'"
+    obj = _read_checkpoint(weights_path, trust_pickle=False)
+    if not (isinstance(obj, Mapping) and obj.get("format") == COMPACT_FORMAT_NAME):
+        raise WeightsError(f"weights {source} are not a {COMPACT_FORMAT_NAME} file (network.architecture='compact' "
+                           "reads the compact network's own weights; Mini-SpinNet / reference checkpoints go to "
+                           "network.weights with architecture 'spinnet')")
+    if obj.get("version") != FORMAT_VERSION:
+        raise WeightsError(f"weights {source} have {COMPACT_FORMAT_NAME} version {obj.get('version')!r}; this bufferx reads version {FORMAT_VERSION}")
+    try:
+        config = CompactConfig(**dict(obj.get("config") or {}))
+    except TypeError as exc:
+        raise WeightsError(f"weights {source} have an unknown compact network config: {exc}") from exc
+    net = CompactSpinNet(config)
+    net.load_state_dict(check_state_dict("CompactSpinNet", obj.get("state_dict") or {}, net, source))
+    return CompactNetwork(net.to(target_device).eval(), target_device, str(weights_path), True, dict(obj.get("meta") or {}))
+
+
+def save_compact(path: str | Path, net: nn.Module, meta: Mapping[str, Any] | None = None) -> Path:
+    """Write CompactSpinNet (state dict, widths, JSON-able meta) atomically; loadable tensors-only."""
+    from dataclasses import asdict
+
+    path = Path(path).expanduser()
+    try:
+        meta_plain = json.loads(json.dumps(dict(meta or {})))
+    except (TypeError, ValueError) as exc:
+        raise WeightsError(f"weights meta for '{path}' must be JSON-serialisable: {exc}") from exc
+    payload = {
+        "format": COMPACT_FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "config": asdict(net.config),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
         "meta": meta_plain,
     }
     from ..errors import InputFileError
