@@ -43,6 +43,8 @@ def main() -> None:
     parser.add_argument("--case", action="append", default=None, help="keep cases containing this (repeat)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="JSON lines, one per registration; resumes")
+    parser.add_argument("--timing", type=int, default=0, metavar="REPEATS",
+                        help="only time: per pair, REPEATS rounds of every variant in turn (seeds 0..), medians")
     parser.add_argument("--variant", action="append", required=True)
     parser.add_argument("--preset", default="default")
     parser.add_argument("--limit", type=int, default=None)
@@ -54,6 +56,8 @@ def main() -> None:
     if args.case:
         pairs = [(csv, p) for csv, p in pairs if any(c in p.case_id for c in args.case)]
     pairs = pairs[: args.limit]
+    if args.timing:
+        return timing(pairs, [parse_variant(v) for v in args.variant], args.preset, args.timing)
     done = {}
     if args.out is not None and args.out.exists():
         for line in args.out.read_text().splitlines():
@@ -92,6 +96,31 @@ def main() -> None:
         print(f"| {name} | {ok}/{len(pairs)} | {wrong_claimed} | {med(rtes)} | {med(rres)} | "
               f"{statistics.median(secs):.1f} |")
         sys.stdout.flush()
+
+
+def timing(pairs, variants, preset: str, repeats: int) -> None:
+    """Median seconds per pair and variant, the variants alternating within each round (one process)."""
+    from bufferx.bench.machine import cpu_description
+
+    pipelines = {name: BufferX(get_preset(preset).replace(**overrides)).load() for name, overrides in variants}
+    names = list(pipelines)
+    print(f"{cpu_description()}; preset {preset}; {repeats} rounds")
+    print("| pair | " + " | ".join(f"{n} (s)" for n in names) + f" | {names[-1]} / {names[0]} |")
+    print("|---|" + "---|" * (len(names) + 1))
+    ratios = []
+    for _, pair in pairs:
+        source, target = load_cloud(pair.source), load_cloud(pair.target)
+        seconds: dict[str, list[float]] = {n: [] for n in names}
+        for round_index in range(repeats):
+            for name in names:
+                start = time.perf_counter()
+                pipelines[name].register(source, target, seed=round_index)
+                seconds[name].append(time.perf_counter() - start)
+        medians = [statistics.median(seconds[n]) for n in names]
+        ratios.append(medians[-1] / medians[0])
+        print(f"| {pair.case_id} | " + " | ".join(f"{m:.2f}" for m in medians) + f" | {ratios[-1]:.2f} |")
+        sys.stdout.flush()
+    print(f"median ratio {statistics.median(ratios):.2f}")
 
 
 if __name__ == "__main__":

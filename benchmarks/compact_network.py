@@ -20,7 +20,6 @@ ground-truth successes (RTE / RRE under the pair's thresholds) and median second
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
@@ -28,25 +27,12 @@ import numpy as np
 import torch
 
 from bufferx import patches
+from bufferx.bench.machine import cpu_description
 from bufferx.nn.compact import CompactConfig, CompactSpinNet, InferenceCompactSpinNet, macs_per_patch
 from bufferx.nn.inference import InferenceSpinNet
 from bufferx.nn.spinnet import MiniSpinNet, count_parameters
 
 PATCHES = 1500
-
-
-def cpu_description() -> str:
-    model, flags = platform.processor() or "unknown CPU", set()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-            elif line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    isa = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
-    return f"{model}; ISA: {' '.join(isa) or 'unknown'}; torch {torch.__version__}, {torch.get_num_threads()} thread(s)"
 
 
 def time_network(module, features: torch.Tensor, batch: int) -> float:

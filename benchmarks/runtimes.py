@@ -74,7 +74,7 @@ def main() -> None:
     args = parser.parse_args()
     import onnxruntime as ort
 
-    from compact_network import cpu_description
+    from bufferx.bench.machine import cpu_description
 
     torch.set_num_threads(args.threads)
     print(cpu_description(), f"; onnxruntime {ort.__version__}")

@@ -11,17 +11,7 @@ from bufferx.nn.compact import CompactConfig, CompactSpinNet, InferenceCompactSp
 from bufferx.nn.spinnet import MiniSpinNet
 from bufferx.nn.weights import SHIPPED_COMPACT_WEIGHTS, load_compact, load_networks, save_compact
 
-W = 20
-
-
-def random_cells(batch: int, seed: int = 0) -> torch.Tensor:
-    gen = torch.Generator().manual_seed(seed)
-    return torch.rand((batch, 3, 420, 10), generator=gen) * 2 - 1
-
-
-def roll_cells_azimuth(cells: torch.Tensor, shift: int) -> torch.Tensor:
-    b = cells.shape[0]
-    return cells.view(b, 3, 3, 7, W, 10).roll(shift, dims=4).reshape(b, 3, 420, 10)
+from test_nn import random_cells, roll_cells_azimuth
 
 
 @pytest.fixture(scope="module")

@@ -293,23 +293,31 @@ def save_networks(path: str | Path, spinnet: MiniSpinNet, costnet: CostNet, meta
     ``meta`` must be JSON-serialisable (it is stored as plain Python values so the
     file stays loadable with ``weights_only=True``).
     """
+    return _write_weights(path, meta, {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "spinnet": _cpu_state(spinnet),
+        "costnet": _cpu_state(costnet),
+    })
+
+
+def _cpu_state(module: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+
+
+def _write_weights(path: str | Path, meta: Mapping[str, Any] | None, payload: dict[str, Any]) -> Path:
+    """``payload`` plus ``meta`` (checked JSON-serialisable, stored as plain values so the file loads with
+    ``weights_only=True``) written atomically to ``path``; returns the path."""
     path = Path(path).expanduser()
     try:
         meta_plain = json.loads(json.dumps(dict(meta or {})))
     except (TypeError, ValueError) as exc:
         raise WeightsError(f"weights meta for '{path}' must be JSON-serialisable: {exc}") from exc
-    payload = {
-        "format": FORMAT_NAME,
-        "version": FORMAT_VERSION,
-        "spinnet": {k: v.detach().cpu().clone() for k, v in spinnet.state_dict().items()},
-        "costnet": {k: v.detach().cpu().clone() for k, v in costnet.state_dict().items()},
-        "meta": meta_plain,
-    }
     from ..errors import InputFileError
     from ..io import atomic_write
 
     try:
-        atomic_write(path, lambda handle: torch.save(payload, handle))
+        atomic_write(path, lambda handle: torch.save({**payload, "meta": meta_plain}, handle))
     except InputFileError as exc:
         raise WeightsError(f"cannot write weights file '{path}': {exc}") from exc
     return path
@@ -368,23 +376,9 @@ def save_compact(path: str | Path, net: nn.Module, meta: Mapping[str, Any] | Non
     """Write CompactSpinNet (state dict, widths, JSON-able meta) atomically; loadable tensors-only."""
     from dataclasses import asdict
 
-    path = Path(path).expanduser()
-    try:
-        meta_plain = json.loads(json.dumps(dict(meta or {})))
-    except (TypeError, ValueError) as exc:
-        raise WeightsError(f"weights meta for '{path}' must be JSON-serialisable: {exc}") from exc
-    payload = {
+    return _write_weights(path, meta, {
         "format": COMPACT_FORMAT_NAME,
         "version": FORMAT_VERSION,
         "config": asdict(net.config),
-        "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
-        "meta": meta_plain,
-    }
-    from ..errors import InputFileError
-    from ..io import atomic_write
-
-    try:
-        atomic_write(path, lambda handle: torch.save(payload, handle))
-    except InputFileError as exc:
-        raise WeightsError(f"cannot write weights file '{path}': {exc}") from exc
-    return path
+        "state_dict": _cpu_state(net),
+    })
