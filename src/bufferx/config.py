@@ -112,7 +112,8 @@ class NetworkConfig:
     # 1/8.8 of the multiply-adds, distilled from Mini-SpinNet) from ``compact_weights``; pair it with
     # yaw_method="correlation". Measured (BENCHMARKS.md "Compact descriptor network", lite, correlation yaw):
     # 17/18 shared and 15/18 simulated vs 18/18 and 14/18, fewer right poses flagged, descriptor stage
-    # ~3.5x faster. One seed, one pair either way, so the default stays with the reference network.
+    # ~3.5x faster. One seed, one pair either way, so the default preset stays with the reference network;
+    # the lite preset uses the compact one (PRESETS below).
     architecture: Literal["spinnet", "compact"] = "spinnet"
     compact_weights: str | None = None  # None: the compact weights shipped in the package (weights/compact.pt)
 
@@ -359,7 +360,12 @@ PRESETS: dict[str, BufferXConfig] = {
     # simulated pairs): the global scale first (reference code) registers 23/35 alone, the middle
     # (paper) 18/35; tau_N = 20 then gives 26/35 at 1,500 keypoints. 750 keypoints are 2x faster per
     # scale but register 24/35, and exit early less often (3DMatch 4 -> 0: 16 inliers, not 75).
+    # Since (issue 14, BENCHMARKS.md "Overlap region and view points", lite table): CompactSpinNet with the
+    # correlation yaw registers what Mini-SpinNet with CostNet does (17/18 moved shared, 15/18 simulated, no wrong
+    # pose flagged; 14 vs 15 right poses flagged on the shared set) in 2.2-2.3x less time (median 2.5 vs 5.8 s
+    # and 6.2 vs 13.9 s, AMD EPYC AVX2).
     "lite": BufferXConfig(
+        network=NetworkConfig(architecture="compact", yaw_method="correlation"),
         solver=SolverConfig(name="kiss"),
         early_exit=EarlyExitConfig(enabled=True, first_scale="global", min_inliers=20),
     ),
@@ -374,12 +380,14 @@ def resolve_config(
     device: str = "auto",
     refine: str | None = None,
 ) -> BufferXConfig:
-    """The configuration a call asks for: ``config`` (else the ``preset``), with ``weights``,
-    ``device`` (unless "auto") and ``refine`` (unless None) overriding their config fields."""
+    """The configuration a call asks for: ``config`` (else the ``preset``), with ``weights`` (a Mini-SpinNet
+    checkpoint: it also sets ``network.architecture = "spinnet"``), ``device`` (unless "auto") and ``refine``
+    (unless None) overriding their config fields."""
     cfg = config if config is not None else get_preset(preset)
     network: dict[str, Any] = {}
-    if weights is not None:
+    if weights is not None:  # a Mini-SpinNet / reference checkpoint: the full network reads it
         network["weights"] = str(weights)
+        network["architecture"] = "spinnet"
     if device != "auto":
         network["device"] = device
     if network:
