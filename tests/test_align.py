@@ -221,8 +221,12 @@ def test_bag_errors_are_one_line(tmp_path, scan_set):
 def _small_config(tmp_path):
     from bufferx.config import get_preset
 
-    # every scale on every pair, so the count of extractions is exact (400 keypoints: confidences too low to use)
-    cfg = get_preset("lite").replace(early_exit={"enabled": False})
+    # every scale on every pair, so the count of extractions is exact (400 keypoints: confidences too low to use).
+    # Mini-SpinNet + CostNet, the network this set's poses were checked with: the lite preset's compact network
+    # flips scan 1 of this near-symmetric simulated object by 179 deg (recorded in BENCHMARKS.md, "Compact
+    # descriptor network"); what this test checks is align's bookkeeping and graph, not the network.
+    cfg = get_preset("lite").replace(early_exit={"enabled": False},
+                                     network={"architecture": "spinnet", "yaw_method": "costnet"})
     path = tmp_path / "cfg.json"
     path.write_text(cfg.to_json())
     return cfg, path
