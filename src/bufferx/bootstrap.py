@@ -23,7 +23,7 @@ import numpy as np
 
 from .config import SCALE_NAMES, BootstrapConfig
 from .errors import ConfigError, PointCloudError
-from .geometry import pca
+from .geometry import in_ball, pca
 from .patch_radii import check_cloud, estimate_radii
 from .sampling import voxel_downsample
 
@@ -197,8 +197,6 @@ def _up_guard_trips(up_disagreement: float | None, cfg: BootstrapConfig) -> bool
 REACH_QUANTILE = 0.99  # a cloud's reach: this quantile of its downsampled points' distances from its viewpoint
 VIEWPOINT_CELL_FRACTION = 0.05  # viewpoint cells: this share of the bounding-box diagonal (at most 21 a side)
 VIEWPOINT_CELLS = 5  # the viewpoint: the median of the raw points in this many densest cells
-
-
 VIEWPOINT_MIN_SHARE = 0.25  # a scanner's cloud: its densest cells hold at least this share of the points
 
 
@@ -231,22 +229,18 @@ class OverlapRegion:
     """Where two scans taken from one place can overlap (working frame; [ours], bootstrap.overlap_region).
 
     far_role: the cloud that reaches farther; its keypoints (and the radius estimate) come from its points
-    within ``radius`` of its viewpoint (``centre``). viewpoint / reach: per role, the estimated viewpoint
-    (``estimate_viewpoint``) and the 99th percentile of the downsampled cloud's distances from it.
+    within ``radius`` of ``centre``, its estimated viewpoint (``estimate_viewpoint``). reach: per role, the
+    99th percentile of the downsampled cloud's distances from its viewpoint.
     """
 
     far_role: Role
     radius: float
-    viewpoint: dict[str, np.ndarray]
+    centre: np.ndarray
     reach: dict[str, float]
 
     @property
     def near_role(self) -> Role:
         return "target" if self.far_role == "source" else "source"
-
-    @property
-    def centre(self) -> np.ndarray:
-        return self.viewpoint[self.far_role]
 
     def keypoint_region(self, role: Role) -> tuple[float, float, float, float] | None:
         """(x, y, z, radius): the ball ``role``'s keypoints are drawn in; None: anywhere."""
@@ -264,8 +258,8 @@ def overlap_region(viewpoint: dict[str, np.ndarray], source_down: np.ndarray, ta
     """The co-located-scan region of ``cfg.overlap_region`` (None: keypoints over the whole clouds).
 
     viewpoint: source / target -> (3,) ``estimate_viewpoint`` of the raw cloud (None: no scanner, and the
-    rule does not fire); source_down, target_down: downsampled (even density, so a dense shell of returns from the sensor's own platform
-    counts by its area, not its points). Fires when one cloud's reach is at least
+    rule does not fire); source_down, target_down: downsampled (even density, so a dense shell of returns
+    from the sensor's own platform counts by its area, not its points). Fires when one cloud's reach is at least
     ``overlap_min_reach_ratio`` times the other's: if the two sensors stood together (one rig, one
     place), nothing of the far cloud beyond ``overlap_margin`` x the near reach of its viewpoint can
     overlap. Deterministic, no draws, and independent of the input poses.
@@ -285,12 +279,7 @@ def overlap_region(viewpoint: dict[str, np.ndarray], source_down: np.ndarray, ta
     near: Role = "target" if far == "source" else "source"
     if not reach[near] > 0.0 or reach[far] < cfg.overlap_min_reach_ratio * reach[near]:
         return None
-    return OverlapRegion(far, cfg.overlap_margin * reach[near], viewpoint, reach)
-
-
-def in_ball(points: np.ndarray, ball: tuple[float, float, float, float]) -> np.ndarray:
-    """(N, 3) -> (N,) bool: within ball = (x, y, z, radius)."""
-    return np.linalg.norm(np.asarray(points) - np.asarray(ball[:3]), axis=1) <= ball[3]
+    return OverlapRegion(far, cfg.overlap_margin * reach[near], viewpoint[far], reach)
 
 
 # --------------------------------------------------------------------------- #
@@ -348,8 +337,8 @@ def _pinned_radii(cfg: BootstrapConfig) -> tuple[float, ...] | None:
     return tuple(_positive_finite(r, f"bootstrap.radii[{i}]") for i, r in enumerate(cfg.radii))
 
 
-def _radii(source_down: np.ndarray, target_down: np.ndarray, region: OverlapRegion | None, cfg: BootstrapConfig, cap: float | None, rng: np.random.Generator
-           ) -> tuple[tuple[float, ...], Role, list[str]]:
+def _radii(source_down: np.ndarray, target_down: np.ndarray, region: OverlapRegion | None, cfg: BootstrapConfig,
+           cap: float | None, rng: np.random.Generator) -> tuple[tuple[float, ...], Role, list[str]]:
     """ALGORITHM 1.2 on the denser downsampled cloud, within its keypoint region when there is one.
 
     -> (radii per scale, the density reference role, notes). Draws: the FPS start of the radius queries.

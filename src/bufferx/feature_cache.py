@@ -29,6 +29,7 @@ import torch
 from . import patches, sampling
 from .config import SCALE_NAMES
 from .errors import ConfigError
+from .geometry import in_ball
 
 if TYPE_CHECKING:
     from .nn.encoders import PatchEncoder
@@ -130,7 +131,7 @@ def select_keypoints(points_down: np.ndarray, settings: FeatureSettings, scale: 
     rng = stream_rng(settings.seed, "keypoints", settings.keypoint_draw(scale))
     candidates = points_down
     if region is not None:
-        inside = points_down[np.linalg.norm(points_down - np.asarray(region[:3]), axis=1) <= region[3]]
+        inside = points_down[in_ball(points_down, region)]
         candidates = inside if len(inside) else points_down
     return candidates[sampling.farthest_point_sampling(candidates, settings.num_keypoints, rng)]
 

@@ -99,6 +99,11 @@ def pca(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return values[order], vectors[:, order]
 
 
+def in_ball(points: np.ndarray, ball: tuple[float, float, float, float]) -> np.ndarray:
+    """(N, 3) -> (N,) bool: within the closed ball = (x, y, z, radius)."""
+    return np.linalg.norm(np.asarray(points) - np.asarray(ball[:3]), axis=1) <= ball[3]
+
+
 def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     """RRE = arccos((tr(R_est^T R_gt) - 1) / 2) in degrees."""
     cos = (np.trace(R_est.T @ R_gt) - 1.0) / 2.0

@@ -230,10 +230,12 @@ class BufferX:
         -> (the solution, its pose check, one ScaleTrace per scale run).
         """
         cfg = self.config
-        settings = FeatureSettings(boot.mode, tuple(float(v) for v in prepared.sensor_origin), int(seed),
-                                   cfg.keypoints.num_keypoints, cfg.keypoints.per_scale, cfg.patches.points_per_patch)
-        clouds = [CloudFeatures(points, role, self._cloud_settings(settings, boot, role), models.encoder,
-                                self.feature_cache, run.timed, region=boot.keypoint_region(role))
+        views = {role: self._view_point(boot, role, prepared.sensor_origin) for role in ("source", "target")}
+        clouds = [CloudFeatures(points, role,
+                                FeatureSettings(boot.mode, tuple(float(v) for v in views[role]), int(seed),
+                                                cfg.keypoints.num_keypoints, cfg.keypoints.per_scale,
+                                                cfg.patches.points_per_patch),
+                                models.encoder, self.feature_cache, run.timed, region=boot.keypoint_region(role))
                   for role, points in (("source", boot.source_down), ("target", boot.target_down))]
         order = _scale_order(cfg)
         scales: list[ScaleMatches] = []
@@ -244,8 +246,7 @@ class BufferX:
             scales.append(matches)
             trace.append(step)
             if cfg.early_exit.enabled and index == 0 and len(order) > 1:
-                solution = self._solve(scales, boot, self._view_point(boot, "source", prepared.sensor_origin), seed,
-                                       run)
+                solution = self._solve(scales, boot, views["source"], seed, run)
                 exited, check = self._exits_early(solution, boot, run)
                 trace[-1] = dataclasses.replace(
                     step, T_target_source=prepared.to_input_frame(solution.T_target_source),
@@ -254,18 +255,13 @@ class BufferX:
                     break
                 check = None  # it checked the first scale's pose, not the pooled one
         else:
-            solution = self._solve(scales, boot, self._view_point(boot, "source", prepared.sensor_origin), seed, run)
+            solution = self._solve(scales, boot, views["source"], seed, run)
             trace[-1] = dataclasses.replace(trace[-1], elapsed_s=run.elapsed())
         if check is None:
             check = self._check_pose(solution, boot, run)
         trace = [dataclasses.replace(step, num_consensus=n, radius=prepared.to_input_length(step.radius))
                  for step, n in zip(trace, solution.scale_consensus)]
         return solution, check, tuple(trace)
-
-    def _cloud_settings(self, settings: FeatureSettings, boot: BootstrapEstimate, role: str) -> FeatureSettings:
-        """The settings of one cloud: ``settings`` with the cloud's own view point (``_view_point``)."""
-        view = self._view_point(boot, role, np.asarray(settings.sensor_origin))
-        return dataclasses.replace(settings, sensor_origin=tuple(float(v) for v in view))
 
     def _view_point(self, boot: BootstrapEstimate, role: str, origin: np.ndarray) -> np.ndarray:
         """Where ``role``'s sensor stood (working frame), per ``bootstrap.viewpoint``: the sensor origin, or the
