@@ -7,6 +7,9 @@ import pytest
 
 from bufferx import patch_radii
 from bufferx.bootstrap import (
+    ground_flatness,
+    retry_estimate,
+    tilt_deg,
     CloudShape,
     analyse_shape,
     choose_mode,
@@ -310,7 +313,7 @@ def test_up_disagreement_ignores_yaw():
 def test_level_scan_pair_is_gravity_and_a_tilted_source_is_lrf_with_a_note():
     source, target = scan_like(0), scan_like(1)
     yaw = _axis_rotation([0, 0, 1], 40.0)
-    cfg = BootstrapConfig(radius_queries=100)
+    cfg = BootstrapConfig(radius_queries=100, tilt_rule="lrf")  # levelling: the next test
     level = run_bootstrap(source @ yaw.T, target, cfg, np.random.default_rng(0))
     assert level.mode == "gravity" and level.up_disagreement_deg < 0.3
     assert not any("up directions" in n for n in level.notes)
@@ -329,6 +332,50 @@ def test_level_scan_pair_is_gravity_and_a_tilted_source_is_lrf_with_a_note():
     # a pinned mode is kept
     pinned = run_bootstrap(source @ tilt.T, target, replace(cfg, gravity_aligned=True), np.random.default_rng(0))
     assert pinned.mode == "gravity" and not any("up directions" in n for n in pinned.notes)
+
+
+def test_a_tilted_scan_is_levelled_by_its_own_up_and_solved_in_gravity_mode():
+    source, target = scan_like(0), scan_like(1)
+    cfg = BootstrapConfig(radius_queries=100)
+    origin = np.array([1.0, -2.0, 0.5])
+    for degrees in (10.0, 45.0):
+        tilt = _axis_rotation([1, 1, 0], degrees) @ _axis_rotation([0, 0, 1], 40.0)
+        tilted_source = (source - origin) @ tilt.T + origin  # tilted about its sensor
+        est = run_bootstrap(tilted_source, target, cfg, np.random.default_rng(0), origin)
+        assert est.mode == "gravity" and est.levelling is not None
+        assert any("levelled by its own up direction" in n and f"source tilted {degrees:.1f}" in n for n in est.notes)
+        # each levelled cloud's up is +z, and the levelling turns about the sensor origin
+        for role in ("source", "target"):
+            assert tilt_deg(est.up[role]) < 0.3
+            motion = est.levelling[role]
+            assert np.allclose(motion[:3, :3] @ origin + motion[:3, 3], origin)
+        # the levelled source is the scene turned upright: a yaw of the untilted source about the origin
+        R_source = est.levelling["source"][:3, :3] @ tilt
+        assert abs(R_source[2, 2]) > math.cos(math.radians(0.3))
+        # a pose between the levelled clouds comes back composed with both levellings
+        T_levelled = np.eye(4)
+        T_levelled[:3, 3] = [0.5, 0.0, 0.0]
+        composed = est.to_working_frame(T_levelled)
+        assert np.allclose(composed, np.linalg.inv(est.levelling["target"]) @ T_levelled @ est.levelling["source"])
+        # the unlevelled estimate is the fallback: LRF mode, as with tilt_rule="lrf"
+        assert est.fallback is not None and est.fallback.mode == "lrf" and est.fallback.levelling is None
+        again, what = retry_estimate(est, cfg, np.random.default_rng(0))
+        assert again is est.fallback and what == "the clouds as given"
+        lrf = run_bootstrap(tilted_source, target, replace(cfg, tilt_rule="lrf"), np.random.default_rng(0), origin)
+        assert lrf.mode == "lrf" and lrf.levelling is None and np.array_equal(lrf.source_down, est.fallback.source_down)
+    # past level_max_tilt_deg, or without a flat ground, the pair stays in LRF mode
+    tilt = _axis_rotation([1, 1, 0], 45.0)
+    assert run_bootstrap(source @ tilt.T, target, replace(cfg, level_max_tilt_deg=30.0),
+                         np.random.default_rng(0)).levelling is None
+    plane = np.c_[np.random.default_rng(4).uniform(-10, 10, (3000, 2)), np.zeros(3000)]
+    bowl = plane + np.c_[np.zeros((3000, 2)), 0.2 * np.sum(plane[:, :2] ** 2, axis=1)]  # a near-field shell
+    up = np.array([0.0, 0.0, 1.0])
+    assert ground_flatness(plane, up) < 1e-12 and ground_flatness(bowl, up) > 0.05
+    assert ground_flatness(source, up) < cfg.level_max_ground_flatness  # the scan's ground
+    assert run_bootstrap(source @ tilt.T, target, replace(cfg, level_max_ground_flatness=1e-9),
+                         np.random.default_rng(0)).levelling is None
+    with pytest.raises(ConfigError, match="tilt_rule"):
+        run_bootstrap(source @ tilt.T, target, replace(cfg, tilt_rule="upright"), np.random.default_rng(0))
 
 
 def test_mode_guard_threshold():

@@ -23,7 +23,7 @@ import numpy as np
 
 from .config import SCALE_NAMES, BootstrapConfig
 from .errors import ConfigError, PointCloudError
-from .geometry import in_ball, pca
+from .geometry import in_ball, make_transform, pca, rotation_taking_to_z
 from .patch_radii import check_cloud, estimate_radii
 from .sampling import voxel_downsample
 
@@ -140,6 +140,23 @@ def estimate_up(points: np.ndarray, v3: np.ndarray, lowest_share: float = 0.2, i
             break
         up = normal if normal @ up >= 0 else -normal
     return up / np.linalg.norm(up)
+
+
+def ground_flatness(points: np.ndarray, up: np.ndarray, lowest_share: float = 0.2) -> float:
+    """How far the lowest points along ``up`` are from one plane: l3 / l2 of their covariance (0: a plane).
+
+    points (N, 3), the voxel-downsampled cloud; up (3,) from ``estimate_up``. A LiDAR's ground gives
+    under 0.004 (shared LiDAR scans, level or tilted); lowest points that are no ground (a slope, a wall,
+    a near-field shell) give 0.01-0.07, and then their normal is no up direction (measured: 13-39 deg off
+    the target's up under the ground truth; BENCHMARKS.md "Tilted sensors").
+    """
+    points = np.asarray(points, dtype=np.float64)
+    keep = max(3, math.ceil(lowest_share * len(points)))
+    if keep >= len(points):
+        return 1.0
+    lowest = points[np.argpartition(points @ up, keep - 1)[:keep]]
+    eigenvalues, _ = pca(lowest)
+    return float(eigenvalues[2] / eigenvalues[1]) if eigenvalues[1] > 0 else 1.0
 
 
 def up_disagreement_deg(up_source: np.ndarray, up_target: np.ndarray) -> float:
@@ -317,6 +334,18 @@ class BootstrapEstimate:
     # per role, estimate_viewpoint (working frame; None: no single scanner)
     viewpoint: dict[str, np.ndarray | None] = field(default_factory=dict)
     radius_notes: tuple[str, ...] = ()  # the notes of the radius estimate (also in notes)
+    # [ours] bootstrap.tilt_rule "level": per role the rigid motion (4, 4) that levelled the cloud (working
+    # frame -> levelled frame); every later stage works in the levelled frames. None: not levelled
+    levelling: dict[str, np.ndarray] | None = None
+    # what to solve when this estimate's pose is not judged a success: the unlevelled estimate of a levelled
+    # pair (then its own fallback), the whole clouds of one with an overlap region (``retry_estimate``)
+    fallback: "BootstrapEstimate | None" = None
+
+    def to_working_frame(self, T_levelled: np.ndarray) -> np.ndarray:
+        """A pose between the levelled clouds (4, 4) -> the same pose between the working frames."""
+        if self.levelling is None:
+            return np.asarray(T_levelled, dtype=np.float64)
+        return np.linalg.inv(self.levelling["target"]) @ T_levelled @ self.levelling["source"]
 
     def keypoint_region(self, role: Role) -> tuple[float, float, float, float] | None:
         """(x, y, z, radius): the ball ``role``'s keypoints are drawn in; None: anywhere."""
@@ -380,14 +409,46 @@ def _radii(source_down: np.ndarray, target_down: np.ndarray, region: OverlapRegi
     return radii, density_reference, notes
 
 
+def tilt_deg(up: np.ndarray) -> float:
+    """The angle (deg) of an up direction (unit (3,)) from its cloud's own +z."""
+    return math.degrees(math.acos(min(1.0, abs(float(up[2])))))
+
+
+def levelling_motion(up: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    """The rigid motion (4, 4) that turns ``up`` (unit (3,)) to +z about ``pivot`` (3,), by the least rotation
+    (no yaw of its own: mode B finds the yaw)."""
+    R = rotation_taking_to_z(up if up[2] >= 0 else -up)
+    pivot = np.asarray(pivot, dtype=np.float64)
+    return make_transform(R, pivot - R @ pivot)
+
+
+def _levelling_applies(shapes: dict[str, CloudShape], downs: dict[str, np.ndarray], ups: dict[str, np.ndarray],
+                       mode: Mode, cfg: BootstrapConfig) -> bool:
+    """bootstrap.tilt_rule "level": mode B refused only for tilt (both clouds disc-like, each tilted at most
+    ``level_max_tilt_deg``, each up direction from a flat ground, ``ground_flatness``), the mode not pinned."""
+    if cfg.tilt_rule == "lrf" or cfg.gravity_aligned is not None or mode != "lrf":
+        return False
+    if cfg.tilt_rule != "level":
+        raise ConfigError(f"bootstrap.tilt_rule: {cfg.tilt_rule!r} is not one of level, lrf")
+    return all(
+        shapes[role].is_disc_like(cfg.sphericity_threshold) and tilt_deg(ups[role]) <= cfg.level_max_tilt_deg
+        and ground_flatness(downs[role], ups[role], cfg.up_lowest_share) <= cfg.level_max_ground_flatness
+        for role in ("source", "target"))
+
+
 def run_bootstrap(
-    source: np.ndarray, target: np.ndarray, cfg: BootstrapConfig, rng: np.random.Generator
+    source: np.ndarray, target: np.ndarray, cfg: BootstrapConfig, rng: np.random.Generator,
+    sensor_origin: np.ndarray | None = None,
 ) -> BootstrapEstimate:
     """ALGORITHM 1 for a pair: shapes, voxel size, downsampled clouds, overlap region, radii, mode.
 
-    source (N, 3), target (M, 3) in the same units. Random draws, in order: source PCA sample, target PCA
-    sample, FPS start of the radius queries (the overlap region and the up directions draw nothing).
+    source (N, 3), target (M, 3) in the same units; sensor_origin (3,): where both frames' sensors sit
+    (default: the working origin), the point a levelled cloud turns about (``bootstrap.tilt_rule``).
+    Random draws, in order: source PCA sample, target PCA sample, FPS start of the radius queries (the
+    overlap region and the up directions draw nothing); a levelled pair draws them again on the levelled
+    clouds.
     """
+    sensor_origin = np.zeros(3) if sensor_origin is None else np.asarray(sensor_origin, dtype=np.float64)
     source = check_cloud(source, "source")
     target = check_cloud(target, "target")
     pinned_voxel = None if cfg.voxel_size is None else _positive_finite(cfg.voxel_size, "bootstrap.voxel_size")
@@ -423,6 +484,7 @@ def run_bootstrap(
            for role, down in (("source", source_down), ("target", target_down))}
     disagreement = up_disagreement_deg(ups["source"], ups["target"])
     mode = choose_mode(shapes["source"], shapes["target"], cfg, disagreement)
+    levelling = _levelling_applies(shapes, {"source": source_down, "target": target_down}, ups, mode, cfg)
     if mode == "lrf" and choose_mode(shapes["source"], shapes["target"], cfg) == "gravity":
         notes.append(
             f"the clouds' up directions differ by {disagreement:.1f} deg (no yaw aligns them; limit "
@@ -431,7 +493,7 @@ def run_bootstrap(
         )
     for up in ups.values():
         up.flags.writeable = False
-    return BootstrapEstimate(
+    estimate = BootstrapEstimate(
         voxel_size=float(voxel),
         radii=dict(zip(SCALE_NAMES, (float(r) for r in radii))),
         mode=mode,
@@ -454,6 +516,39 @@ def run_bootstrap(
         viewpoint=viewpoint,
         radius_notes=tuple(radius_notes),
     )
+    if levelling:  # the unlevelled estimate stays as the fallback (BootstrapEstimate.fallback)
+        return dataclasses.replace(_levelled(source, target, ups, cfg, rng, sensor_origin), fallback=estimate)
+    return estimate
+
+
+def _levelled(source: np.ndarray, target: np.ndarray, ups: dict[str, np.ndarray], cfg: BootstrapConfig,
+              rng: np.random.Generator, sensor_origin: np.ndarray) -> BootstrapEstimate:
+    """The bootstrap of the pair with each cloud levelled by its own up direction (``levelling_motion``);
+    the estimate keeps the motions so the pose can be composed back (``BootstrapEstimate.to_working_frame``)."""
+    motions = {role: levelling_motion(ups[role], sensor_origin) for role in ("source", "target")}
+    clouds = {role: points @ motions[role][:3, :3].T + motions[role][:3, 3]
+              for role, points in (("source", source), ("target", target))}
+    # levelled, the clouds share +z as up; their smallest principal axis need not be it (a side scanner
+    # sees more wall than ground), so mode B is pinned rather than tested again
+    boot = run_bootstrap(clouds["source"], clouds["target"], dataclasses.replace(cfg, tilt_rule="lrf", gravity_aligned=True),
+                         rng, sensor_origin)
+    for motion in motions.values():
+        motion.flags.writeable = False
+    note = (f"each cloud levelled by its own up direction (source tilted {tilt_deg(ups['source']):.1f} deg, target "
+            f"{tilt_deg(ups['target']):.1f} deg; bootstrap.tilt_rule = 'level'): solved in gravity mode")
+    return dataclasses.replace(boot, levelling=motions, notes=(note,) + boot.notes,
+                               estimated={**boot.estimated, "mode": True})
+
+
+def retry_estimate(boot: BootstrapEstimate, cfg: BootstrapConfig, rng: np.random.Generator
+                   ) -> tuple[BootstrapEstimate | None, str]:
+    """What to solve when ``boot``'s pose is not judged a success -> (estimate or None, what it is, for a note):
+    the unlevelled pair (LRF mode) after a levelled one, the whole clouds after an overlap region."""
+    if boot.fallback is not None:
+        return boot.fallback, "the clouds as given"
+    if boot.region is not None:
+        return whole_clouds(boot, cfg, rng), "the whole clouds"
+    return None, ""
 
 
 def whole_clouds(boot: BootstrapEstimate, cfg: BootstrapConfig, rng: np.random.Generator) -> BootstrapEstimate:

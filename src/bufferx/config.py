@@ -63,6 +63,15 @@ class BootstrapConfig:
     # success bound, so gravity mode's least rotation error cannot alone make a pair fail
     gravity_max_up_disagreement_deg: float | None = 2.5
     up_lowest_share: float = 0.2  # share of the lowest points whose plane gives a cloud's up direction
+    # [ours] tilted scanners (ALGORITHM 3): "level" = when both clouds are disc-like but mode B is refused
+    # only for their tilt (a cloud not level, or the up-direction guard), rotate each cloud so its own up
+    # direction (estimate_up) is +z, about the sensor origin, and solve the levelled pair in gravity mode
+    # (the pose is composed back; a note says so). Only for tilts up to level_max_tilt_deg: beyond that the
+    # cloud is no tilted scanner (a wall, a handheld scan pointing down) and LRF mode stays.
+    # "lrf": such pairs go to LRF mode (the behaviour before).
+    tilt_rule: Literal["level", "lrf"] = "level"
+    level_max_tilt_deg: float = 60.0
+    level_max_ground_flatness: float = 0.005  # bootstrap.ground_flatness of each cloud's lowest points
     # [ours] overlap-aware sampling (bootstrap.overlap_region; "whole" = the reference: keypoints and radii
     # from the whole clouds). "co_located": when one cloud reaches overlap_min_reach_ratio times farther from
     # its viewpoint than the other (a near-field sensor beside a long-range one, a scan in a corridor against
@@ -184,8 +193,12 @@ class EarlyExitConfig:
     first_scale: Literal["global", "middle", "local"] = "middle"
     # "inliers" (reference): stop when the first scale's solver inliers >= min_inliers (tau_N);
     # "confidence" [ours]: stop when the calibrated success flag (confidence.py) says the first
-    # scale's pose is right (KISS's inlier count is near zero on sparse LiDAR keypoints even then)
-    rule: Literal["inliers", "confidence"] = "inliers"
+    # scale's pose is right (KISS's inlier count is near zero on sparse LiDAR keypoints even then);
+    # "support" [ours]: stop when the solver's inliers or the winning hypothesis's consensus inliers
+    # (under the consensus threshold, which grows with range) reach min_inliers. KISS counts a match
+    # only when each residual component is under 1.5 v: LiDAR keypoints at range are rarely that close
+    # to their partner, so a right first scale (KITTI 10 -> 0: 323 consensus inliers) counted 0.
+    rule: Literal["inliers", "confidence", "support"] = "inliers"
     min_inliers: int = 50  # tau_N
 
 

@@ -163,19 +163,22 @@ class BufferX:
         models = self._models()
         run.warnings += models.warnings
         with run.stage("bootstrap"):  # 1. voxel size, overlap region, radii, mode
-            boot = bootstrap_stage.run_bootstrap(prepared.source, prepared.target, cfg.bootstrap, rng)
+            boot = bootstrap_stage.run_bootstrap(prepared.source, prepared.target, cfg.bootstrap, rng,
+                                                  prepared.sensor_origin)
         run.warnings += boot.warnings
         result = self._register_from(boot, prepared, models, seed, run)
-        if boot.region is not None and not result.success:
-            # the region assumes the scans were taken together; when its pose is not judged right, the whole clouds
+        if not result.success:
+            # the overlap region assumes the scans were taken together, the levelling that the lowest points are
+            # ground: when the pose is not judged right, solve once more without that assumption
             with run.stage("bootstrap"):
-                whole = bootstrap_stage.whole_clouds(boot, cfg.bootstrap, rng)
-            retry = self._register_from(whole, prepared, models, seed, run)
-            kept, which = (retry, "the whole clouds'") if retry.confidence > result.confidence else (
-                result, "the region's")
-            note = (f"the pose from the overlap region was not judged a success (confidence {result.confidence:.2f}); "
-                    f"solved again on the whole clouds (confidence {retry.confidence:.2f}): kept {which}")
-            result = dataclasses.replace(kept, notes=kept.notes + (note,))
+                fallback, what = bootstrap_stage.retry_estimate(boot, cfg.bootstrap, rng)
+            if fallback is not None:
+                retry = self._register_from(fallback, prepared, models, seed, run)
+                first = "the levelled clouds" if boot.levelling is not None else "the overlap region"
+                kept, which = (retry, "the second") if retry.confidence > result.confidence else (result, "the first")
+                note = (f"the pose from {first} was not judged a success (confidence {result.confidence:.2f}); "
+                        f"solved again on {what} (confidence {retry.confidence:.2f}): kept {which}, the more confident")
+                result = dataclasses.replace(kept, notes=kept.notes + (note,))
         return dataclasses.replace(result, timings={**run.seconds, "total": run.elapsed()},
                                    warnings=tuple(dict.fromkeys(run.warnings)))
 
@@ -194,7 +197,7 @@ class BufferX:
         success, confidence, reason = judge(evidence, solution.failure_reason)
         run.seconds["total"] = run.elapsed()
         return RegistrationResult(
-            T_target_source=prepared.to_input_frame(T_work),  # undo the common offset (and units)
+            T_target_source=prepared.to_input_frame(boot.to_working_frame(T_work)),  # undo levelling, offset, units
             success=success,
             num_inliers=evidence.num_inliers,
             inlier_ratio=evidence.inlier_ratio,
@@ -216,7 +219,7 @@ class BufferX:
             evidence=evidence_to_dict(evidence),
             verification=None if verified is None else {
                 **verified.to_dict(),
-                "T_target_source_global": prepared.to_input_frame(solution.T_target_source).tolist()},
+                "T_target_source_global": prepared.to_input_frame(boot.to_working_frame(solution.T_target_source)).tolist()},
             trace=trace,
             notes=prepared.notes + boot.notes,
         )
@@ -249,7 +252,7 @@ class BufferX:
                 solution = self._solve(scales, boot, views["source"], seed, run)
                 exited, check = self._exits_early(solution, boot, run)
                 trace[-1] = dataclasses.replace(
-                    step, T_target_source=prepared.to_input_frame(solution.T_target_source),
+                    step, T_target_source=prepared.to_input_frame(boot.to_working_frame(solution.T_target_source)),
                     num_solver_inliers=solution.evidence.num_inliers, exited=exited, elapsed_s=run.elapsed())
                 if exited:
                     break
@@ -343,6 +346,9 @@ class BufferX:
         rule = self.config.early_exit
         if rule.rule == "inliers":
             return solution.evidence.num_inliers >= rule.min_inliers, None
+        if rule.rule == "support":
+            evidence = solution.evidence
+            return max(evidence.num_inliers, evidence.num_consensus) >= rule.min_inliers, None
         check = self._check_pose(solution, boot, run)
         success, _, _ = judge(solution.evidence.with_check(check), solution.failure_reason)
         return success, check
@@ -376,7 +382,7 @@ class BufferX:
             inlier_rmse_before=out.inlier_rmse_before,
             max_correspondence_distance=out.max_correspondence_distance,
             accepted=out.accepted,
-            T_target_source_global=prepared.to_input_frame(T_work),  # the pose before refinement, input frames
+            T_target_source_global=prepared.to_input_frame(boot.to_working_frame(T_work)),  # before refinement
         )
         return out.T_target_source, refinement
 

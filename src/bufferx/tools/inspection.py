@@ -21,7 +21,7 @@ def inspect_pair(source: Any, target: Any | None = None, *, config: BufferXConfi
     cfg = config or BufferXConfig()
     rng = np.random.default_rng(seed)  # one stream, drawn in the pipeline's order: same estimates as register
     prepared = prepare_pair(source, target, cfg.input, rng, target_is_source=target is None)
-    boot = run_bootstrap(prepared.source, prepared.target, cfg.bootstrap, rng)
+    boot = run_bootstrap(prepared.source, prepared.target, cfg.bootstrap, rng, prepared.sensor_origin)
     roles = {"source": (0, boot.source_down)} if target is None else {
         "source": (0, boot.source_down),
         "target": (1, boot.target_down),
