@@ -76,8 +76,9 @@ def test_scenes_are_deterministic():
 
 
 def test_kind_none_cycles_through_all_kinds_by_seed():
-    assert [P.resolve_kind(seed, None) for seed in range(6)] == list(P.PAIR_KINDS)
-    assert P.resolve_kind(6, None) == P.PAIR_KINDS[0]
+    n = len(P.PAIR_KINDS)
+    assert [P.resolve_kind(seed, None) for seed in range(n)] == list(P.PAIR_KINDS)
+    assert P.resolve_kind(n, None) == P.PAIR_KINDS[0]
 
 
 # --------------------------------------------------------------------------- pair contract and exact GT
@@ -89,7 +90,7 @@ def test_each_kind_gives_big_enough_overlapping_clouds(kind):
     assert pair.domain == P.DOMAINS[kind]
     assert pair.source.dtype == np.float64 and pair.target.dtype == np.float64
     assert pair.source.shape[1] == 3 and pair.target.shape[1] == 3
-    assert min(len(pair.source), len(pair.target)) > P.MIN_POINTS
+    assert min(len(pair.source), len(pair.target)) > P.MIN_POINTS_OF_KIND.get(kind, P.MIN_POINTS)
     assert max(len(pair.source), len(pair.target)) <= P.MAX_POINTS
     assert 0.10 <= pair.overlap <= 0.95
     R = pair.T_target_source[:3, :3]
@@ -117,6 +118,39 @@ def test_noise_free_pairs_land_exactly_on_the_scene_surface(kind):
     # the check has teeth: a GT 5 cm off leaves most points off the surface
     shifted = transform_points(make_transform(np.eye(3), [0.05, 0.03, 0.04]), source_world)
     assert np.median(_plane_distances(scene, shifted)) > 1e-3 * min(1.0, info.size)
+
+
+def test_rig_near_field_scan_sees_the_car_body_and_the_top_scan_reaches_far():
+    pair = P.make_pair(4, "rig", resolution=FAST)
+    body = pair.meta["vehicle_body"]
+    sensors = {pair.meta["source_sensor"]: pair.source, pair.meta["target_sensor"]: pair.target}
+    assert "QT-64" in sensors and len(sensors) == 2
+    near = sensors["QT-64"]
+    other = next(points for name, points in sensors.items() if name != "QT-64")
+    near_range, other_range = np.linalg.norm(near, axis=1), np.linalg.norm(other, axis=1)
+    assert np.median(near_range) < 4.0 < np.median(other_range)  # a near-field sensor beside a long-range one
+    # a dense shell of returns from the car body within its size of the sensor
+    assert np.mean(near_range < max(body["size"])) > 0.2
+    assert body["clearance"] > 0 and len(body["size"]) == 3
+
+
+def test_handheld_scans_are_tilted_and_cad_samples_are_small_and_partial():
+    from bufferx.bootstrap import analyse_shape, estimate_up, tilt_deg
+    from bufferx.sampling import voxel_downsample
+
+    tilts = []
+    for seed in range(3):
+        pair = P.make_pair(seed, "handheld", resolution=FAST)
+        for points in (pair.source, pair.target):
+            down = voxel_downsample(points, 0.2)
+            tilts.append(tilt_deg(estimate_up(down, analyse_shape(down, 1.0, np.random.default_rng(0)).v3)))
+    assert max(tilts) > 5.0  # held tilted (5-20 deg about a random horizontal axis)
+    for seed in range(3):
+        pair = P.make_pair(seed, "cad")
+        assert 400 <= min(len(pair.source), len(pair.target)) and max(len(pair.source), len(pair.target)) <= 5000
+        assert pair.overlap < 0.95  # each cut by its own plane
+        R = np.asarray(pair.meta["source_rotation"])[:3, :3]  # any rotation (half of the pairs), not yaw only
+        assert np.allclose(R, np.eye(3)) or not np.allclose(R[:, 2], [0, 0, 1])
 
 
 def test_source_rotation_is_gravity_preserving_for_lidar_kinds():

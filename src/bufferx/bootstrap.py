@@ -23,7 +23,7 @@ import numpy as np
 
 from .config import SCALE_NAMES, BootstrapConfig
 from .errors import ConfigError, PointCloudError
-from .geometry import in_ball, make_transform, pca, rotation_taking_to_z
+from .geometry import bounds, in_ball, make_transform, pca, rotation_taking_to_z
 from .patch_radii import check_cloud, estimate_radii
 from .sampling import voxel_downsample
 
@@ -75,7 +75,8 @@ def analyse_shape(points: np.ndarray, sample_ratio: float, rng: np.random.Genera
         raise PointCloudError(f"{name}: degenerate cloud, all sampled points coincide")
     v3 = eigenvectors[:, 2].copy()
     projection = points @ v3
-    bbox = points.max(axis=0) - points.min(axis=0)
+    low, high = bounds(points)
+    bbox = high - low
     eigenvalues = np.maximum(eigenvalues, 0.0)  # eigh can return -1e-19 for flat clouds
     eigenvalues.flags.writeable = False
     v3.flags.writeable = False
@@ -229,10 +230,11 @@ def estimate_viewpoint(points: np.ndarray) -> np.ndarray | None:
     diagonal) from the true sensor; the bunny, CAD and RGB-D clouds' hold 5-7 %.
     """
     points = np.asarray(points, dtype=np.float64)
-    diagonal = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    low, high = bounds(points)
+    diagonal = float(np.linalg.norm(high - low))
     if not diagonal > 0.0:
         return None
-    keys = np.floor((points - points.min(axis=0)) / (VIEWPOINT_CELL_FRACTION * diagonal)).astype(np.int64)
+    keys = np.floor((points - low) / (VIEWPOINT_CELL_FRACTION * diagonal)).astype(np.int64)
     cell = (keys[:, 0] * 32 + keys[:, 1]) * 32 + keys[:, 2]  # cells per axis <= 1 / fraction + 1 = 21
     counts = np.bincount(cell, minlength=32**3)
     densest = np.argsort(-counts, kind="stable")[:VIEWPOINT_CELLS]

@@ -25,6 +25,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from .geometry import bounds
+
 # OpenMP first: numba's default tries TBB first and warns when the installed TBB is too old
 numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
@@ -70,14 +72,14 @@ def hash_grid(points: np.ndarray, radius: float) -> HashGrid:
     The cell edge grows above the radius when the grid would need more cells than int64 keys
     (or the points) warrant; a ball still spans at most 3 cells per axis.
     """
-    low_xyz, high_xyz = points.min(axis=0), points.max(axis=0)
+    low_xyz, high_xyz = bounds(points)
     cell_size = float(radius)
     # keep the packed key below 2^62 and the grid no finer than the cloud needs
     while np.prod(np.floor(high_xyz / cell_size) - np.floor(low_xyz / cell_size) + 1.0) > min(2.0**62, 8.0 * len(points) + 27):
         cell_size *= 2.0
     cells = np.floor(points / cell_size).astype(np.int64)
-    low = cells.min(axis=0)
-    dims = cells.max(axis=0) - low + 1
+    low, high = bounds(cells)
+    dims = high - low + 1
     shifted = cells - low
     packed = (shifted[:, 0] * dims[1] + shifted[:, 1]) * dims[2] + shifted[:, 2]
     order = np.argsort(packed, kind="stable")

@@ -10,6 +10,7 @@ import math
 import numpy as np
 
 from .errors import PointCloudError
+from .geometry import bounds
 from .kernels import farthest_points, hash_grid
 
 # floor(p / v) must fit in int64 with room for the key arithmetic below.
@@ -40,9 +41,9 @@ def _voxel_groups(keys: np.ndarray) -> tuple[int, np.ndarray]:
     One packed int64 key per point when the key ranges allow it (fast 1-D unique);
     otherwise a row-wise unique. Both orders are lexicographic in (x, y, z).
     """
-    low = keys.min(axis=0)
+    low, high = bounds(keys)
     shifted = keys - low
-    extent = shifted.max(axis=0).astype(np.float64) + 1.0
+    extent = (high - low).astype(np.float64) + 1.0
     if extent[0] * extent[1] * extent[2] < 2.0**62:
         ny, nz = int(extent[1]), int(extent[2])
         packed = (shifted[:, 0] * ny + shifted[:, 1]) * nz + shifted[:, 2]

@@ -38,7 +38,7 @@ from ..geometry import invert_transform, make_transform, random_rotation, rotati
 from . import sensors as S
 from .scenes import Scene, make_scene, rotation_x, rotation_y
 
-PAIR_KINDS = ("rgbd", "indoor_lidar", "outdoor_lidar", "solid_state", "object", "hetero")
+PAIR_KINDS = ("rgbd", "indoor_lidar", "outdoor_lidar", "solid_state", "object", "hetero", "rig", "handheld", "cad")
 DOMAINS = {
     "rgbd": "synthetic_rgbd",
     "indoor_lidar": "synthetic_indoor_lidar",
@@ -46,9 +46,13 @@ DOMAINS = {
     "solid_state": "synthetic_solid_state_lidar",
     "object": "synthetic_object",
     "hetero": "synthetic_hetero_lidar",
+    "rig": "synthetic_rig_lidar",
+    "handheld": "synthetic_handheld_lidar",
+    "cad": "synthetic_cad",
 }
 _KIND_CODES = {kind: code for code, kind in enumerate(PAIR_KINDS)}
 MIN_POINTS = 2000
+MIN_POINTS_OF_KIND = {"cad": 400}  # ModelNet-style CAD samples are small by design (0.5-5k points)
 MIN_OVERLAP = 0.10
 MAX_OVERLAP = 0.95  # nearly identical views teach nothing; redraw them too
 MAX_POINTS = 60_000
@@ -361,6 +365,92 @@ def _hetero(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
     return captures[0], captures[1], "street"
 
 
+def _vehicle_body(T_world_vehicle: np.ndarray, length: float, width: float, height: float, clearance: float):
+    """The car body as a closed box mesh (world frame): x forward, centred on the vehicle frame."""
+    body = S.o3d.geometry.TriangleMesh.create_box(length, width, height - clearance)
+    body.translate((-length / 2, -width / 2, clearance))
+    return body.transform(T_world_vehicle)
+
+
+def _rig(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
+    """A multi-LiDAR rig at one instant: the level top LiDAR and a near-field blind-spot LiDAR (QT-64: 104 deg
+    vertical field) at a corner of the car body, facing out and tilted 0-20 deg down; the body is in the
+    scene, so the near-field scan holds a dense shell of returns from the car itself."""
+    heading = (0.0 if rng.random() < 0.5 else np.pi) + rng.normal(0, np.radians(3))
+    T_world_vehicle = _vehicle_pose(info, rng, rng.uniform(info.stand_min, info.stand_max), heading)
+    length, width, height = rng.uniform(4.3, 4.9), rng.uniform(1.75, 1.95), rng.uniform(1.4, 1.7)
+    body_meta = {"T_world_vehicle": T_world_vehicle.tolist(), "size": [length, width, height], "clearance": 0.25}
+    body = _vehicle_body(T_world_vehicle, length, width, height, clearance=body_meta["clearance"])
+    rig_scene = S.MeshRaycastingScene(info.mesh + body)
+    top = _scaled_lidar(S.SPINNING_PRESETS[_pick(rng, {"HDL-64": 0.5, "OS-128": 0.3, "HDL-32": 0.2})], settings)
+    T_vehicle_top = make_transform(body_rotation(rng.normal(0, np.radians(2))), [0.0, 0.0, height + rng.uniform(0.25, 0.4)])
+    front, side = rng.choice([-1.0, 1.0]), rng.choice([-1.0, 1.0])
+    corner = [front * (length / 2 - rng.uniform(0.2, 0.5)), side * (width / 2 + 0.05), rng.uniform(0.7, 1.2)]
+    facing = side * np.radians(90.0) + front * np.radians(rng.uniform(0.0, 45.0)) * side
+    R = body_rotation(facing, -np.radians(rng.uniform(0.0, 20.0)), np.radians(rng.normal(0, 2)))
+    near = _scaled_lidar(S.QT64, settings)
+    poses = {top: T_world_vehicle @ T_vehicle_top, near: T_world_vehicle @ make_transform(R, corner)}
+    if not all(is_free(scene, T[:3, 3], 0.3) for T in poses.values()):  # the street's own surfaces
+        return None
+    captures = [_scan(sensor, rig_scene, T, rng) for sensor, T in poses.items()]
+    if rng.random() < 0.5:
+        captures.reverse()
+    return captures[0], captures[1], "street", {"vehicle_body": body_meta}
+
+
+def _handheld(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
+    """A handheld spinning LiDAR (Ouster-like) carried at 1.1-1.6 m and held tilted 5-20 deg about a random
+    horizontal axis, differently at each of two stops 1-5 m apart (a room or a street)."""
+    lidar = _scaled_lidar(S.SPINNING_PRESETS[_pick(rng, {"OS-128": 0.6, "VLP-16": 0.2, "HDL-32": 0.2})], settings,
+                          min_range=0.3, max_range=60.0 if info.kind == "street" else 30.0)
+    height = rng.uniform(1.1, min(1.6, info.ceiling - 0.5))
+    position = _stand_point(info, rng, height)
+    step = rng.normal(size=2)
+    step *= rng.uniform(1.0, 5.0) / np.linalg.norm(step)
+    positions = (position, _clip_stand(info, position[:2] + step, height + rng.normal(0, 0.1)))
+    captures = []
+    heading = rng.uniform(0, 2 * np.pi)
+    for p in positions:
+        if not is_free(scene, p, 0.3):
+            return None
+        tilt, direction = np.radians(rng.uniform(5.0, 20.0)), rng.uniform(0, 2 * np.pi)
+        R = body_rotation(heading + rng.normal(0, np.radians(30)), tilt * np.cos(direction), tilt * np.sin(direction))
+        captures.append(_scan(lidar, scene, make_transform(R, p), rng))
+    return captures[0], captures[1], info.kind
+
+
+def sample_surface(mesh, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` points (count, 3) uniform on a triangle mesh's surface (area-weighted triangles, uniform
+    barycentric coordinates), drawn from ``rng`` (Open3D's own sampler does not take a seed)."""
+    vertices, triangles = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    chosen = rng.choice(len(area), size=count, p=area / area.sum())
+    u, v = rng.random(count), rng.random(count)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    return a[chosen] + u[:, None] * (b - a)[chosen] + v[:, None] * (c - a)[chosen]
+
+
+def _cad(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
+    """ModelNet-style CAD samples: two independent samplings of the object's whole surface, 500-5,000 points
+    each (times the resolution), each cut by a random plane to its 60-90 % nearer one side (partial, as in
+    the partial-to-partial ModelNet protocol); no sensor, so no view point."""
+    captures = []
+    centre = np.asarray(info.mesh.get_axis_aligned_bounding_box().get_center())
+    for _ in range(2):
+        count = max(200, int(round(rng.uniform(500, 5000) * settings.resolution)))
+        points = sample_surface(info.mesh, int(count / rng.uniform(0.6, 0.9)), rng)
+        normal = random_rotation(rng)[:, 0]
+        keep = np.argsort((points - centre) @ normal)[:count]
+        points = points[np.sort(keep)]
+        if settings.noise:
+            points = points + rng.normal(0, 0.002 * info.size, points.shape)
+        T_world_cloud = make_transform(np.eye(3), centre)
+        captures.append(_Capture(points - centre, T_world_cloud, "CAD surface sample"))
+    return captures[0], captures[1], "object"
+
+
 _KIND_BUILDERS: dict[str, tuple[Callable, Callable[[np.random.Generator], str]]] = {
     "rgbd": (_rgbd, lambda rng: "room"),
     "indoor_lidar": (_indoor_lidar, lambda rng: "room"),
@@ -368,8 +458,11 @@ _KIND_BUILDERS: dict[str, tuple[Callable, Callable[[np.random.Generator], str]]]
     "solid_state": (_solid_state, lambda rng: "street" if rng.random() < 0.6 else "room"),
     "object": (_object, lambda rng: "object"),
     "hetero": (_hetero, lambda rng: "street"),
+    "rig": (_rig, lambda rng: "street"),
+    "handheld": (_handheld, lambda rng: "street" if rng.random() < 0.5 else "room"),
+    "cad": (_cad, lambda rng: "object"),
 }
-_FULL_ROTATION_KINDS = ("rgbd", "object")  # mode A data: any orientation; LiDAR kinds keep gravity
+_FULL_ROTATION_KINDS = ("rgbd", "object", "cad")  # mode A data: any orientation; LiDAR kinds keep gravity
 
 
 # --------------------------------------------------------------------------- pairs
@@ -398,11 +491,16 @@ def pair_scene(pair: SyntheticPair) -> Scene:
     """Rebuild the scene a pair was scanned in (for checks against the exact surface)."""
     rng = np.random.default_rng(pair.meta["scene_seed"])
     scene_kind = _KIND_BUILDERS[pair.meta["kind"]][1](rng)
-    return make_scene(scene_kind, rng)
+    info = make_scene(scene_kind, rng)
+    body = pair.meta.get("vehicle_body")
+    if body is None:
+        return info
+    return dataclasses.replace(info, mesh=info.mesh + _vehicle_body(np.asarray(body["T_world_vehicle"]), *body["size"],
+                                                                     clearance=body["clearance"]))
 
 
 def resolve_kind(seed: int, kind: str | None) -> str:
-    """``kind`` checked, or (None) the kind PAIR_KINDS[seed % 6] so consecutive seeds cycle through all."""
+    """``kind`` checked, or (None) the kind PAIR_KINDS[seed % len(PAIR_KINDS)] so consecutive seeds cycle through all."""
     if kind is None:
         return PAIR_KINDS[int(seed) % len(PAIR_KINDS)]
     if kind not in _KIND_BUILDERS:
@@ -439,11 +537,11 @@ def make_pair(seed: int, kind: str | None = None, *, noise: bool = True, resolut
         if built is None:
             rejected["pose"] += 1
             continue
-        source, target, scene_kind = built
+        source, target, scene_kind, *extra = built  # extra: meta of the builder's own (the rig's car body)
         raw_counts = (len(source.points), len(target.points))
         source_points = _cap(source.points, max_points, rng)
         target_points = _cap(target.points, max_points, rng)
-        if min(len(source_points), len(target_points)) < MIN_POINTS:
+        if min(len(source_points), len(target_points)) < MIN_POINTS_OF_KIND.get(kind, MIN_POINTS):
             rejected["points"] += 1
             continue
         M = _source_rotation(kind, rng)
@@ -472,6 +570,7 @@ def make_pair(seed: int, kind: str | None = None, *, noise: bool = True, resolut
             "source_rotation": M.tolist(),
             "T_world_source": T_world_source.tolist(),
             "T_world_target": target.T_world_cloud.tolist(),
+            **(extra[0] if extra else {}),
         }
         return SyntheticPair(source_points, np.array(target_points, dtype=np.float64), T_target_source,
                              DOMAINS[kind], overlap, meta)
@@ -487,7 +586,7 @@ def success_thresholds(pair: SyntheticPair) -> tuple[float, float]:
     objects 5 % of the target's bounding-box diagonal / 15."""
     if pair.meta["kind"] == "rgbd":
         return 0.3, 15.0
-    if pair.meta["kind"] == "object":
+    if pair.meta["kind"] in ("object", "cad"):
         diagonal = float(np.linalg.norm(pair.target.max(axis=0) - pair.target.min(axis=0)))
         return 0.05 * diagonal, 15.0
     return 2.0, 5.0

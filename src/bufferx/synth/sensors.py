@@ -280,7 +280,11 @@ OS128 = SpinningLidar(beams=128, fov_up_deg=22.5, fov_down_deg=-22.5, columns=10
 # nodding 2D laser (ETH-apartment-like); mount it with its spin axis horizontal
 TILTING_LASER = SpinningLidar(beams=60, fov_up_deg=45.0, fov_down_deg=-45.0, columns=1080, min_range=0.3,
                               max_range=30.0, range_sigma=0.01, dropout=0.02, name="tilting-2D-laser")
-SPINNING_PRESETS = {lidar.name: lidar for lidar in (VLP16, HDL32, HDL64, OS128, TILTING_LASER)}
+# near-field blind-spot LiDAR (Hesai PandarQT-like: 104 deg vertical field, 0.1 m minimum range); the
+# simulated rig mounts it at a corner of the car body, whose own surface it then sees
+QT64 = SpinningLidar(beams=64, fov_up_deg=52.1, fov_down_deg=-52.1, columns=600, min_range=0.1, max_range=30.0,
+                     range_sigma=0.02, dropout=0.03, name="QT-64")
+SPINNING_PRESETS = {lidar.name: lidar for lidar in (VLP16, HDL32, HDL64, OS128, TILTING_LASER, QT64)}
 
 
 def rosette_pattern(n: int, rng: np.random.Generator, petal_speed: float = 1.6180339887) -> np.ndarray:
