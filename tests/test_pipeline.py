@@ -116,6 +116,24 @@ def test_lite_early_exit_stops_after_one_scale(small_config):
     np.testing.assert_array_equal(step.T_target_source, result.verification["T_target_source_global"])
 
 
+def test_support_exit_stops_on_consensus_inliers_when_the_solver_counts_few(small_config):
+    """early_exit.rule = "support": an unreachable solver bar, and the consensus bar decides alone."""
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind="object")
+    exits = {}
+    for bar in (1, 10**9):
+        config = small_config.replace(solver={"name": "kiss"}, early_exit={
+            "enabled": True, "first_scale": "middle", "rule": "support", "min_inliers": 10**9, "min_consensus": bar})
+        result = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
+        exits[bar] = result.trace[0]
+        assert result.trace[0].num_consensus >= 1
+    assert exits[1].exited is True and len(exits) == 2
+    assert exits[10**9].exited is False
+    # the same first scale either way: the rule only decides whether the others run
+    np.testing.assert_array_equal(exits[1].T_target_source, exits[10**9].T_target_source)
+
+
 def test_trace_and_progress_report_every_scale_without_changing_the_result(small_config):
     """A failed early exit (unreachable tau_N): the first scale's own pose in the trace, then all scales
     pooled; the progress hook hears each stage and leaves the pose as it is."""

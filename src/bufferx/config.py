@@ -194,12 +194,16 @@ class EarlyExitConfig:
     # "inliers" (reference): stop when the first scale's solver inliers >= min_inliers (tau_N);
     # "confidence" [ours]: stop when the calibrated success flag (confidence.py) says the first
     # scale's pose is right (KISS's inlier count is near zero on sparse LiDAR keypoints even then);
-    # "support" [ours]: stop when the solver's inliers or the winning hypothesis's consensus inliers
-    # (under the consensus threshold, which grows with range) reach min_inliers. KISS counts a match
-    # only when each residual component is under 1.5 v: LiDAR keypoints at range are rarely that close
-    # to their partner, so a right first scale (KITTI 10 -> 0: 323 consensus inliers) counted 0.
+    # "support" [ours]: stop when the solver's inliers reach min_inliers or the winning hypothesis's
+    # consensus inliers reach min_consensus. KISS counts a match only when each residual component is
+    # under 1.5 v: LiDAR keypoints at range are rarely that close to their partner, so right first scales
+    # counted 0-14 (KITTI 10 -> 0: 3 solver, 333 consensus inliers) and lite ran all three scales. The
+    # consensus threshold is >= 5 v, over 3x looser per axis, so its bar is 5 x lite's tau_N. Measured
+    # (lite, first scale alone, 45 moved shared + simulated pairs, BENCHMARKS.md "Lite early exit"):
+    # wrong first-scale poses with under 20 solver inliers had at most 63 consensus inliers; right ones 9-652.
     rule: Literal["inliers", "confidence", "support"] = "inliers"
     min_inliers: int = 50  # tau_N
+    min_consensus: int = 100  # the "support" rule's bar on the consensus inliers
 
 
 @dataclass(frozen=True)
@@ -376,11 +380,12 @@ PRESETS: dict[str, BufferXConfig] = {
     # Since (issue 14, BENCHMARKS.md "Overlap region and view points", lite table): CompactSpinNet with the
     # correlation yaw registers what Mini-SpinNet with CostNet does (17/18 moved shared, 15/18 simulated, no wrong
     # pose flagged; 14 vs 15 right poses flagged on the shared set) in 2.2-2.3x less time (median 2.5 vs 5.8 s
-    # and 6.2 vs 13.9 s, AMD EPYC AVX2).
+    # and 6.2 vs 13.9 s, AMD EPYC AVX2). Then the early exit on the consensus support as well (EarlyExitConfig
+    # "support"; BENCHMARKS.md "Lite early exit"): LiDAR pairs stop after the first scale.
     "lite": BufferXConfig(
         network=NetworkConfig(architecture="compact", yaw_method="correlation"),
         solver=SolverConfig(name="kiss"),
-        early_exit=EarlyExitConfig(enabled=True, first_scale="global", min_inliers=20),
+        early_exit=EarlyExitConfig(enabled=True, first_scale="global", min_inliers=20, rule="support"),
     ),
 }
 

@@ -348,7 +348,7 @@ class BufferX:
             return solution.evidence.num_inliers >= rule.min_inliers, None
         if rule.rule == "support":
             evidence = solution.evidence
-            return max(evidence.num_inliers, evidence.num_consensus) >= rule.min_inliers, None
+            return evidence.num_inliers >= rule.min_inliers or evidence.num_consensus >= rule.min_consensus, None
         check = self._check_pose(solution, boot, run)
         success, _, _ = judge(solution.evidence.with_check(check), solution.failure_reason)
         return success, check
