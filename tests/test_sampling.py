@@ -93,3 +93,14 @@ def test_fps_returns_all_points_when_k_is_not_smaller():
     assert farthest_point_sampling(points, 0, np.random.default_rng(0)).shape == (0,)
     with pytest.raises(PointCloudError, match="k must be"):
         farthest_point_sampling(points, -1, np.random.default_rng(0))
+
+
+def test_bounds_are_the_column_minima_and_maxima():
+    from bufferx.geometry import bounds
+
+    rng = np.random.default_rng(0)
+    for points in (rng.normal(size=(1000, 3)), rng.integers(-5, 5, size=(50, 3)), rng.normal(size=(7, 2))):
+        low, high = bounds(points)
+        np.testing.assert_array_equal(low, points.min(axis=0))
+        np.testing.assert_array_equal(high, points.max(axis=0))
+        assert low.dtype == points.dtype
