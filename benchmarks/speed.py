@@ -2,8 +2,8 @@
 
     python benchmarks/speed.py [--pairs CASE,CASE,...] [--repeats 3] [--csv ../shared/data/pairs.csv]
 
-Methods alternate within each repeat (so machine load hits them alike); the figure
-per method and pair is the median over repeats, and ratios are against the peers of
+Methods alternate within each repeat (so machine load hits them alike); repeat k runs every
+method with seed k; the figure per method and pair is the median over repeats, and ratios are against the peers of
 the same run. Prints a Markdown table for BENCHMARKS.md and the process's peak RSS.
 Runs unchanged on a GPU machine (bufferx uses CUDA when present; the peers stay on CPU).
 """
@@ -58,7 +58,7 @@ def main() -> None:
             order = order[repeat % len(order):] + order[: repeat % len(order)]  # rotate who goes first
             for name, method in order:
                 start = time.perf_counter()
-                out = method.run(source, target, voxel_size=voxel, seed=0)
+                out = method.run(source, target, voxel_size=voxel, seed=repeat)  # seeds 0, 1, 2, ...
                 elapsed = time.perf_counter() - start
                 rte, rre = registration_errors(out.T_target_source, pair.T_target_source_gt)
                 seconds.setdefault((pair.case_id, name), []).append(elapsed)

@@ -357,12 +357,11 @@ def test_a_tilted_scan_is_levelled_by_its_own_up_and_solved_in_gravity_mode():
         T_levelled[:3, 3] = [0.5, 0.0, 0.0]
         composed = est.to_working_frame(T_levelled)
         assert np.allclose(composed, np.linalg.inv(est.levelling["target"]) @ T_levelled @ est.levelling["source"])
-        # the unlevelled estimate is the fallback: LRF mode, as with tilt_rule="lrf"
-        assert est.fallback is not None and est.fallback.mode == "lrf" and est.fallback.levelling is None
+        # the retry bootstraps the clouds as given: LRF mode, what tilt_rule="lrf" gives with the same draws
         again, what = retry_estimate(est, cfg, np.random.default_rng(0))
-        assert again is est.fallback and what == "the clouds as given"
+        assert what == "the clouds as given" and again.mode == "lrf" and again.levelling is None
         lrf = run_bootstrap(tilted_source, target, replace(cfg, tilt_rule="lrf"), np.random.default_rng(0), origin)
-        assert lrf.mode == "lrf" and lrf.levelling is None and np.array_equal(lrf.source_down, est.fallback.source_down)
+        assert lrf.mode == "lrf" and np.array_equal(lrf.source_down, again.source_down) and lrf.radii == again.radii
     # past level_max_tilt_deg, or without a flat ground, the pair stays in LRF mode
     tilt = _axis_rotation([1, 1, 0], 45.0)
     assert run_bootstrap(source @ tilt.T, target, replace(cfg, level_max_tilt_deg=30.0),

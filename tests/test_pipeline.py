@@ -307,3 +307,34 @@ def test_local_frames_face_the_view_point_of_bootstrap_viewpoint(rule):
     facing = np.einsum("mi,mi->m", z, keypoints + offset - view)
     assert np.all(facing <= 1e-9)
     assert np.linalg.norm(estimate_viewpoint(source) - t) < 0.05 * 80  # the true sensor: R @ 0 + t
+
+
+def test_a_tilted_lidar_pair_is_solved_levelled_and_its_pose_composed_back(small_config):
+    """bootstrap.tilt_rule = "level": the stages work in the levelled frames; the result is in the input frames."""
+    from bufferx.bootstrap import run_bootstrap
+    from bufferx.geometry import make_transform
+    from bufferx.inputs import prepare_pair
+    from bufferx.synth.pairs import make_pair
+    from scipy.spatial.transform import Rotation
+
+    pair = make_pair(3, kind="outdoor_lidar")
+    tilt = make_transform(Rotation.from_rotvec(np.radians(12.0) * np.array([0.6, 0.8, 0.0])).as_matrix(), np.zeros(3))
+    source = transform_points(tilt, pair.source)  # the source sensor held 12 deg off level
+    T_gt = pair.T_target_source @ np.linalg.inv(tilt)
+    # the oracle knows the pose between the levelled working frames the pipeline will build (same draws)
+    rng = np.random.default_rng(0)
+    prepared = prepare_pair(source, pair.target, small_config.input, rng)
+    boot = run_bootstrap(prepared.source, prepared.target, small_config.bootstrap, rng, prepared.sensor_origin)
+    assert boot.levelling is not None and boot.mode == "gravity"
+    offset = prepared.offset
+    T_work = np.linalg.inv(make_transform(np.eye(3), offset)) @ T_gt @ make_transform(np.eye(3), offset)
+    T_levelled = boot.levelling["target"] @ T_work @ np.linalg.inv(boot.levelling["source"])
+    pipeline = BufferX(small_config, encoder=GroundTruthOracle(T_levelled, np.zeros(3)), yaw=CorrelationYaw())
+    result = pipeline.register(source, pair.target, seed=0)
+    assert result.mode == "gravity"
+    assert any("levelled by its own up direction" in note for note in result.notes)
+    rte, rre = transform_errors(result.T_target_source, T_gt)
+    assert rre < 1.0 and rte < 0.5
+    # the per-scale trace and the verification's global pose are in the input frames too
+    _, rre_global = transform_errors(np.asarray(result.verification["T_target_source_global"]), T_gt)
+    assert rre_global < 2.0

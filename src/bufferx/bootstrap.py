@@ -339,9 +339,9 @@ class BootstrapEstimate:
     # [ours] bootstrap.tilt_rule "level": per role the rigid motion (4, 4) that levelled the cloud (working
     # frame -> levelled frame); every later stage works in the levelled frames. None: not levelled
     levelling: dict[str, np.ndarray] | None = None
-    # what to solve when this estimate's pose is not judged a success: the unlevelled estimate of a levelled
-    # pair (then its own fallback), the whole clouds of one with an overlap region (``retry_estimate``)
-    fallback: "BootstrapEstimate | None" = None
+    # a levelled pair's inputs (source, target, sensor origin; working frame): ``retry_estimate`` bootstraps
+    # them as given when the levelled pose is not judged a success (built only then: it costs a bootstrap)
+    unlevelled: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def to_working_frame(self, T_levelled: np.ndarray) -> np.ndarray:
         """A pose between the levelled clouds (4, 4) -> the same pose between the working frames."""
@@ -473,6 +473,13 @@ def run_bootstrap(
     for point in viewpoint.values():
         if point is not None:
             point.flags.writeable = False
+    # the up-direction guard of mode B: deterministic, no draws (the other stages' draws are unchanged)
+    ups = {role: estimate_up(down, shapes[role].v3, cfg.up_lowest_share)
+           for role, down in (("source", source_down), ("target", target_down))}
+    disagreement = up_disagreement_deg(ups["source"], ups["target"])
+    mode = choose_mode(shapes["source"], shapes["target"], cfg, disagreement)
+    if _levelling_applies(shapes, {"source": source_down, "target": target_down}, ups, mode, cfg):
+        return _levelled(source, target, ups, cfg, rng, sensor_origin)
     region = overlap_region(viewpoint, source_down, target_down, cfg)
     cap = radius_cap(cfg, voxel)
     radius_notes: list[str] = []
@@ -481,12 +488,6 @@ def run_bootstrap(
     else:
         radii, density_reference, radius_notes = _radii(source_down, target_down, region, cfg, cap, rng)
     notes = ([region.describe()] if region is not None else []) + radius_notes
-    # the up-direction guard of mode B: deterministic, no draws (the other stages' draws are unchanged)
-    ups = {role: estimate_up(down, shapes[role].v3, cfg.up_lowest_share)
-           for role, down in (("source", source_down), ("target", target_down))}
-    disagreement = up_disagreement_deg(ups["source"], ups["target"])
-    mode = choose_mode(shapes["source"], shapes["target"], cfg, disagreement)
-    levelling = _levelling_applies(shapes, {"source": source_down, "target": target_down}, ups, mode, cfg)
     if mode == "lrf" and choose_mode(shapes["source"], shapes["target"], cfg) == "gravity":
         notes.append(
             f"the clouds' up directions differ by {disagreement:.1f} deg (no yaw aligns them; limit "
@@ -495,7 +496,7 @@ def run_bootstrap(
         )
     for up in ups.values():
         up.flags.writeable = False
-    estimate = BootstrapEstimate(
+    return BootstrapEstimate(
         voxel_size=float(voxel),
         radii=dict(zip(SCALE_NAMES, (float(r) for r in radii))),
         mode=mode,
@@ -518,9 +519,6 @@ def run_bootstrap(
         viewpoint=viewpoint,
         radius_notes=tuple(radius_notes),
     )
-    if levelling:  # the unlevelled estimate stays as the fallback (BootstrapEstimate.fallback)
-        return dataclasses.replace(_levelled(source, target, ups, cfg, rng, sensor_origin), fallback=estimate)
-    return estimate
 
 
 def _levelled(source: np.ndarray, target: np.ndarray, ups: dict[str, np.ndarray], cfg: BootstrapConfig,
@@ -539,15 +537,17 @@ def _levelled(source: np.ndarray, target: np.ndarray, ups: dict[str, np.ndarray]
     note = (f"each cloud levelled by its own up direction (source tilted {tilt_deg(ups['source']):.1f} deg, target "
             f"{tilt_deg(ups['target']):.1f} deg; bootstrap.tilt_rule = 'level'): solved in gravity mode")
     return dataclasses.replace(boot, levelling=motions, notes=(note,) + boot.notes,
-                               estimated={**boot.estimated, "mode": True})
+                               estimated={**boot.estimated, "mode": True}, unlevelled=(source, target, sensor_origin))
 
 
 def retry_estimate(boot: BootstrapEstimate, cfg: BootstrapConfig, rng: np.random.Generator
                    ) -> tuple[BootstrapEstimate | None, str]:
     """What to solve when ``boot``'s pose is not judged a success -> (estimate or None, what it is, for a note):
     the unlevelled pair (LRF mode) after a levelled one, the whole clouds after an overlap region."""
-    if boot.fallback is not None:
-        return boot.fallback, "the clouds as given"
+    if boot.unlevelled is not None:
+        source, target, sensor_origin = boot.unlevelled
+        return run_bootstrap(source, target, dataclasses.replace(cfg, tilt_rule="lrf"), rng, sensor_origin), \
+            "the clouds as given"
     if boot.region is not None:
         return whole_clouds(boot, cfg, rng), "the whole clouds"
     return None, ""
