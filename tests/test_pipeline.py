@@ -309,6 +309,33 @@ def test_local_frames_face_the_view_point_of_bootstrap_viewpoint(rule):
     assert np.linalg.norm(estimate_viewpoint(source) - t) < 0.05 * 80  # the true sensor: R @ 0 + t
 
 
+@pytest.mark.parametrize("fallback", ["origin", "centroid"])
+def test_a_cloud_without_a_view_point_faces_its_centroid_or_the_origin(fallback):
+    """bootstrap.viewpoint_fallback: an even-density cloud (no estimated view point) moved far from the origin."""
+    from bufferx.bootstrap import estimate_viewpoint
+    from bufferx.geometry import random_rotation
+
+    rng = np.random.default_rng(5)
+    sphere = rng.normal(size=(6000, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)  # an even shell: no densest cells
+    assert estimate_viewpoint(sphere) is None
+    source = sphere @ random_rotation(rng).T + np.array([40.0, -25.0, 10.0])
+    config = BufferXConfig().replace(keypoints={"num_keypoints": 150}, scales=("middle",),
+                                     bootstrap={"viewpoint_fallback": fallback, "gravity_aligned": False})
+    recorder = FrameRecorder()
+    BufferX(config, encoder=recorder, yaw=CorrelationYaw()).register(source, sphere, seed=0)
+    offset = sphere.mean(axis=0)  # the working frame's offset (the target's centroid)
+    (_, keypoints), = [(r, k) for r, k in recorder.keypoints if r == "source"][:1]
+    (_, frames), = [(r, f) for r, f in recorder.frames if r == "source"][:1]
+    z = frames[:, 2, :]
+    view = source.mean(axis=0) if fallback == "centroid" else np.zeros(3)
+    facing = np.einsum("mi,mi->m", z, keypoints + offset - view)
+    assert np.mean(facing <= 1e-6) > 0.99  # the centroid of the downsampled cloud, not of the raw points
+    # on a sphere about its centre, frames toward the centroid point inward; toward the far origin they do not
+    inward = np.einsum("mi,mi->m", z, keypoints + offset - source.mean(axis=0)) <= 0
+    assert inward.mean() > 0.99 if fallback == "centroid" else inward.mean() < 0.9
+
+
 def test_a_tilted_lidar_pair_is_solved_levelled_and_its_pose_composed_back(small_config):
     """bootstrap.tilt_rule = "level": the stages work in the levelled frames; the result is in the input frames."""
     from bufferx.bootstrap import run_bootstrap

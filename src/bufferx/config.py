@@ -85,6 +85,12 @@ class BootstrapConfig:
     # Measured (BENCHMARKS.md "Overlap region and view points"): with consensus "auto", shared pairs moved by a
     # random motion 14 -> 16 / 18, simulated 13 -> 15 / 18, no wrong pose claimed
     viewpoint: Literal["origin", "estimated"] = "estimated"
+    # [ours] with viewpoint "estimated": what a cloud without a view point (fused RGB-D, CAD, merged object scans) turns its
+    # LRFs toward: "origin" (the frame origin, as the reference; it moves with the cloud only if the frame
+    # does) or "centroid" (the cloud's own downsampled centroid, which moves with the cloud). Measured
+    # (BENCHMARKS.md "Rotation robustness: LRF sign"): the 10 LRF-mode shared pairs under 5 SO(3) motions,
+    # 47 -> 50 / 50 right; the bunny 180 -> 270 flip, missed at every motion before, is gone
+    viewpoint_fallback: Literal["origin", "centroid"] = "centroid"
     overlap_region: Literal["co_located", "whole"] = "co_located"
     overlap_min_reach_ratio: float = 2.0
     overlap_margin: float = 1.25

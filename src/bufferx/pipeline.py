@@ -268,12 +268,20 @@ class BufferX:
 
     def _view_point(self, boot: BootstrapEstimate, role: str, origin: np.ndarray) -> np.ndarray:
         """Where ``role``'s sensor stood (working frame), per ``bootstrap.viewpoint``: the sensor origin, or the
-        cloud's estimated viewpoint when it has one."""
-        rule = self.config.bootstrap.viewpoint
-        if rule not in ("origin", "estimated"):
-            raise ConfigError(f"bootstrap.viewpoint: {rule!r} is not one of origin, estimated")
+        cloud's estimated viewpoint when it has one; without one, ``bootstrap.viewpoint_fallback``."""
+        cfg = self.config.bootstrap
+        if cfg.viewpoint not in ("origin", "estimated"):
+            raise ConfigError(f"bootstrap.viewpoint: {cfg.viewpoint!r} is not one of origin, estimated")
+        if cfg.viewpoint_fallback not in ("origin", "centroid"):
+            raise ConfigError(f"bootstrap.viewpoint_fallback: {cfg.viewpoint_fallback!r} is not one of origin, centroid")
         estimate = boot.viewpoint.get(role)
-        return origin if rule == "origin" or estimate is None else estimate
+        if cfg.viewpoint == "origin":  # the reference, for every cloud
+            return origin
+        if estimate is not None:
+            return estimate
+        if cfg.viewpoint_fallback == "centroid":
+            return (boot.source_down if role == "source" else boot.target_down).mean(axis=0)
+        return origin
 
     def _match_scale(self, scale: str, radius: float, clouds: list[CloudFeatures], yaw: YawEstimator, run: _Run
                      ) -> tuple[ScaleMatches, ScaleTrace]:
