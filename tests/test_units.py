@@ -188,7 +188,11 @@ def test_cli_register_millimetres(tmp_path, capsys):
 
 
 def test_millimetres_with_units_give_the_metre_pose_times_1000(tmp_path):
-    """Same clouds in m and in mm (units='mm'): the same registration inside, so the same pose, translation x 1000."""
+    """Same clouds in m and in mm (units='mm'): the same registration inside, so the same pose, translation x 1000.
+
+    Up to rounding: the scaled coordinates differ in the last bits, and a local frame whose normal is
+    perpendicular to the direction of its view point (this RGB-D fragment's own centroid,
+    ``bootstrap.viewpoint_fallback``) can take either sign, so a few matches may differ."""
     from bufferx.inputs import as_points
     from bufferx.pipeline import BufferX
 
@@ -197,9 +201,11 @@ def test_millimetres_with_units_give_the_metre_pose_times_1000(tmp_path):
     metres = BufferX(BufferXConfig.from_dict(small)).register(as_points(DATA / row["source"]).points,
                                                               as_points(DATA / row["target"]).points)
     mm = BufferX(BufferXConfig.from_dict({**small, "input": {"units": "mm"}})).register(source_mm, target_mm)
-    np.testing.assert_allclose(mm.T_target_source[:3, :3], metres.T_target_source[:3, :3], atol=1e-6)
-    np.testing.assert_allclose(mm.T_target_source[:3, 3], 1000.0 * metres.T_target_source[:3, 3], atol=1e-3)
-    assert mm.num_inliers == metres.num_inliers and mm.success == metres.success
+    metres_in_mm = metres.T_target_source.copy()
+    metres_in_mm[:3, 3] *= 1000.0
+    shift_mm, turn_deg = transform_errors(mm.T_target_source, metres_in_mm)
+    assert turn_deg < 0.05 and shift_mm < 2.0, (turn_deg, shift_mm)  # 2 mm on a 3 m fragment
+    assert mm.success == metres.success and abs(mm.num_inliers - metres.num_inliers) <= 0.05 * metres.num_inliers
 
 
 @pytest.mark.parametrize("command", ["register", "register-many", "localize", "inspect"])
