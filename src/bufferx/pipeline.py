@@ -197,7 +197,7 @@ class BufferX:
         success, confidence, reason = judge(evidence, solution.failure_reason)
         run.seconds["total"] = run.elapsed()
         return RegistrationResult(
-            T_target_source=prepared.to_input_frame(boot.to_working_frame(T_work)),  # undo levelling, offset, units
+            T_target_source=_to_input(prepared, boot, T_work),  # undo levelling, offset, units
             success=success,
             num_inliers=evidence.num_inliers,
             inlier_ratio=evidence.inlier_ratio,
@@ -219,7 +219,7 @@ class BufferX:
             evidence=evidence_to_dict(evidence),
             verification=None if verified is None else {
                 **verified.to_dict(),
-                "T_target_source_global": prepared.to_input_frame(boot.to_working_frame(solution.T_target_source)).tolist()},
+                "T_target_source_global": _to_input(prepared, boot, solution.T_target_source).tolist()},
             trace=trace,
             notes=prepared.notes + boot.notes,
         )
@@ -252,7 +252,7 @@ class BufferX:
                 solution = self._solve(scales, boot, views["source"], seed, run)
                 exited, check = self._exits_early(solution, boot, run)
                 trace[-1] = dataclasses.replace(
-                    step, T_target_source=prepared.to_input_frame(boot.to_working_frame(solution.T_target_source)),
+                    step, T_target_source=_to_input(prepared, boot, solution.T_target_source),
                     num_solver_inliers=solution.evidence.num_inliers, exited=exited, elapsed_s=run.elapsed())
                 if exited:
                     break
@@ -390,9 +390,14 @@ class BufferX:
             inlier_rmse_before=out.inlier_rmse_before,
             max_correspondence_distance=out.max_correspondence_distance,
             accepted=out.accepted,
-            T_target_source_global=prepared.to_input_frame(boot.to_working_frame(T_work)),  # before refinement
+            T_target_source_global=_to_input(prepared, boot, T_work),  # the pose before refinement
         )
         return out.T_target_source, refinement
+
+
+def _to_input(prepared: PreparedPair, boot: BootstrapEstimate, T: np.ndarray) -> np.ndarray:
+    """A pose (4, 4) between the bootstrap's clouds (levelled, when they were) -> between the input frames."""
+    return prepared.to_input_frame(boot.to_working_frame(T))
 
 
 def _scale_order(cfg: BufferXConfig) -> list[str]:
