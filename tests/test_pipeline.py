@@ -285,6 +285,19 @@ class FrameRecorder(RandomRecorder):
         return super().encode(batch)
 
 
+def _source_keypoints_and_frame_z(source: np.ndarray, target: np.ndarray, bootstrap: dict):
+    """One middle-scale registration with ``bootstrap`` settings -> the source's keypoints (M, 3) in the input
+    frame and the z axes (M, 3) of their local frames (A @ z = +Z, so z is A's last row)."""
+    config = BufferXConfig().replace(keypoints={"num_keypoints": 150}, scales=("middle",),
+                                     bootstrap={**bootstrap, "gravity_aligned": False})
+    recorder = FrameRecorder()
+    BufferX(config, encoder=recorder, yaw=CorrelationYaw()).register(source, target, seed=0)
+    offset = target.mean(axis=0)  # the working frame's offset (the target's centroid)
+    (_, keypoints), = [(r, k) for r, k in recorder.keypoints if r == "source"][:1]
+    (_, frames), = [(r, f) for r, f in recorder.frames if r == "source"][:1]
+    return keypoints + offset, frames[:, 2, :]
+
+
 @pytest.mark.parametrize("rule", ["origin", "estimated"])
 def test_local_frames_face_the_view_point_of_bootstrap_viewpoint(rule):
     from test_bootstrap import ring_scan
@@ -295,16 +308,9 @@ def test_local_frames_face_the_view_point_of_bootstrap_viewpoint(rule):
     scan = ring_scan((0.0, 0.0), 30.0, 6, per_ring=600)
     R, t = random_rotation(np.random.default_rng(4)), np.array([25.0, -30.0, 12.0])
     source = scan @ R.T + t  # the scan given in another pose: its sensor is no longer at the origin
-    config = BufferXConfig().replace(keypoints={"num_keypoints": 150}, scales=("middle",),
-                                     bootstrap={"viewpoint": rule, "gravity_aligned": False})
-    recorder = FrameRecorder()
-    BufferX(config, encoder=recorder, yaw=CorrelationYaw()).register(source, scan, seed=0)
-    offset = scan.mean(axis=0)  # the working frame's offset (the target's centroid)
-    (_, keypoints), = [(r, k) for r, k in recorder.keypoints if r == "source"][:1]
-    (_, frames), = [(r, f) for r, f in recorder.frames if r == "source"][:1]
-    z = frames[:, 2, :]  # A @ z = +Z, so z is A's last row
+    keypoints, z = _source_keypoints_and_frame_z(source, scan, {"viewpoint": rule})
     view = estimate_viewpoint(source) if rule == "estimated" else np.zeros(3)
-    facing = np.einsum("mi,mi->m", z, keypoints + offset - view)
+    facing = np.einsum("mi,mi->m", z, keypoints - view)
     assert np.all(facing <= 1e-9)
     assert np.linalg.norm(estimate_viewpoint(source) - t) < 0.05 * 80  # the true sensor: R @ 0 + t
 
@@ -320,19 +326,12 @@ def test_a_cloud_without_a_view_point_faces_its_centroid_or_the_origin(fallback)
     sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)  # an even shell: no densest cells
     assert estimate_viewpoint(sphere) is None
     source = sphere @ random_rotation(rng).T + np.array([40.0, -25.0, 10.0])
-    config = BufferXConfig().replace(keypoints={"num_keypoints": 150}, scales=("middle",),
-                                     bootstrap={"viewpoint_fallback": fallback, "gravity_aligned": False})
-    recorder = FrameRecorder()
-    BufferX(config, encoder=recorder, yaw=CorrelationYaw()).register(source, sphere, seed=0)
-    offset = sphere.mean(axis=0)  # the working frame's offset (the target's centroid)
-    (_, keypoints), = [(r, k) for r, k in recorder.keypoints if r == "source"][:1]
-    (_, frames), = [(r, f) for r, f in recorder.frames if r == "source"][:1]
-    z = frames[:, 2, :]
+    keypoints, z = _source_keypoints_and_frame_z(source, sphere, {"viewpoint_fallback": fallback})
     view = source.mean(axis=0) if fallback == "centroid" else np.zeros(3)
-    facing = np.einsum("mi,mi->m", z, keypoints + offset - view)
+    facing = np.einsum("mi,mi->m", z, keypoints - view)
     assert np.mean(facing <= 1e-6) > 0.99  # the centroid of the downsampled cloud, not of the raw points
     # on a sphere about its centre, frames toward the centroid point inward; toward the far origin they do not
-    inward = np.einsum("mi,mi->m", z, keypoints + offset - source.mean(axis=0)) <= 0
+    inward = np.einsum("mi,mi->m", z, keypoints - source.mean(axis=0)) <= 0
     assert inward.mean() > 0.99 if fallback == "centroid" else inward.mean() < 0.9
 
 
