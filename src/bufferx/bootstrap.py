@@ -129,12 +129,10 @@ def estimate_up(points: np.ndarray, v3: np.ndarray, lowest_share: float = 0.2, i
     up = up / np.linalg.norm(up)
     if up[2] < 0:
         up = -up
-    keep = max(3, math.ceil(lowest_share * len(points)))
-    if len(points) < 3 or keep >= len(points):
-        return up
     for _ in range(iterations):
-        height = points @ up
-        lowest = points[np.argpartition(height, keep - 1)[:keep]]
+        lowest = _lowest_points(points, up, lowest_share)
+        if lowest is None:  # too few points for a share (the count does not change: only on the first pass)
+            return up
         _, axes = pca(lowest)
         normal = axes[:, 2]
         if not np.all(np.isfinite(normal)):
@@ -149,15 +147,26 @@ def ground_flatness(points: np.ndarray, up: np.ndarray, lowest_share: float = 0.
     points (N, 3), the voxel-downsampled cloud; up (3,) from ``estimate_up``. A LiDAR's ground gives
     under 0.004 (shared LiDAR scans, level or tilted); lowest points that are no ground (a slope, a wall,
     a near-field shell) give 0.01-0.07, and then their normal is no up direction (measured: 13-39 deg off
-    the target's up under the ground truth; BENCHMARKS.md "Tilted sensors").
+    the target's up under the ground truth; BENCHMARKS.md "Levelling tilted scanners").
     """
-    points = np.asarray(points, dtype=np.float64)
-    keep = max(3, math.ceil(lowest_share * len(points)))
-    if keep >= len(points):
+    lowest = _lowest_points(np.asarray(points, dtype=np.float64), up, lowest_share)
+    if lowest is None:
         return 1.0
-    lowest = points[np.argpartition(points @ up, keep - 1)[:keep]]
     eigenvalues, _ = pca(lowest)
     return float(eigenvalues[2] / eigenvalues[1]) if eigenvalues[1] > 0 else 1.0
+
+
+def _lowest_points(points: np.ndarray, up: np.ndarray, share: float) -> np.ndarray | None:
+    """The ``share`` of (N, 3) points lowest along ``up`` (at least 3), or None when that is all of them."""
+    keep = max(3, math.ceil(share * len(points)))
+    if keep >= len(points):
+        return None
+    return points[np.argpartition(points @ up, keep - 1)[:keep]]
+
+
+def tilt_deg(up: np.ndarray) -> float:
+    """The angle (deg) of an up direction (unit (3,)) from its cloud's own +z."""
+    return math.degrees(math.acos(min(1.0, abs(float(up[2])))))
 
 
 def up_disagreement_deg(up_source: np.ndarray, up_target: np.ndarray) -> float:
@@ -167,9 +176,7 @@ def up_disagreement_deg(up_source: np.ndarray, up_target: np.ndarray) -> float:
     Mode B can only express a yaw, so its rotation is at least this far off; 0 when some yaw aligns the
     two up directions (which it cannot confirm: equally tilted clouds, tilted different ways, give 0).
     """
-    tilt_s = math.degrees(math.acos(min(1.0, abs(float(up_source[2])))))
-    tilt_t = math.degrees(math.acos(min(1.0, abs(float(up_target[2])))))
-    return abs(tilt_s - tilt_t)
+    return abs(tilt_deg(up_source) - tilt_deg(up_target))
 
 
 def _reference_role(num_source: int, num_target: int) -> Role:
@@ -411,11 +418,6 @@ def _radii(source_down: np.ndarray, target_down: np.ndarray, region: OverlapRegi
     return radii, density_reference, notes
 
 
-def tilt_deg(up: np.ndarray) -> float:
-    """The angle (deg) of an up direction (unit (3,)) from its cloud's own +z."""
-    return math.degrees(math.acos(min(1.0, abs(float(up[2])))))
-
-
 def levelling_motion(up: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     """The rigid motion (4, 4) that turns ``up`` (unit (3,)) to +z about ``pivot`` (3,), by the least rotation
     (no yaw of its own: mode B finds the yaw)."""
@@ -428,10 +430,10 @@ def _levelling_applies(shapes: dict[str, CloudShape], downs: dict[str, np.ndarra
                        mode: Mode, cfg: BootstrapConfig) -> bool:
     """bootstrap.tilt_rule "level": mode B refused only for tilt (both clouds disc-like, each tilted at most
     ``level_max_tilt_deg``, each up direction from a flat ground, ``ground_flatness``), the mode not pinned."""
+    if cfg.tilt_rule not in ("level", "lrf"):
+        raise ConfigError(f"bootstrap.tilt_rule: {cfg.tilt_rule!r} is not one of level, lrf")
     if cfg.tilt_rule == "lrf" or cfg.gravity_aligned is not None or mode != "lrf":
         return False
-    if cfg.tilt_rule != "level":
-        raise ConfigError(f"bootstrap.tilt_rule: {cfg.tilt_rule!r} is not one of level, lrf")
     return all(
         shapes[role].is_disc_like(cfg.sphericity_threshold) and tilt_deg(ups[role]) <= cfg.level_max_tilt_deg
         and ground_flatness(downs[role], ups[role], cfg.up_lowest_share) <= cfg.level_max_ground_flatness
@@ -469,17 +471,17 @@ def run_bootstrap(
 
     source_down = voxel_downsample(source, voxel)
     target_down = voxel_downsample(target, voxel)
-    viewpoint = {"source": estimate_viewpoint(source), "target": estimate_viewpoint(target)}
-    for point in viewpoint.values():
-        if point is not None:
-            point.flags.writeable = False
     # the up-direction guard of mode B: deterministic, no draws (the other stages' draws are unchanged)
     ups = {role: estimate_up(down, shapes[role].v3, cfg.up_lowest_share)
            for role, down in (("source", source_down), ("target", target_down))}
     disagreement = up_disagreement_deg(ups["source"], ups["target"])
     mode = choose_mode(shapes["source"], shapes["target"], cfg, disagreement)
     if _levelling_applies(shapes, {"source": source_down, "target": target_down}, ups, mode, cfg):
-        return _levelled(source, target, ups, cfg, rng, sensor_origin)
+        return _levelled(source, target, ups, cfg, rng, sensor_origin)  # estimates its own view points
+    viewpoint = {"source": estimate_viewpoint(source), "target": estimate_viewpoint(target)}
+    for point in viewpoint.values():
+        if point is not None:
+            point.flags.writeable = False
     region = overlap_region(viewpoint, source_down, target_down, cfg)
     cap = radius_cap(cfg, voxel)
     radius_notes: list[str] = []

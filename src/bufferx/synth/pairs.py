@@ -380,8 +380,6 @@ def _rig(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
     T_world_vehicle = _vehicle_pose(info, rng, rng.uniform(info.stand_min, info.stand_max), heading)
     length, width, height = rng.uniform(4.3, 4.9), rng.uniform(1.75, 1.95), rng.uniform(1.4, 1.7)
     body_meta = {"T_world_vehicle": T_world_vehicle.tolist(), "size": [length, width, height], "clearance": 0.25}
-    body = _vehicle_body(T_world_vehicle, length, width, height, clearance=body_meta["clearance"])
-    rig_scene = S.MeshRaycastingScene(info.mesh + body)
     top = _scaled_lidar(S.SPINNING_PRESETS[_pick(rng, {"HDL-64": 0.5, "OS-128": 0.3, "HDL-32": 0.2})], settings)
     T_vehicle_top = make_transform(body_rotation(rng.normal(0, np.radians(2))), [0.0, 0.0, height + rng.uniform(0.25, 0.4)])
     front, side = rng.choice([-1.0, 1.0]), rng.choice([-1.0, 1.0])
@@ -392,6 +390,9 @@ def _rig(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
     poses = {top: T_world_vehicle @ T_vehicle_top, near: T_world_vehicle @ make_transform(R, corner)}
     if not all(is_free(scene, T[:3, 3], 0.3) for T in poses.values()):  # the street's own surfaces
         return None
+    # the ray-casting scene with the body is built only for a pose that passed (it draws nothing)
+    body = _vehicle_body(T_world_vehicle, length, width, height, clearance=body_meta["clearance"])
+    rig_scene = S.MeshRaycastingScene(info.mesh + body)
     captures = [_scan(sensor, rig_scene, T, rng) for sensor, T in poses.items()]
     if rng.random() < 0.5:
         captures.reverse()
