@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import sys
 import time
@@ -26,7 +27,7 @@ from bufferx.pipeline import BufferX
 def parse_variant(text: str):
     name, _, assignments = text.partition(":")
     overrides: dict = {}
-    for item in filter(None, assignments.split(",")):
+    for item in filter(None, re.split(r",(?![^\[]*\])", assignments)):  # commas inside [...] belong to a list
         key, _, raw = item.partition("=")
         try:
             value = json.loads(raw)

@@ -8,6 +8,7 @@ import pytest
 from bufferx import patch_radii
 from bufferx.bootstrap import (
     ground_flatness,
+    ground_normal_direction,
     retry_estimate,
     tilt_deg,
     CloudShape,
@@ -25,7 +26,7 @@ from bufferx.config import BootstrapConfig
 from bufferx.errors import ConfigError, PointCloudError
 from bufferx.patch_radii import estimate_radii
 from bufferx.geometry import random_rotation
-from bufferx.sampling import farthest_point_sampling
+from bufferx.sampling import farthest_point_sampling, voxel_downsample
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 
@@ -375,6 +376,50 @@ def test_a_tilted_scan_is_levelled_by_its_own_up_and_solved_in_gravity_mode():
                          np.random.default_rng(0)).levelling is None
     with pytest.raises(ConfigError, match="tilt_rule"):
         run_bootstrap(source @ tilt.T, target, replace(cfg, tilt_rule="upright"), np.random.default_rng(0))
+
+
+def near_field_like(seed: int, n: int = 4000) -> np.ndarray:
+    """A near-field wide-field scan: a 5 m ground patch beside a 15 m facade and a vehicle-sized box, so that
+    the smallest principal axis is no up direction (79 deg off) and the cloud is not disc-like."""
+    rng = np.random.default_rng(seed)
+    r, phi = 5.0 * np.sqrt(rng.uniform(size=n)), rng.uniform(0, 2 * math.pi, n)
+    ground = np.c_[r * np.cos(phi), r * np.sin(phi), rng.normal(0, 0.01, n)]
+    wall = np.c_[np.full(n, 2.0), rng.uniform(-5, 5, n), rng.uniform(0, 15, n)]
+    box = np.c_[rng.uniform(-3, -1, n // 2), np.full(n // 2, -1.0), rng.uniform(0.3, 1.5, n // 2)]
+    return np.vstack([ground, wall, box])
+
+
+def test_ground_normal_start_finds_the_ground_where_v3_does_not():
+    scene = near_field_like(0)
+    R = _axis_rotation([1.0, 0.3, 0.0], 25.0) @ _axis_rotation([0, 0, 1], 70.0)
+    points = voxel_downsample(scene @ R.T, 0.1)
+    truth = R[:, 2]
+    angle = lambda u: math.degrees(math.acos(min(1.0, abs(float(u @ truth)))))
+    start = ground_normal_direction(points, 60.0)
+    assert start is not None and start[2] > 0 and angle(start) < 1.0
+    v3 = analyse_shape(points, 1.0, np.random.default_rng(0)).v3
+    assert angle(estimate_up(points, start)) < 0.5
+    assert angle(estimate_up(points, v3)) > 5.0  # from v3 the lowest points are facade and ground
+    # deterministic, and none without normals near +z (a wall seen from a sensor whose z lies in it)
+    assert np.array_equal(start, ground_normal_direction(points, 60.0))
+    wall = np.c_[np.zeros(2000), np.random.default_rng(1).uniform(-5, 5, (2000, 2))]
+    assert ground_normal_direction(wall, 60.0) is None
+
+
+def test_a_wide_field_scan_beside_a_ground_vehicle_scan_is_levelled_by_its_ground():
+    target = scan_like(1)  # disc-like, level
+    tilt = _axis_rotation([1.0, 0.3, 0.0], 25.0) @ _axis_rotation([0, 0, 1], 70.0)
+    source = near_field_like(0) @ tilt.T
+    cfg = BootstrapConfig(radius_queries=100)
+    est = run_bootstrap(source, target, cfg, np.random.default_rng(0))
+    assert not est.shapes["source"].is_disc_like(cfg.sphericity_threshold)
+    assert est.levelling is not None and est.mode == "gravity"
+    assert abs((est.levelling["source"][:3, :3] @ tilt)[2, 2]) > math.cos(math.radians(1.0))
+    # the settings before: both clouds disc-like (LRF mode), or the up from v3 (no flat lowest points)
+    assert run_bootstrap(source, target, replace(cfg, level_min_disc_like=2), np.random.default_rng(0)).levelling is None
+    assert run_bootstrap(source, target, replace(cfg, up_start="v3"), np.random.default_rng(0)).levelling is None
+    with pytest.raises(ConfigError, match="up_start"):
+        run_bootstrap(source, target, replace(cfg, up_start="gravity"), np.random.default_rng(0))
 
 
 def test_mode_guard_threshold():

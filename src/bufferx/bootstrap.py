@@ -23,7 +23,9 @@ import numpy as np
 
 from .config import SCALE_NAMES, BootstrapConfig
 from .errors import ConfigError, PointCloudError
-from .geometry import bounds, in_ball, make_transform, pca, rotation_taking_to_z
+from scipy.spatial import cKDTree
+
+from .geometry import bounds, in_ball, local_normals, make_transform, pca, rotation_taking_to_z, strided_sample
 from .patch_radii import check_cloud, estimate_radii
 from .sampling import voxel_downsample
 
@@ -114,18 +116,57 @@ def radius_cap(cfg: BootstrapConfig, voxel_size: float) -> float | None:
 # --------------------------------------------------------------------------- #
 # Mode (ALGORITHM 3)
 # --------------------------------------------------------------------------- #
-def estimate_up(points: np.ndarray, v3: np.ndarray, lowest_share: float = 0.2, iterations: int = 3) -> np.ndarray:
-    """The cloud's up direction (unit, (3,)): the normal of the plane fitted (PCA) to its lowest points.
+# the ground-normal start of estimate_up: normals at this many strided points, each from its nearest neighbours
+_NORMAL_QUERIES = 4000
+_NORMAL_NEIGHBOURS = 16
+_NORMAL_CONE_DEG = 10.0  # normals within this angle of a direction count for it
+_MIN_GROUND_NORMALS = 50
 
-    Start from ``v3`` turned to +z; ``iterations`` times: take the ``lowest_share`` of the points lowest
-    along the current up, and their smallest principal axis (turned to the current up) is the new up.
-    Deterministic (no draws) and rotation-equivariant while v3 is within 90 deg of +z. Use it on the
-    voxel-downsampled cloud (even density). Measured on the shared LiDAR pairs (benchmarks/tilted_lidar.py
-    --up-only): mapped through the ground-truth rotation, the source's up lands within 0.05-0.16 deg of
-    the target's (v3: 0.25-1.73 deg; mean of the local normals near v3: 0.09-0.78 deg).
+
+def ground_normal_direction(points: np.ndarray, max_tilt_deg: float) -> np.ndarray | None:
+    """The most common surface-normal direction (unit (3,), z >= 0) among those within ``max_tilt_deg`` of
+    the cloud's own +z, or None when fewer than 50 normals lie there.
+
+    points (N, 3): the voxel-downsampled cloud. Normals at up to 4,000 strided points, each the smallest
+    principal axis of its 16 nearest neighbours; the direction with the most normals within 10 deg wins, then
+    the mean of those normals. A LiDAR's ground is its largest surface with one normal, wherever the sensor
+    looks: the start of ``estimate_up`` for a cloud whose smallest principal axis is no up direction (a
+    near-field scanner seeing walls and its own vehicle: 37 deg off on the shared Hesai QT, this 1.6 deg).
+    Deterministic (no draws).
     """
     points = np.asarray(points, dtype=np.float64)
-    up = np.asarray(v3, dtype=np.float64)
+    if len(points) < _NORMAL_NEIGHBOURS:
+        return None
+    queries = strided_sample(points, _NORMAL_QUERIES)
+    _, neighbours = cKDTree(points).query(queries, k=_NORMAL_NEIGHBOURS)
+    normals = local_normals(points, neighbours)
+    normals *= np.where(normals[:, 2] < 0, -1.0, 1.0)[:, None]
+    normals = normals[normals[:, 2] >= math.cos(math.radians(max_tilt_deg))]
+    if len(normals) < _MIN_GROUND_NORMALS:
+        return None
+    cone = math.cos(math.radians(_NORMAL_CONE_DEG))
+    candidates = strided_sample(normals, 1000)
+    support = (candidates @ normals.T >= cone).sum(axis=1)
+    direction = candidates[int(np.argmax(support))]
+    for _ in range(2):  # the mean of the cone's normals, recentred
+        members = normals[normals @ direction >= cone]
+        direction = members.mean(axis=0) / np.linalg.norm(members.mean(axis=0))
+    return direction
+
+
+def estimate_up(points: np.ndarray, start: np.ndarray, lowest_share: float = 0.2, iterations: int = 3) -> np.ndarray:
+    """The cloud's up direction (unit, (3,)): the normal of the plane fitted (PCA) to its lowest points.
+
+    Start from ``start`` turned to +z (``ground_normal_direction``, or the smallest principal axis v3);
+    ``iterations`` times: take the ``lowest_share`` of the points lowest along the current up, and their
+    smallest principal axis (turned to the current up) is the new up. Deterministic (no draws) and
+    rotation-equivariant while the start is. Use it on the voxel-downsampled cloud (even density). Measured
+    on the shared LiDAR pairs from v3 (benchmarks/tilted_lidar.py --up-only): mapped through the ground-truth
+    rotation, the source's up lands within 0.05-0.16 deg of the target's (v3: 0.25-1.73 deg; mean of the
+    local normals near v3: 0.09-0.78 deg).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    up = np.asarray(start, dtype=np.float64)
     up = up / np.linalg.norm(up)
     if up[2] < 0:
         up = -up
@@ -426,18 +467,33 @@ def levelling_motion(up: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     return make_transform(R, pivot - R @ pivot)
 
 
+def _up_start(down: np.ndarray, shape: CloudShape, cfg: BootstrapConfig) -> np.ndarray:
+    """Where ``estimate_up`` starts (``bootstrap.up_start``): the ground's normal direction, else v3."""
+    if cfg.up_start not in ("ground_normals", "v3"):
+        raise ConfigError(f"bootstrap.up_start: {cfg.up_start!r} is not one of ground_normals, v3")
+    if cfg.up_start == "ground_normals":
+        direction = ground_normal_direction(down, cfg.level_max_tilt_deg)
+        if direction is not None:
+            return direction
+    return shape.v3
+
+
 def _levelling_applies(shapes: dict[str, CloudShape], downs: dict[str, np.ndarray], ups: dict[str, np.ndarray],
                        mode: Mode, cfg: BootstrapConfig) -> bool:
-    """bootstrap.tilt_rule "level": mode B refused only for tilt (both clouds disc-like, each tilted at most
-    ``level_max_tilt_deg``, each up direction from a flat ground, ``ground_flatness``), the mode not pinned."""
+    """bootstrap.tilt_rule "level": mode B refused, the mode not pinned, at least ``level_min_disc_like`` of the
+    two clouds disc-like (a ground scanner's), and each tilted at most ``level_max_tilt_deg`` with its up
+    direction from a flat ground (``ground_flatness``)."""
     if cfg.tilt_rule not in ("level", "lrf"):
         raise ConfigError(f"bootstrap.tilt_rule: {cfg.tilt_rule!r} is not one of level, lrf")
     if cfg.tilt_rule == "lrf" or cfg.gravity_aligned is not None or mode != "lrf":
         return False
+    roles = ("source", "target")
+    if sum(shapes[role].is_disc_like(cfg.sphericity_threshold) for role in roles) < cfg.level_min_disc_like:
+        return False
     return all(
-        shapes[role].is_disc_like(cfg.sphericity_threshold) and tilt_deg(ups[role]) <= cfg.level_max_tilt_deg
+        tilt_deg(ups[role]) <= cfg.level_max_tilt_deg
         and ground_flatness(downs[role], ups[role], cfg.up_lowest_share) <= cfg.level_max_ground_flatness
-        for role in ("source", "target"))
+        for role in roles)
 
 
 def run_bootstrap(
@@ -472,7 +528,7 @@ def run_bootstrap(
     source_down = voxel_downsample(source, voxel)
     target_down = voxel_downsample(target, voxel)
     # the up-direction guard of mode B: deterministic, no draws (the other stages' draws are unchanged)
-    ups = {role: estimate_up(down, shapes[role].v3, cfg.up_lowest_share)
+    ups = {role: estimate_up(down, _up_start(down, shapes[role], cfg), cfg.up_lowest_share)
            for role, down in (("source", source_down), ("target", target_down))}
     disagreement = up_disagreement_deg(ups["source"], ups["target"])
     mode = choose_mode(shapes["source"], shapes["target"], cfg, disagreement)

@@ -63,6 +63,10 @@ class BootstrapConfig:
     # success bound, so gravity mode's least rotation error cannot alone make a pair fail
     gravity_max_up_disagreement_deg: float | None = 2.5
     up_lowest_share: float = 0.2  # share of the lowest points whose plane gives a cloud's up direction
+    # [ours] where estimate_up starts: "ground_normals" = the most common surface normal within
+    # level_max_tilt_deg of the cloud's +z (bootstrap.ground_normal_direction), else v3; "v3" = the
+    # smallest principal axis (before). A near-field scanner's v3 can lie 37 deg off up (shared Hesai QT)
+    up_start: Literal["ground_normals", "v3"] = "ground_normals"
     # [ours] tilted scanners (ALGORITHM 3): "level" = when both clouds are disc-like but mode B is refused
     # only for their tilt (a cloud not level, or the up-direction guard), rotate each cloud so its own up
     # direction (estimate_up) is +z, about the sensor origin, and solve the levelled pair in gravity mode
@@ -72,6 +76,10 @@ class BootstrapConfig:
     tilt_rule: Literal["level", "lrf"] = "level"
     level_max_tilt_deg: float = 60.0
     level_max_ground_flatness: float = 0.005  # bootstrap.ground_flatness of each cloud's lowest points
+    # [ours] how many of the two clouds must be disc-like for levelling: 1 lets a near-field or wide-field
+    # scanner (not disc-like: it sees walls, its own vehicle) be levelled by its flat ground beside a ground
+    # vehicle's LiDAR; 2 = both (before). Either way each cloud needs its flat ground
+    level_min_disc_like: int = 1
     # [ours] overlap-aware sampling (bootstrap.overlap_region; "whole" = the reference: keypoints and radii
     # from the whole clouds). "co_located": when one cloud reaches overlap_min_reach_ratio times farther from
     # its viewpoint than the other (a near-field sensor beside a long-range one, a scan in a corridor against

@@ -99,6 +99,25 @@ def pca(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return values[order], vectors[:, order]
 
 
+def strided_sample(points: np.ndarray, max_points: int) -> np.ndarray:
+    """At most ``max_points`` evenly strided rows of points (N, 3): deterministic, spread over the cloud's
+    storage order (voxel order after downsampling)."""
+    if len(points) <= max_points:
+        return points
+    index = np.unique(np.linspace(0, len(points) - 1, max_points).astype(np.int64))
+    return points[index]
+
+
+def local_normals(points: np.ndarray, neighbour_index: np.ndarray) -> np.ndarray:
+    """Unit normals (Q, 3), sign arbitrary: the smallest principal axis of each query's neighbours.
+
+    points (N, 3); neighbour_index (Q, k) rows into points (a k-d tree's k nearest, k >= 3).
+    """
+    local = points[neighbour_index] - points[neighbour_index].mean(axis=1, keepdims=True)
+    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    return vectors[:, :, 0]  # smallest eigenvalue's vector
+
+
 def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, D) -> per-column (min (D,), max (D,)). Column by column: on a C-ordered (N, 3) array NumPy's
     ``min(axis=0)`` walks rows of three and is 20x slower (21 ms against 0.9 ms for both at 313k points)."""

@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .config import VerificationConfig
-from .geometry import median_displacement, rotation_error_deg
+from .geometry import local_normals, median_displacement, rotation_error_deg, strided_sample
 
 __all__ = ["OVERLAP_RADIUS_VOXELS", "PoseCheck", "TargetSurface", "Verification", "aligned_overlap", "check_pose",
            "strided_sample", "verify_pose"]
@@ -75,15 +75,6 @@ class Verification:
         }
 
 
-def strided_sample(points: np.ndarray, max_points: int) -> np.ndarray:
-    """At most ``max_points`` evenly strided rows of points (N, 3): deterministic, spread over the cloud's
-    storage order (voxel order after downsampling)."""
-    if len(points) <= max_points:
-        return points
-    index = np.unique(np.linspace(0, len(points) - 1, max_points).astype(np.int64))
-    return points[index]
-
-
 class TargetSurface:
     """The target (M, 3) as a k-d tree with per-point normals computed on demand (PCA of the
     ``neighbours`` nearest target points), shared by every pose verified against it."""
@@ -99,9 +90,7 @@ class TargetSurface:
         missing = np.unique(index[np.isnan(self._normals[index, 0])])
         if len(missing):
             _, nb = self.tree.query(self.points[missing], k=self.neighbours)
-            local = self.points[nb] - self.points[nb].mean(axis=1, keepdims=True)
-            _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
-            self._normals[missing] = vectors[:, :, 0]  # smallest eigenvalue's vector
+            self._normals[missing] = local_normals(self.points, nb)
         return self._normals[index]
 
 
