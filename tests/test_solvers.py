@@ -201,3 +201,23 @@ def test_make_solver_errors():
         make_solver(SolverConfig(name="teaser"), voxel_size=0.02)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="voxel size"):
         make_solver(SolverConfig(), voxel_size=0.0)
+
+
+def test_kiss_widens_its_bound_up_to_the_limit_when_the_matches_are_far_apart():
+    # LiDAR-like keypoint matches: inliers 0.5 m apart (sigma), a 0.05 bound takes in none of them
+    p, q, T, truth = correspondences(9, n=300, inlier_share=0.5, box=100.0, noise=0.5)
+    reference = KissSolver(noise_bound=0.05).solve(p, q, None)
+    assert not reference.valid and reference.info["noise_bound"] == 0.05
+    capped = KissSolver(noise_bound=0.05, max_noise_bound=0.09).solve(p, q, None)  # 2 x 0.05 is past the limit
+    assert not capped.valid and capped.info["noise_bound"] == 0.05
+    widened = KissSolver(noise_bound=0.05, max_noise_bound=5.0).solve(p, q, None)
+    rte, rre = transform_errors(widened.T_target_source, T)
+    assert widened.valid and widened.info["noise_bound"] > 0.05 and rre < 1.0 and rte < 1.0
+    # the inliers it reports are those within the reference bound under the widened pose
+    residual = np.abs(transform_points(widened.T_target_source, p) - q)
+    np.testing.assert_array_equal(widened.inlier_mask, np.all(residual <= 0.05, axis=1))
+    # a bound that solves the first time is never widened: the same result as without a limit
+    p, q, _, _ = correspondences(5, offset=100.0)
+    a, b = KissSolver(noise_bound=0.05).solve(p, q, None), KissSolver(noise_bound=0.05, max_noise_bound=5.0).solve(p, q, None)
+    np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
+    assert b.info["noise_bound"] == 0.05

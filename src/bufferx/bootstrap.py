@@ -117,6 +117,8 @@ def radius_cap(cfg: BootstrapConfig, voxel_size: float) -> float | None:
 # Mode (ALGORITHM 3)
 # --------------------------------------------------------------------------- #
 # the ground-normal start of estimate_up: normals at this many strided points, each from its nearest neighbours
+# among at most _NORMAL_CLOUD strided points (a 100k-point scan: 0.03 s instead of 0.12 s for the whole cloud)
+_NORMAL_CLOUD = 30_000
 _NORMAL_QUERIES = 4000
 _NORMAL_NEIGHBOURS = 16
 _NORMAL_CONE_DEG = 10.0  # normals within this angle of a direction count for it
@@ -128,7 +130,7 @@ def ground_normal_direction(points: np.ndarray, max_tilt_deg: float) -> np.ndarr
     the cloud's own +z, or None when fewer than 50 normals lie there.
 
     points (N, 3): the voxel-downsampled cloud. Normals at up to 4,000 strided points, each the smallest
-    principal axis of its 16 nearest neighbours; the direction with the most normals within 10 deg wins, then
+    principal axis of its 16 nearest neighbours among up to 30,000 strided points; the direction with the most normals within 10 deg wins, then
     the mean of those normals. A LiDAR's ground is its largest surface with one normal, wherever the sensor
     looks: the start of ``estimate_up`` for a cloud whose smallest principal axis is no up direction (a
     near-field scanner seeing walls and its own vehicle: 37 deg off on the shared Hesai QT, this 1.6 deg).
@@ -137,15 +139,15 @@ def ground_normal_direction(points: np.ndarray, max_tilt_deg: float) -> np.ndarr
     points = np.asarray(points, dtype=np.float64)
     if len(points) < _NORMAL_NEIGHBOURS:
         return None
-    queries = strided_sample(points, _NORMAL_QUERIES)
-    _, neighbours = cKDTree(points).query(queries, k=_NORMAL_NEIGHBOURS)
-    normals = local_normals(points, neighbours)
+    cloud = strided_sample(points, _NORMAL_CLOUD)
+    _, neighbours = cKDTree(cloud).query(strided_sample(cloud, _NORMAL_QUERIES), k=_NORMAL_NEIGHBOURS)
+    normals = local_normals(cloud, neighbours)
     normals *= np.where(normals[:, 2] < 0, -1.0, 1.0)[:, None]
     normals = normals[normals[:, 2] >= math.cos(math.radians(max_tilt_deg))]
     if len(normals) < _MIN_GROUND_NORMALS:
         return None
     cone = math.cos(math.radians(_NORMAL_CONE_DEG))
-    candidates = strided_sample(normals, 1000)
+    candidates = strided_sample(normals, 500)
     support = (candidates @ normals.T >= cone).sum(axis=1)
     direction = candidates[int(np.argmax(support))]
     for _ in range(2):  # the mean of the cone's normals, recentred

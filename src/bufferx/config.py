@@ -161,6 +161,11 @@ class SolverConfig:
     ransac_distance_voxels: float = 4.0
     ransac_edge_ratio: float = 0.9
     kiss_noise_bound_voxels: float = 1.5  # beta = 1.5 v
+    # [ours] "consensus": when KISS finds no valid solution at beta, it prunes and solves again at 2 beta,
+    # 4 beta, ... up to the median consensus threshold of its matches (LiDAR: ~50 v at range; RGB-D and
+    # objects: 5 v), and reports the inliers within beta under that pose; "none": the reference (a failure
+    # stands, the consensus winner's pose is returned unflagged). Measured (BENCHMARKS.md "KISS widening")
+    kiss_widen: Literal["consensus", "none"] = "consensus"
     # [ours] least-squares re-fit of the solver pose on the matches within its threshold (Kabsch,
     # iterated); "refit" so it is not confused with config.refine (dense ICP) or the verification
     refit: Literal["none", "kabsch"] = "none"

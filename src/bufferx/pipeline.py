@@ -310,11 +310,11 @@ class BufferX:
         """
         cfg, voxel = self.config, boot.voxel_size
         pooled = ScaleMatches.pool(scales)
-        solver = make_solver(cfg.solver, voxel)
         if len(pooled) == 0:
             unknown = (None,) * len(scales)
             nothing = Evidence(False, 0, 0, 0, 1.0, unknown, unknown, mode=boot.mode)
-            return _Solution(np.eye(4), solver.name, nothing, "no mutual matches between the clouds", None, unknown)
+            return _Solution(np.eye(4), cfg.solver.name, nothing, "no mutual matches between the clouds", None,
+                             unknown)
         with run.stage("consensus"):
             eps = consensus.inlier_thresholds(
                 pooled.p, self._threshold_rule(boot), voxel_size=voxel, range_lambda=cfg.consensus.range_lambda,
@@ -322,6 +322,7 @@ class BufferX:
             best, mask, counts = consensus.best_hypothesis(pooled.R, pooled.t, pooled.p, pooled.q, eps,
                                                            cfg.consensus.chunk_size)
             margin = consensus.consensus_margin(counts, mask)
+        solver = make_solver(cfg.solver, voxel, match_threshold=float(np.median(eps[mask])) if mask.any() else None)
         with run.timed("solver"):
             out = solver.solve(pooled.p[mask], pooled.q[mask], stream_rng(seed, "solver", len(scales)))
             # without a valid solver result the winning hypothesis itself is the best answer the evidence gives

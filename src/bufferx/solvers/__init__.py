@@ -18,11 +18,12 @@ def solver_threshold(cfg: SolverConfig, voxel_size: float) -> float:
     return float(cfg.kiss_noise_bound_voxels * voxel_size)
 
 
-def make_solver(cfg: SolverConfig, voxel_size: float) -> Solver:
+def make_solver(cfg: SolverConfig, voxel_size: float, match_threshold: float | None = None) -> Solver:
     """The solver ``cfg.name`` with its distances in cloud units from the voxel size v.
 
     "ransac": inlier distance = cfg.ransac_distance, or ransac_distance_voxels * v when None.
-    "kiss": noise bound beta = kiss_noise_bound_voxels * v.
+    "kiss": noise bound beta = kiss_noise_bound_voxels * v; with ``cfg.kiss_widen`` "consensus", widened
+    (doubled) after a failure while at most ``match_threshold`` (the consensus threshold of the matches given).
     """
     if not voxel_size > 0:
         raise ConfigError(f"the solver needs a positive voxel size, got {voxel_size!r}")
@@ -34,5 +35,8 @@ def make_solver(cfg: SolverConfig, voxel_size: float) -> Solver:
             edge_ratio=float(cfg.ransac_edge_ratio),
         )
     if cfg.name == "kiss":
-        return KissSolver(noise_bound=solver_threshold(cfg, voxel_size))
+        if cfg.kiss_widen not in ("consensus", "none"):
+            raise ConfigError(f"solver.kiss_widen: {cfg.kiss_widen!r} is not one of consensus, none")
+        widen_to = match_threshold if cfg.kiss_widen == "consensus" else None
+        return KissSolver(noise_bound=solver_threshold(cfg, voxel_size), max_noise_bound=widen_to)
     raise ConfigError(f"solver.name {cfg.name!r} is not one of ['ransac', 'kiss']")

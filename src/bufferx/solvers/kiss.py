@@ -46,9 +46,16 @@ _SOLVER_GAIN = 1.0  # TLS noise bound beta
 
 @dataclass(frozen=True)
 class KissSolver:
-    """Max k-core pruning + GNC-TLS with noise bound beta (cloud units)."""
+    """Max k-core pruning + GNC-TLS with noise bound beta (cloud units).
+
+    max_noise_bound (None: off): when KISS finds no valid solution at beta, prune and solve again at 2 beta,
+    4 beta, ... while the bound stays at most this (the pipeline passes the consensus threshold the matches
+    passed: a wider bound than that would take in matches the consensus rejected). The inliers reported are
+    always those within beta under the pose found; ``info["noise_bound"]`` is the bound that solved it.
+    """
 
     noise_bound: float
+    max_noise_bound: float | None = None
     name: str = "kiss"
 
     def __post_init__(self) -> None:
@@ -59,6 +66,18 @@ class KissSolver:
         """p, q (N, 3) correspondences with q ~ R p + t -> SolverOutput. ``rng`` is unused (deterministic)."""
         start_time = time.perf_counter()
         p, q = as_correspondences(p, q)
+        bound = self.noise_bound
+        out = self._solve_at(p, q, bound)
+        # LiDAR keypoint matches sit metres apart (two scans' FPS points): the consensus allows for it with
+        # its range-scaled threshold, beta = 1.5 v does not and KISS finds 0-14 inliers on right poses
+        while not out.valid and self.max_noise_bound is not None and 2 * bound <= self.max_noise_bound:
+            bound *= 2
+            out = self._solve_at(p, q, bound)
+        out.info.update(noise_bound=bound, time_s=time.perf_counter() - start_time)
+        return out
+
+    def _solve_at(self, p: np.ndarray, q: np.ndarray, bound: float) -> SolverOutput:
+        """One prune-and-solve at noise bound ``bound``; inliers counted within ``self.noise_bound``."""
         n = len(p)
         if n < 3:
             return invalid_output(n, reason=f"{n} correspondences, KISS-Matcher needs at least 3")
@@ -66,11 +85,11 @@ class KissSolver:
 
         # centred (and, for tiny bounds, scaled) float32 coordinates
         centre_p, centre_q = p.mean(axis=0), q.mean(axis=0)
-        scale = max(1.0, _MIN_SCALED_BOUND / self.noise_bound)
+        scale = max(1.0, _MIN_SCALED_BOUND / bound)
         src = list(((p - centre_p) * scale).astype(np.float32))
         tgt = list(((q - centre_q) * scale).astype(np.float32))
         config = kiss_matcher.KISSMatcherConfig(
-            voxel_size=self.noise_bound * scale,
+            voxel_size=bound * scale,
             robin_noise_bound_gain=_ROBIN_GAIN,
             solver_noise_bound_gain=_SOLVER_GAIN,
             enable_noise_bound_clamping=False,
@@ -85,16 +104,14 @@ class KissSolver:
             "coordinate_scale": scale,
         }
         if not solution.valid:
-            return invalid_output(n, **info, time_s=time.perf_counter() - start_time)
+            return invalid_output(n, **info)
 
         R = np.asarray(solution.rotation, dtype=np.float64)
         # undo centring and scaling: q - c_q = R (p - c_p) + t_s / s
         t = np.asarray(solution.translation, dtype=np.float64).reshape(3) / scale + centre_q - R @ centre_p
         T = make_transform(R, t)
-        residual = p @ R.T + t - q
-        mask = np.all(np.abs(residual) <= self.noise_bound, axis=1)
-        num_inliers = int(mask.sum())
-        info["time_s"] = time.perf_counter() - start_time
-        if min(num_inliers, kiss_inliers) < 3:
+        residual = np.abs(p @ R.T + t - q)
+        if min(int(np.all(residual <= bound, axis=1).sum()), kiss_inliers) < 3:
             return invalid_output(n, **info, reason="fewer than 3 inliers under the KISS solution")
-        return SolverOutput(T, mask, num_inliers, True, info)
+        mask = np.all(residual <= self.noise_bound, axis=1)
+        return SolverOutput(T, mask, int(mask.sum()), True, info)
