@@ -192,6 +192,10 @@ def test_make_solver_distances_from_the_voxel_size():
     assert fixed.distance == 0.3
     kiss = make_solver(SolverConfig(name="kiss", kiss_noise_bound_voxels=1.5), voxel_size=0.02)
     assert isinstance(kiss, KissSolver) and kiss.noise_bound == pytest.approx(0.03)
+    assert kiss.max_noise_bound is None  # no consensus threshold given
+    widening = make_solver(SolverConfig(name="kiss"), voxel_size=0.02, match_threshold=1.0)
+    assert widening.max_noise_bound == 1.0
+    assert make_solver(SolverConfig(name="kiss", kiss_widen="none"), 0.02, match_threshold=1.0).max_noise_bound is None
     assert isinstance(ransac, Solver) and isinstance(kiss, Solver)
     assert (ransac.name, kiss.name) == ("ransac", "kiss")
 
@@ -201,6 +205,8 @@ def test_make_solver_errors():
         make_solver(SolverConfig(name="teaser"), voxel_size=0.02)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="voxel size"):
         make_solver(SolverConfig(), voxel_size=0.0)
+    with pytest.raises(ConfigError, match="kiss_widen"):
+        make_solver(SolverConfig(name="kiss", kiss_widen="always"), voxel_size=0.02)  # type: ignore[arg-type]
 
 
 def test_kiss_widens_its_bound_up_to_the_limit_when_the_matches_are_far_apart():

@@ -469,11 +469,19 @@ def levelling_motion(up: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     return make_transform(R, pivot - R @ pivot)
 
 
-def _up_start(down: np.ndarray, shape: CloudShape, cfg: BootstrapConfig) -> np.ndarray:
-    """Where ``estimate_up`` starts (``bootstrap.up_start``): the ground's normal direction, else v3."""
+def _ups_decide(shapes: dict[str, CloudShape], cfg: BootstrapConfig) -> bool:
+    """Can the up directions change the mode? Gravity mode needs both clouds disc-like, levelling
+    ``level_min_disc_like`` of them; with fewer, the ups are only reported."""
+    disc_like = sum(shape.is_disc_like(cfg.sphericity_threshold) for shape in shapes.values())
+    return disc_like == 2 or (cfg.tilt_rule == "level" and disc_like >= cfg.level_min_disc_like)
+
+
+def _up_start(down: np.ndarray, shape: CloudShape, cfg: BootstrapConfig, ground_normals: bool) -> np.ndarray:
+    """Where ``estimate_up`` starts (``bootstrap.up_start``): the ground's normal direction (when
+    ``ground_normals``), else v3."""
     if cfg.up_start not in ("ground_normals", "v3"):
         raise ConfigError(f"bootstrap.up_start: {cfg.up_start!r} is not one of ground_normals, v3")
-    if cfg.up_start == "ground_normals":
+    if cfg.up_start == "ground_normals" and ground_normals:
         direction = ground_normal_direction(down, cfg.level_max_tilt_deg)
         if direction is not None:
             return direction
@@ -530,7 +538,8 @@ def run_bootstrap(
     source_down = voxel_downsample(source, voxel)
     target_down = voxel_downsample(target, voxel)
     # the up-direction guard of mode B: deterministic, no draws (the other stages' draws are unchanged)
-    ups = {role: estimate_up(down, _up_start(down, shapes[role], cfg), cfg.up_lowest_share)
+    ground_normals = _ups_decide(shapes, cfg)  # else the ups are only reported: the cheap start will do
+    ups = {role: estimate_up(down, _up_start(down, shapes[role], cfg, ground_normals), cfg.up_lowest_share)
            for role, down in (("source", source_down), ("target", target_down))}
     disagreement = up_disagreement_deg(ups["source"], ups["target"])
     mode = choose_mode(shapes["source"], shapes["target"], cfg, disagreement)
