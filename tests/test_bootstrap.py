@@ -422,6 +422,24 @@ def test_a_wide_field_scan_beside_a_ground_vehicle_scan_is_levelled_by_its_groun
         run_bootstrap(source, target, replace(cfg, up_start="gravity"), np.random.default_rng(0))
 
 
+def test_clouds_tilted_alike_in_different_directions_are_levelled_though_they_pass_the_gravity_test():
+    source_tilt = _axis_rotation([1.0, 0.0, 0.0], 8.0) @ _axis_rotation([0, 0, 1], 30.0)
+    target_tilt = _axis_rotation([0.0, 1.0, 0.0], 9.0)
+    source, target = scan_like(0) @ source_tilt.T, scan_like(1) @ target_tilt.T
+    cfg = BootstrapConfig(radius_queries=100)
+    before = run_bootstrap(source, target, replace(cfg, level_above_tilt_deg=None), np.random.default_rng(0))
+    assert before.mode == "gravity" and before.levelling is None  # the guard sees |8 - 9| = 1 deg
+    assert before.up_disagreement_deg < cfg.gravity_max_up_disagreement_deg
+    now = run_bootstrap(source, target, cfg, np.random.default_rng(0))
+    assert now.mode == "gravity" and now.levelling is not None
+    # levelled, the pair differs by a yaw only: the source's tilt undone, the target's too
+    R = now.levelling["target"][:3, :3] @ target_tilt @ source_tilt.T @ now.levelling["source"][:3, :3].T
+    assert abs(R[2, 2]) > math.cos(math.radians(0.5))
+    # level clouds are solved as before: nothing to level below the bound
+    level = run_bootstrap(scan_like(0), scan_like(1), cfg, np.random.default_rng(0))
+    assert level.mode == "gravity" and level.levelling is None
+
+
 def test_mode_guard_threshold():
     cfg = BootstrapConfig()
     level = make_shape(1000, 0.01, 0.99)

@@ -490,14 +490,19 @@ def _up_start(down: np.ndarray, shape: CloudShape, cfg: BootstrapConfig, ground_
 
 def _levelling_applies(shapes: dict[str, CloudShape], downs: dict[str, np.ndarray], ups: dict[str, np.ndarray],
                        mode: Mode, cfg: BootstrapConfig) -> bool:
-    """bootstrap.tilt_rule "level": mode B refused, the mode not pinned, at least ``level_min_disc_like`` of the
-    two clouds disc-like (a ground scanner's), and each tilted at most ``level_max_tilt_deg`` with its up
-    direction from a flat ground (``ground_flatness``)."""
+    """bootstrap.tilt_rule "level", the mode not pinned: mode B refused, or accepted with a cloud tilted more than
+    ``level_above_tilt_deg`` (two clouds tilted alike in different directions pass the up-direction guard, and
+    yaw-only cannot recover their relative tilt); at least ``level_min_disc_like`` of the two clouds disc-like (a
+    ground scanner's); each tilted at most ``level_max_tilt_deg`` with its up from a flat ground
+    (``ground_flatness``)."""
     if cfg.tilt_rule not in ("level", "lrf"):
         raise ConfigError(f"bootstrap.tilt_rule: {cfg.tilt_rule!r} is not one of level, lrf")
-    if cfg.tilt_rule == "lrf" or cfg.gravity_aligned is not None or mode != "lrf":
+    if cfg.tilt_rule == "lrf" or cfg.gravity_aligned is not None:
         return False
     roles = ("source", "target")
+    if mode == "gravity" and (cfg.level_above_tilt_deg is None
+                              or max(tilt_deg(ups[role]) for role in roles) <= cfg.level_above_tilt_deg):
+        return False
     if sum(shapes[role].is_disc_like(cfg.sphericity_threshold) for role in roles) < cfg.level_min_disc_like:
         return False
     return all(

@@ -80,6 +80,11 @@ class BootstrapConfig:
     # scanner (not disc-like: it sees walls, its own vehicle) be levelled by its flat ground beside a ground
     # vehicle's LiDAR; 2 = both (before). Either way each cloud needs its flat ground
     level_min_disc_like: int = 1
+    # [ours] a pair that passes the gravity test is levelled too when a cloud is tilted more than this (deg):
+    # the guard compares tilts from z, so two clouds tilted 8 and 9 deg different ways pass it, and yaw-only
+    # leaves their ~15 deg relative tilt (simulated handheld pair: 25 deg off). None: only pairs refused
+    # mode B are levelled (before). 2.5 = the guard's own bound: a level pair is solved exactly as before
+    level_above_tilt_deg: float | None = 2.5
     # [ours] overlap-aware sampling (bootstrap.overlap_region; "whole" = the reference: keypoints and radii
     # from the whole clouds). "co_located": when one cloud reaches overlap_min_reach_ratio times farther from
     # its viewpoint than the other (a near-field sensor beside a long-range one, a scan in a corridor against
