@@ -416,7 +416,8 @@ def test_a_wide_field_scan_beside_a_ground_vehicle_scan_is_levelled_by_its_groun
     assert est.levelling is not None and est.mode == "gravity"
     assert abs((est.levelling["source"][:3, :3] @ tilt)[2, 2]) > math.cos(math.radians(1.0))
     # the settings before: both clouds disc-like (LRF mode), or the up from v3 (no flat lowest points)
-    assert run_bootstrap(source, target, replace(cfg, level_min_disc_like=2), np.random.default_rng(0)).levelling is None
+    both = run_bootstrap(source, target, replace(cfg, level_min_disc_like=2), np.random.default_rng(0))
+    assert both.levelling is None
     assert run_bootstrap(source, target, replace(cfg, up_start="v3"), np.random.default_rng(0)).levelling is None
     with pytest.raises(ConfigError, match="up_start"):
         run_bootstrap(source, target, replace(cfg, up_start="gravity"), np.random.default_rng(0))

@@ -224,6 +224,7 @@ def test_kiss_widens_its_bound_up_to_the_limit_when_the_matches_are_far_apart():
     np.testing.assert_array_equal(widened.inlier_mask, np.all(residual <= 0.05, axis=1))
     # a bound that solves the first time is never widened: the same result as without a limit
     p, q, _, _ = correspondences(5, offset=100.0)
-    a, b = KissSolver(noise_bound=0.05).solve(p, q, None), KissSolver(noise_bound=0.05, max_noise_bound=5.0).solve(p, q, None)
+    a = KissSolver(noise_bound=0.05).solve(p, q, None)
+    b = KissSolver(noise_bound=0.05, max_noise_bound=5.0).solve(p, q, None)
     np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
     assert b.info["noise_bound"] == 0.05

@@ -20,11 +20,10 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .config import SCALE_NAMES, BootstrapConfig
 from .errors import ConfigError, PointCloudError
-from scipy.spatial import cKDTree
-
 from .geometry import bounds, in_ball, local_normals, make_transform, pca, rotation_taking_to_z, strided_sample
 from .patch_radii import check_cloud, estimate_radii
 from .sampling import voxel_downsample
@@ -122,6 +121,7 @@ _NORMAL_CLOUD = 30_000
 _NORMAL_QUERIES = 4000
 _NORMAL_NEIGHBOURS = 16
 _NORMAL_CONE_DEG = 10.0  # normals within this angle of a direction count for it
+_NORMAL_CANDIDATES = 500  # directions tried: strided normals
 _MIN_GROUND_NORMALS = 50
 
 
@@ -130,10 +130,11 @@ def ground_normal_direction(points: np.ndarray, max_tilt_deg: float) -> np.ndarr
     the cloud's own +z, or None when fewer than 50 normals lie there.
 
     points (N, 3): the voxel-downsampled cloud. Normals at up to 4,000 strided points, each the smallest
-    principal axis of its 16 nearest neighbours among up to 30,000 strided points; the direction with the most normals within 10 deg wins, then
-    the mean of those normals. A LiDAR's ground is its largest surface with one normal, wherever the sensor
-    looks: the start of ``estimate_up`` for a cloud whose smallest principal axis is no up direction (a
-    near-field scanner seeing walls and its own vehicle: 37 deg off on the shared Hesai QT, this 1.6 deg).
+    principal axis of its 16 nearest neighbours among up to 30,000 strided points; of 500 of those normals,
+    the one with the most normals within 10 deg wins, then the mean of those normals. A LiDAR's ground is
+    its largest surface with one normal, wherever the sensor looks: the start of ``estimate_up`` for a cloud
+    whose smallest principal axis is no up direction (a near-field scanner seeing walls and its own vehicle:
+    37 deg off on the shared Hesai QT, this 1.6 deg).
     Deterministic (no draws).
     """
     points = np.asarray(points, dtype=np.float64)
@@ -147,7 +148,7 @@ def ground_normal_direction(points: np.ndarray, max_tilt_deg: float) -> np.ndarr
     if len(normals) < _MIN_GROUND_NORMALS:
         return None
     cone = math.cos(math.radians(_NORMAL_CONE_DEG))
-    candidates = strided_sample(normals, 500)
+    candidates = strided_sample(normals, _NORMAL_CANDIDATES)
     support = (candidates @ normals.T >= cone).sum(axis=1)
     direction = candidates[int(np.argmax(support))]
     for _ in range(2):  # the mean of the cone's normals, recentred
