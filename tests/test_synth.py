@@ -131,6 +131,8 @@ def test_rig_near_field_scan_sees_the_car_body_and_the_top_scan_reaches_far():
     assert np.median(near_range) < 4.0 < np.median(other_range)  # a near-field sensor beside a long-range one
     # a dense shell of returns from the car body within its size of the sensor
     assert np.mean(near_range < max(body["size"])) > 0.2
+    # the top LiDAR drops its own roof, as real drivers do (P.RIG_TOP_MIN_RANGE)
+    assert other_range.min() >= P.RIG_TOP_MIN_RANGE - 0.1  # measured from the sensor, give or take range noise
     assert body["clearance"] > 0 and len(body["size"]) == 3
 
 

@@ -53,6 +53,10 @@ DOMAINS = {
 _KIND_CODES = {kind: code for code, kind in enumerate(PAIR_KINDS)}
 MIN_POINTS = 2000
 MIN_POINTS_OF_KIND = {"cad": 400}  # ModelNet-style CAD samples are small by design (0.5-5k points)
+# a rig's top LiDAR returns next to nothing of its own car (drivers drop near returns): the shared Croon top scan
+# has no point within 2.5 m, KITTI's none within 1.35 m, the Hesai P64 1.2 % within 1.5 m; ray-cast, the roof
+# was 33-42 % of the simulated top scan
+RIG_TOP_MIN_RANGE = 2.5
 MIN_OVERLAP = 0.10
 MAX_OVERLAP = 0.95  # nearly identical views teach nothing; redraw them too
 MAX_POINTS = 60_000
@@ -380,7 +384,8 @@ def _rig(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
     T_world_vehicle = _vehicle_pose(info, rng, rng.uniform(info.stand_min, info.stand_max), heading)
     length, width, height = rng.uniform(4.3, 4.9), rng.uniform(1.75, 1.95), rng.uniform(1.4, 1.7)
     body_meta = {"T_world_vehicle": T_world_vehicle.tolist(), "size": [length, width, height], "clearance": 0.25}
-    top = _scaled_lidar(S.SPINNING_PRESETS[_pick(rng, {"HDL-64": 0.5, "OS-128": 0.3, "HDL-32": 0.2})], settings)
+    top = _scaled_lidar(S.SPINNING_PRESETS[_pick(rng, {"HDL-64": 0.5, "OS-128": 0.3, "HDL-32": 0.2})], settings,
+                        min_range=RIG_TOP_MIN_RANGE)
     T_vehicle_top = make_transform(body_rotation(rng.normal(0, np.radians(2))), [0.0, 0.0, height + rng.uniform(0.25, 0.4)])
     front, side = rng.choice([-1.0, 1.0]), rng.choice([-1.0, 1.0])
     corner = [front * (length / 2 - rng.uniform(0.2, 0.5)), side * (width / 2 + 0.05), rng.uniform(0.7, 1.2)]
