@@ -152,8 +152,8 @@ def ground_normal_direction(points: np.ndarray, max_tilt_deg: float) -> np.ndarr
     support = (candidates @ normals.T >= cone).sum(axis=1)
     direction = candidates[int(np.argmax(support))]
     for _ in range(2):  # the mean of the cone's normals, recentred
-        members = normals[normals @ direction >= cone]
-        direction = members.mean(axis=0) / np.linalg.norm(members.mean(axis=0))
+        mean = normals[normals @ direction >= cone].mean(axis=0)
+        direction = mean / np.linalg.norm(mean)
     return direction
 
 
@@ -470,10 +470,9 @@ def levelling_motion(up: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     return make_transform(R, pivot - R @ pivot)
 
 
-def _ups_decide(shapes: dict[str, CloudShape], cfg: BootstrapConfig) -> bool:
-    """Can the up directions change the mode? Gravity mode needs both clouds disc-like, levelling
-    ``level_min_disc_like`` of them; with fewer, the ups are only reported."""
-    disc_like = sum(shape.is_disc_like(cfg.sphericity_threshold) for shape in shapes.values())
+def _ups_decide(disc_like: int, cfg: BootstrapConfig) -> bool:
+    """Can the up directions change the mode? ``disc_like``: how many of the two clouds are. Gravity mode
+    needs both disc-like, levelling ``level_min_disc_like`` of them; with fewer, the ups are only reported."""
     return disc_like == 2 or (cfg.tilt_rule == "level" and disc_like >= cfg.level_min_disc_like)
 
 
@@ -489,8 +488,8 @@ def _up_start(down: np.ndarray, shape: CloudShape, cfg: BootstrapConfig, ground_
     return shape.v3
 
 
-def _levelling_applies(shapes: dict[str, CloudShape], downs: dict[str, np.ndarray], ups: dict[str, np.ndarray],
-                       mode: Mode, cfg: BootstrapConfig) -> bool:
+def _levelling_applies(disc_like: int, downs: dict[str, np.ndarray], ups: dict[str, np.ndarray], mode: Mode,
+                       cfg: BootstrapConfig) -> bool:
     """bootstrap.tilt_rule "level", the mode not pinned: mode B refused, or accepted with a cloud tilted more than
     ``level_above_tilt_deg`` (two clouds tilted alike in different directions pass the up-direction guard, and
     yaw-only cannot recover their relative tilt); at least ``level_min_disc_like`` of the two clouds disc-like (a
@@ -504,7 +503,7 @@ def _levelling_applies(shapes: dict[str, CloudShape], downs: dict[str, np.ndarra
     if mode == "gravity" and (cfg.level_above_tilt_deg is None
                               or max(tilt_deg(ups[role]) for role in roles) <= cfg.level_above_tilt_deg):
         return False
-    if sum(shapes[role].is_disc_like(cfg.sphericity_threshold) for role in roles) < cfg.level_min_disc_like:
+    if disc_like < cfg.level_min_disc_like:
         return False
     return all(
         tilt_deg(ups[role]) <= cfg.level_max_tilt_deg
@@ -544,12 +543,13 @@ def run_bootstrap(
     source_down = voxel_downsample(source, voxel)
     target_down = voxel_downsample(target, voxel)
     # the up-direction guard of mode B: deterministic, no draws (the other stages' draws are unchanged)
-    ground_normals = _ups_decide(shapes, cfg)  # else the ups are only reported: the cheap start will do
+    disc_like = sum(shape.is_disc_like(cfg.sphericity_threshold) for shape in shapes.values())
+    ground_normals = _ups_decide(disc_like, cfg)  # else the ups are only reported: the cheap start will do
     ups = {role: estimate_up(down, _up_start(down, shapes[role], cfg, ground_normals), cfg.up_lowest_share)
            for role, down in (("source", source_down), ("target", target_down))}
     disagreement = up_disagreement_deg(ups["source"], ups["target"])
     mode = choose_mode(shapes["source"], shapes["target"], cfg, disagreement)
-    if _levelling_applies(shapes, {"source": source_down, "target": target_down}, ups, mode, cfg):
+    if _levelling_applies(disc_like, {"source": source_down, "target": target_down}, ups, mode, cfg):
         return _levelled(source, target, ups, cfg, rng, sensor_origin)  # estimates its own view points
     viewpoint = {"source": estimate_viewpoint(source), "target": estimate_viewpoint(target)}
     for point in viewpoint.values():

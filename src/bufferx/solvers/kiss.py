@@ -66,6 +66,9 @@ class KissSolver:
         """p, q (N, 3) correspondences with q ~ R p + t -> SolverOutput. ``rng`` is unused (deterministic)."""
         start_time = time.perf_counter()
         p, q = as_correspondences(p, q)
+        if len(p) < 3:  # no bound helps: not widened
+            return invalid_output(len(p), reason=f"{len(p)} correspondences, KISS-Matcher needs at least 3",
+                                  noise_bound=self.noise_bound)
         bound = self.noise_bound
         out = self._solve_at(p, q, bound)
         # LiDAR keypoint matches sit metres apart (two scans' FPS points): the consensus allows for it with
@@ -77,10 +80,9 @@ class KissSolver:
         return out
 
     def _solve_at(self, p: np.ndarray, q: np.ndarray, bound: float) -> SolverOutput:
-        """One prune-and-solve at noise bound ``bound``; inliers counted within ``self.noise_bound``."""
+        """One prune-and-solve at noise bound ``bound`` on at least 3 correspondences; inliers counted within
+        ``self.noise_bound``."""
         n = len(p)
-        if n < 3:
-            return invalid_output(n, reason=f"{n} correspondences, KISS-Matcher needs at least 3")
         kiss_matcher = require("kiss_matcher", "core", "the KISS-Matcher solver")
 
         # centred (and, for tiny bounds, scaled) float32 coordinates
