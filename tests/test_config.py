@@ -11,7 +11,9 @@ from bufferx import BufferXConfig, ConfigError, get_preset
 def test_presets_and_round_trip(tmp_path):
     lite = get_preset("lite")
     assert lite.solver.name == "kiss" and lite.early_exit.enabled
-    assert get_preset("default").solver.name == "ransac" and not get_preset("default").early_exit.enabled
+    default = get_preset("default")
+    assert default.solver.name == "ransac" and default.early_exit.enabled and default.early_exit.rule == "confidence"
+    assert default.network.architecture != "compact" and default.early_exit.first_scale == "global"
     path = tmp_path / "cfg.json"
     path.write_text(lite.to_json())
     assert BufferXConfig.from_file(path) == lite

@@ -54,7 +54,8 @@ def _oracle_pipeline(pair, config: BufferXConfig) -> BufferX:
 
 @pytest.fixture(scope="module")
 def small_config():
-    return BufferXConfig().replace(keypoints={"num_keypoints": 300})
+    # every scale runs (the default's early exit off), so the tests see all three; the exit has its own tests
+    return BufferXConfig().replace(keypoints={"num_keypoints": 300}, early_exit={"enabled": False})
 
 
 @pytest.mark.parametrize("kind, expected_mode", [("object", "lrf"), ("outdoor_lidar", "gravity")])
@@ -102,7 +103,8 @@ def test_lite_early_exit_stops_after_one_scale(small_config):
     from bufferx.synth.pairs import make_pair
 
     pair = make_pair(3, kind="object")
-    config = small_config.replace(solver={"name": "kiss"}, early_exit={"enabled": True, "first_scale": "middle", "min_inliers": 10})
+    config = small_config.replace(solver={"name": "kiss"}, early_exit={"enabled": True, "first_scale": "middle", "rule": "inliers",
+                                                                     "min_inliers": 10})
     result = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
     assert result.scales_used == ("middle",)
     assert result.solver == "kiss"
@@ -142,7 +144,7 @@ def test_trace_and_progress_report_every_scale_without_changing_the_result(small
     from bufferx.synth.pairs import make_pair
 
     pair = make_pair(3, kind="object")
-    config = small_config.replace(early_exit={"enabled": True, "first_scale": "local", "min_inliers": 10**9})
+    config = small_config.replace(early_exit={"enabled": True, "first_scale": "local", "rule": "inliers", "min_inliers": 10**9})
     stages: list[str] = []
     result = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0, progress=stages.append)
     quiet = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
@@ -160,6 +162,49 @@ def test_trace_and_progress_report_every_scale_without_changing_the_result(small
     assert rre < 2.0  # the oracle's first scale alone is right too, in the original frames
     trace = json.loads(json.dumps(result.to_dict()["trace"], allow_nan=False))
     assert trace[0]["scale"] == "local" and trace[1]["T_target_source"] is None and len(trace) == 3
+
+
+def test_default_exits_after_the_global_scale_when_its_pose_is_flagged(small_config, monkeypatch):
+    """The default preset's early exit (rule "confidence"): a flagged global scale stops there, with the
+    verification that judged it reused; an unflagged one goes on to the other two scales."""
+    from bufferx import pipeline as pipeline_module
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind="object")
+    default_exit = BufferXConfig().early_exit
+    assert default_exit.enabled and default_exit.rule == "confidence" and default_exit.first_scale == "global"
+    # the default's rule and first scale; the default's keypoint count (at 300 the oracle's global scale
+    # alone is right but not confident enough to stop: 0.95 pooled, under the bar alone)
+    config = small_config.replace(early_exit={"enabled": True}, keypoints={"num_keypoints": 1500})
+    pipeline = _oracle_pipeline(pair, config)
+    result = pipeline.register(pair.source, pair.target, seed=0)
+    assert result.scales_used == ("global",) and pipeline._encoder.calls == 2
+    assert result.success and result.trace[0].exited is True
+    _, rre = transform_errors(result.T_target_source, pair.T_target_source)
+    assert rre < 2.0
+
+    judged = []
+
+    def never_flagged(evidence, failure_reason=None):
+        judged.append(evidence.num_inliers)
+        return False, 0.0, "test: not flagged"
+
+    monkeypatch.setattr(pipeline_module, "judge", never_flagged)
+    pipeline = _oracle_pipeline(pair, config)
+    result = pipeline.register(pair.source, pair.target, seed=0)
+    assert result.scales_used == ("global", "middle", "local") and pipeline._encoder.calls == 6
+    assert result.trace[0].exited is False and judged  # the exit asked, was told no, and every scale ran
+
+
+def test_scale_order_puts_the_exit_scale_first_and_keeps_a_chosen_subset_valid():
+    from bufferx.pipeline import _scale_order
+
+    assert _scale_order(BufferXConfig()) == ["global", "middle", "local"]
+    assert _scale_order(BufferXConfig().replace(early_exit={"first_scale": "local"})) == ["local", "global", "middle"]
+    # a subset without the exit's scale: the exit is tried after the subset's first scale, not an error
+    assert _scale_order(BufferXConfig().replace(scales=("middle", "local"))) == ["middle", "local"]
+    assert _scale_order(BufferXConfig().replace(early_exit={"enabled": False, "first_scale": "local"})) == [
+        "global", "middle", "local"]
 
 
 def test_same_seed_same_transform(small_config):

@@ -213,8 +213,18 @@ class RefineConfig:
 
 @dataclass(frozen=True)
 class EarlyExitConfig:
-    enabled: bool = False
-    first_scale: Literal["global", "middle", "local"] = "middle"
+    """Stop after the first scale when its pose is good enough (ALGORITHM 8, BUFFER-X-Lite), else run the rest.
+
+    The reference runs every scale in the full pipeline (``enabled=False``) and exits in Lite on
+    ``rule="inliers"`` after the middle scale. [ours] The default preset exits too, after the global scale,
+    when the calibrated success flag says that scale's pose is right (``rule="confidence"``): measured
+    (BENCHMARKS.md "Default early exit", 90 moved shared, tilted and simulated pairs, seed 0) the same
+    pairs right as with every scale, no wrong pose flagged, the median registration 2.6x faster. Pairs
+    whose first scale is not flagged run all three scales as before.
+    """
+
+    enabled: bool = True
+    first_scale: Literal["global", "middle", "local"] = "global"  # not in config.scales: the first of those
     # "inliers" (reference): stop when the first scale's solver inliers >= min_inliers (tau_N);
     # "confidence" [ours]: stop when the calibrated success flag (confidence.py) says the first
     # scale's pose is right (KISS's inlier count is near zero on sparse LiDAR keypoints even then);
@@ -225,7 +235,7 @@ class EarlyExitConfig:
     # consensus threshold is >= 5 v, over 3x looser per axis, so its bar is 5 x lite's tau_N. Measured
     # (lite, first scale alone, 45 moved shared + simulated pairs, BENCHMARKS.md "Lite early exit"):
     # wrong first-scale poses with under 20 solver inliers had at most 63 consensus inliers; right ones 9-652.
-    rule: Literal["inliers", "confidence", "support"] = "inliers"
+    rule: Literal["inliers", "confidence", "support"] = "confidence"
     min_inliers: int = 50  # tau_N
     min_consensus: int = 100  # the "support" rule's bar on the consensus inliers
 

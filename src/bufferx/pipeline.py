@@ -402,12 +402,11 @@ def _to_input(prepared: PreparedPair, boot: BootstrapEstimate, T: np.ndarray) ->
 
 
 def _scale_order(cfg: BufferXConfig) -> list[str]:
-    """config.scales, with early_exit.first_scale moved to the front when the early exit is on."""
+    """config.scales, with early_exit.first_scale moved to the front when the early exit is on. When
+    config.scales leaves that scale out, the exit is tried after the first of config.scales (the default
+    exit's "global" must not make a chosen subset of scales an error)."""
     order = list(cfg.scales)
-    if cfg.early_exit.enabled:
-        first = cfg.early_exit.first_scale
-        if first not in order:
-            raise ConfigError(f"early_exit.first_scale {first!r} is not among config.scales {order}")
-        order.remove(first)
-        order.insert(0, first)
+    if cfg.early_exit.enabled and cfg.early_exit.first_scale in order:
+        order.remove(cfg.early_exit.first_scale)
+        order.insert(0, cfg.early_exit.first_scale)
     return order

@@ -192,6 +192,14 @@ class BufferXLiteMethod(BufferXMethod):
     preset = "lite"
 
 
+@register_method("bufferx-all-scales")
+class BufferXAllScalesMethod(BufferXMethod):
+    """The default preset without its early exit: every scale on every pair, as the reference runs BUFFER-X
+    (``early_exit.enabled = False``); the same-run baseline of the exit's timing."""
+
+    config_changes = {"early_exit": {"enabled": False}}
+
+
 @register_method("bufferx-icp")
 class BufferXIcpMethod(BufferXMethod):
     """The default preset followed by ICP refinement (``refine.method = "icp"``, needs open3d)."""
