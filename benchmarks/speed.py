@@ -75,6 +75,17 @@ def main() -> None:
         ratio_default = med["bufferx"] / med["fpfh-ransac"] if {"bufferx", "fpfh-ransac"} <= med.keys() else float("nan")
         cells = " | ".join(f"{med[n]:.2f} ({ok[n]})" for n in names)
         print(f"| {pair.case_id} | {cells} | {ratio_lite:.2f} | {ratio_default:.2f} |")
+    if len(pairs) > 1 and {"bufferx", "fpfh-ransac"} <= set(names):
+        # issue 14's bar for the default: its median time over the pairs against FPFH + RANSAC's
+        per_method = {n: statistics.median(statistics.median(seconds[(p.case_id, n)]) for p in pairs) for n in names}
+        ratios = [statistics.median(seconds[(p.case_id, "bufferx")]) / statistics.median(seconds[(p.case_id, "fpfh-ransac")])
+                  for p in pairs]
+        print("\nmedian over the pairs: " + ", ".join(f"{n} {v:.2f} s" for n, v in per_method.items()))
+        print(f"default / fpfh-ransac: ratio of the medians {per_method['bufferx'] / per_method['fpfh-ransac']:.2f}, "
+              f"median of the per-pair ratios {statistics.median(ratios):.2f}")
+        if "bufferx-all-scales" in names:
+            print(f"default / bufferx-all-scales (the early exit off): ratio of the medians "
+                  f"{per_method['bufferx'] / per_method['bufferx-all-scales']:.2f}")
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak RSS of the process: {peak_mb:.0f} MB")
 

@@ -99,3 +99,33 @@ def test_train_on_a_dataset_in_a_public_layout(tmp_path):
     assert main(args) == 0
     assert out.exists()
     assert list((tmp_path / "run" / "cache" / "pairs").glob("shard_*.pt"))
+
+
+def test_train_further_from_the_shipped_weights_on_chosen_kinds(tmp_path):
+    """--init shipped starts from the package's weights (step 0 equals them), --kinds picks what is simulated,
+    --lr sets the step size; an unknown kind is refused before anything is simulated."""
+    from bufferx.errors import ConfigError
+    from bufferx.nn.weights import load_networks
+    from bufferx.tools.commands.train import _parse_kinds
+    from bufferx.training.trainer import TrainConfig, Trainer
+
+    assert _parse_kinds("object, cad,object") == ("object", "cad", "object")
+    assert _parse_kinds(None) is None
+    with pytest.raises(ConfigError, match="unknown kind.*teapot.*choose from"):
+        _parse_kinds("object,teapot")
+
+    from bufferx.tools.commands.train import build_synthetic_cache
+
+    shards = build_synthetic_cache(tmp_path / "cache", seed=3, num_pairs=1, workers=1, log=lambda _: None,
+                                   kinds=("cad",))
+    assert shards
+    shipped = load_networks(None, device="cpu")
+    trainer = Trainer(shards, tmp_path / "run", TrainConfig(steps_descriptor=1, steps_yaw=0, batch_size=8, device="cpu",
+                                                            init_weights="shipped", lr=1e-5), log=lambda _: None)
+    for name, value in shipped.spinnet.state_dict().items():
+        assert torch.equal(trainer.spinnet.state_dict()[name], value), name
+    assert trainer.optimiser.param_groups[0]["lr"] == 1e-5
+    trainer.run(resume=False)
+    moved = [n for n, v in shipped.spinnet.state_dict().items()
+             if v.dtype.is_floating_point and not torch.equal(trainer.spinnet.state_dict()[n], v)]
+    assert moved  # one step from the shipped weights changed them

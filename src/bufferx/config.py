@@ -217,10 +217,11 @@ class EarlyExitConfig:
 
     The reference runs every scale in the full pipeline (``enabled=False``) and exits in Lite on
     ``rule="inliers"`` after the middle scale. [ours] The default preset exits too, after the global scale,
-    when the calibrated success flag says that scale's pose is right (``rule="confidence"``): measured
-    (BENCHMARKS.md "Default early exit", 90 moved shared, tilted and simulated pairs, seed 0) the same
-    pairs right as with every scale, no wrong pose flagged, the median registration 2.6x faster. Pairs
-    whose first scale is not flagged run all three scales as before.
+    when the calibrated success flag says that scale's pose is right (``rule="confidence"``). Measured
+    (BENCHMARKS.md "Default early exit", seed 0): on 90 moved shared, tilted and simulated pairs the same
+    pairs right as with every scale, no wrong pose flagged; over the 18 shared pairs a median 4.3 s
+    against 10.5 s (AMD EPYC, AVX2, 2 cores). Pairs whose first scale is not flagged run all three
+    scales as before, with the same result.
     """
 
     enabled: bool = True

@@ -43,6 +43,9 @@ class TrainConfig:
     device: str = "auto"
     seed: int = 0
     num_threads: int | None = None
+    # start from these weights instead of a random initialisation ("shipped": the package's weights/bufferx.pt;
+    # a path: any file load_networks reads); only for a fresh run: a checkpoint in the workdir wins
+    init_weights: str | None = None
 
 
 @dataclass
@@ -77,9 +80,24 @@ class Trainer:
         self.train_idx, self.val_idx = _split(len(self.data["yaw"]), config.val_fraction, config.seed)
         self.spinnet = MiniSpinNet().to(self.device)
         self.costnet = CostNet().to(self.device)
+        if config.init_weights is not None:
+            self._load_initial_weights(config.init_weights)
         self.state = TrainState()
         self.rng = np.random.default_rng(config.seed)
         self._make_optimiser()
+
+    def _load_initial_weights(self, init: str) -> None:
+        """Both networks from ``init`` ("shipped" or a weights path): training further from trained weights."""
+        from ..nn.weights import load_networks
+
+        networks = load_networks(None if init == "shipped" else init, device=self.device)
+        if not networks.trained:
+            from ..errors import WeightsError
+
+            raise WeightsError(f"--init {init}: no trained weights there ({networks.source})")
+        self.spinnet.load_state_dict(networks.spinnet.state_dict())
+        self.costnet.load_state_dict(networks.costnet.state_dict())
+        self.log(f"initialised from {networks.source}")
 
     # ---- optimiser per stage ---------------------------------------------------
     def _make_optimiser(self) -> None:

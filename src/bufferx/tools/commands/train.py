@@ -11,7 +11,8 @@ from typing import Optional
 import typer
 
 
-def _build_part(part: int, parts: int, cache: str, seed: int, num_pairs: int, threads: int) -> int:
+def _build_part(part: int, parts: int, cache: str, seed: int, num_pairs: int, threads: int,
+                kinds: tuple[str, ...] | None = None) -> int:
     """One cache-building process: pairs part, part + parts, ... into cache/part_<k>."""
     import torch
 
@@ -20,7 +21,7 @@ def _build_part(part: int, parts: int, cache: str, seed: int, num_pairs: int, th
 
     shards = build_cache(
         Path(cache) / f"part_{part}",
-        functools.partial(synthetic_pair, seed),
+        functools.partial(synthetic_pair, seed, kinds=kinds),
         range(part, num_pairs, parts),
         seed=seed,
     )
@@ -59,18 +60,34 @@ def build_dataset_cache(cache: Path, name: str, root: str, seed: int, log=print)
     return shards
 
 
-def build_synthetic_cache(cache: Path, seed: int, num_pairs: int, workers: int, log=print) -> list[Path]:
-    """Cache the samples of ``num_pairs`` simulated pairs with ``workers`` processes (resumable)."""
+def build_synthetic_cache(cache: Path, seed: int, num_pairs: int, workers: int, log=print,
+                          kinds: tuple[str, ...] | None = None) -> list[Path]:
+    """Cache the samples of ``num_pairs`` simulated pairs with ``workers`` processes (resumable); ``kinds``
+    cycle in order (None: every simulator kind)."""
     started = time.monotonic()
     if workers <= 1:
-        _build_part(0, 1, str(cache), seed, num_pairs, 1)
+        _build_part(0, 1, str(cache), seed, num_pairs, 1, kinds)
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             list(pool.map(_build_part, range(workers), [workers] * workers, [str(cache)] * workers,
-                          [seed] * workers, [num_pairs] * workers, [1] * workers))
+                          [seed] * workers, [num_pairs] * workers, [1] * workers, [kinds] * workers))
     shards = sorted(Path(cache).glob("part_*/shard_*.pt"))
     log(f"cache: {len(shards)} shards in {cache} ({time.monotonic() - started:.0f} s this run)")
     return shards
+
+
+def _parse_kinds(text: str | None) -> tuple[str, ...] | None:
+    """"object,cad,rgbd" -> ("object", "cad", "rgbd"); unknown names are an error naming the known ones."""
+    if not text:
+        return None
+    from ...errors import ConfigError
+    from ...synth.pairs import PAIR_KINDS
+
+    kinds = tuple(k.strip() for k in text.split(",") if k.strip())
+    unknown = [k for k in kinds if k not in PAIR_KINDS]
+    if unknown or not kinds:
+        raise ConfigError(f"--kinds: unknown kind(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(PAIR_KINDS)}")
+    return kinds
 
 
 def train_command(
@@ -92,6 +109,13 @@ def train_command(
     bf16: bool = typer.Option(False, "--bf16/--no-bf16", help="bfloat16 autocast on CPU"),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop (with a checkpoint) after this long"),
     resume: bool = typer.Option(True, "--resume/--restart", help="continue from the checkpoint in --workdir"),
+    init: Optional[str] = typer.Option(
+        None, "--init", help="start from trained weights instead of a random initialisation: 'shipped' (the "
+                             "package's) or a weights file; a checkpoint in --workdir still wins"),
+    lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate at step 0 (lower to train further from --init)"),
+    kinds: Optional[str] = typer.Option(
+        None, "--kinds", help="simulated kinds to cycle, comma-separated, repeats allowed (object,cad,rgbd,...: "
+                              "object and cad twice as often); default every kind once"),
 ) -> None:
     """Train Mini-SpinNet and CostNet on simulated scans (no real data) and write weights."""
     from rich.console import Console
@@ -101,8 +125,9 @@ def train_command(
 
     console = Console(stderr=True)
     workdir.mkdir(parents=True, exist_ok=True)
+    kind_cycle = _parse_kinds(kinds)
     if data == "synthetic":
-        shards = build_synthetic_cache(workdir / "cache", seed, pairs, workers, log=console.print)
+        shards = build_synthetic_cache(workdir / "cache", seed, pairs, workers, log=console.print, kinds=kind_cycle)
     elif ":" in data and not Path(data).exists():
         name, root = data.split(":", 1)
         shards = build_dataset_cache(workdir / "cache", name, root, seed, log=console.print)
@@ -113,7 +138,7 @@ def train_command(
 
         raise BufferXError(f"no training shards found for --data {data}")
     config = TrainConfig(steps_descriptor=steps_descriptor, steps_yaw=steps_yaw, batch_size=batch_size, lr_halve_every=lr_halve_every,
-                         device=device, bf16=bf16, seed=seed)
+                         device=device, bf16=bf16, seed=seed, lr=lr, init_weights=init)
     trainer = Trainer(shards, workdir, config, log=console.print)
     console.print(f"training on {len(trainer.train_idx)} samples (validation {len(trainer.val_idx)}) on {trainer.device}")
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
@@ -134,7 +159,8 @@ def train_command(
     atomic_write(workdir / "history.json", json.dumps(state.history, indent=1))
     finished = state.stage == "yaw" and state.step >= steps_yaw
     if finished:
-        trainer.export(out, {"data": data, "pairs": pairs, "seed": seed, "samples": len(trainer.train_idx)})
+        trainer.export(out, {"data": data, "pairs": pairs, "seed": seed, "samples": len(trainer.train_idx),
+                             "kinds": list(kind_cycle) if kind_cycle else None, "init": init})
         console.print(f"wrote {out}")
     else:
         console.print(f"not finished (stage {state.stage}, step {state.step}); rerun the same command to resume")
