@@ -10,13 +10,10 @@ Runs unchanged on a GPU machine (bufferx uses CUDA when present; the peers stay 
 from __future__ import annotations
 
 import argparse
-import csv
 import resource
 import statistics
 import sys
 from pathlib import Path
-
-import numpy as np
 
 from bufferx.datasets import get_dataset, load_cloud
 from bufferx.bench.methods import get_method, resolve_peer_voxel
