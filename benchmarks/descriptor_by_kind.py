@@ -21,8 +21,7 @@ from bufferx.nn.weights import load_networks
 from bufferx.synth.pairs import PAIR_KINDS
 from bufferx.training.data import extract_samples, synthetic_pair
 from bufferx.training.losses import batch_hard_contrastive, equivariance_cross_entropy
-
-SAFE_RADIUS_VOXELS = 4.0  # as TrainConfig.safe_radius_voxels
+from bufferx.training.trainer import TrainConfig
 
 
 def main() -> None:
@@ -42,14 +41,14 @@ def main() -> None:
             if sample is None:
                 print(f"{kind} {index}: too few samples, skipped", file=sys.stderr)
                 continue
-            safe = SAFE_RADIUS_VOXELS * sample["voxel"].float()
+            safe = TrainConfig().safe_radius_voxels * sample["voxel"].float()  # negatives excluded as in training
             for name, spinnet in networks.items():
                 with torch.inference_mode():
                     desc_s, eqv_s = spinnet(sample["source"].float())
                     desc_t, eqv_t = spinnet(sample["target"].float())
                     _, match = batch_hard_contrastive(desc_s, desc_t, sample["target_keypoints"].float(), safe)
                     _, yaw = equivariance_cross_entropy(eqv_s, eqv_t, sample["yaw"])
-                figures[(name, kind)].append((float(match), float(yaw), len(sample["yaw"])))
+                figures[(name, kind)].append((float(match), float(yaw)))
             print(f"{kind} {index}: " + ", ".join(f"{n} match {figures[(n, kind)][-1][0]:.3f}" for n in networks),
                   file=sys.stderr)
     print("| kind | pairs | " + " | ".join(f"{w}: match / yaw" for w in args.weights) + " |")
