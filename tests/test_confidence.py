@@ -170,6 +170,18 @@ def test_distinct_rival_is_the_best_supported_different_pose():
     # every hypothesis near the final pose: no rival
     assert distinct_rival(R[:40], t[:40], p[:40], q[:40], eps[:40], counts[:40], T, voxel=0.05) == (None, 0.0)
 
+    # 300 triple hypotheses fitted to inliers of T, different poses, better supported than the rival: they are
+    # left out before the candidates are chosen, so the rival is still found (without ``triples`` they fill the list)
+    T_copy = make_transform(rotation_z(0.2 + np.radians(20)), [0.5, 0.0, 0.0])
+    R_all = np.concatenate([R, np.repeat(T_copy[None, :3, :3], 300, 0)])
+    t_all = np.concatenate([t, np.repeat(T_copy[None, :3, 3], 300, 0)])
+    counts_all = np.concatenate([counts, np.full(300, 39)])
+    triples = rng.integers(0, 40, (300, 3))
+    found, support = distinct_rival(R_all, t_all, p, q, eps, counts_all, T, voxel=0.05, candidates=256, triples=triples)
+    np.testing.assert_allclose(found, T_other, atol=1e-9)
+    assert support == pytest.approx(0.5)
+    assert distinct_rival(R_all, t_all, p, q, eps, counts_all, T, voxel=0.05, candidates=256) == (None, 0.0)
+
 
 def test_a_missing_shipped_model_is_a_broken_install_with_a_clear_error(monkeypatch, tmp_path):
     import bufferx.confidence as confidence

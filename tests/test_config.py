@@ -36,6 +36,8 @@ def test_none_means_estimate_and_pinning_works():
         ({"bootstrap": {"voxel_size": "small"}}, ["bootstrap.voxel_size", "number"]),
         ({"scales": ["global", "huge"]}, ["huge"]),
         ({"early_exit": {"enabled": "yes"}}, ["true/false"]),
+        ({"consensus": {"triple_hypotheses": "always"}}, ["consensus.triple_hypotheses", "always"]),
+        ({"consensus": {"triple_seeds": 0}}, ["triple_seeds", "off"]),
     ],
 )
 def test_bad_values_raise_config_error_naming_the_key(data, words):

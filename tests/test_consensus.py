@@ -7,6 +7,7 @@ from bufferx.consensus import (
     count_inliers,
     hypotheses_from_matches,
     inlier_thresholds,
+    triple_hypotheses,
 )
 from bufferx.errors import ConfigError, PointCloudError
 from bufferx.geometry import random_rotation, rotation_z
@@ -149,8 +150,74 @@ def test_consensus_margin():
     assert consensus_margin(np.array([7])) == 0.0
     with pytest.raises(PointCloudError, match="one hypothesis per match"):
         consensus_margin(np.array([3, 2]), np.array([True]))
+    # triple hypotheses after the per-match ones: a triple fitted to a winner inlier is a copy, any other a rival
+    counts, mask = np.array([8, 9, 3, 4, 12, 11, 6]), np.array([True, True, False, False])
+    assert consensus_margin(counts, mask, np.array([[0, 2, 3], [1, 2, 3], [2, 3, 3]])) == 6 / 12
+    assert consensus_margin(counts[:6], mask, np.array([[0, 2, 3], [2, 3, 3]])) == 11 / 12
+    with pytest.raises(PointCloudError, match="then one per triple"):
+        consensus_margin(counts, mask, np.array([[0, 1, 2]]))
+
+
+def _matches_with_inliers(rng, L, inliers, noise):
+    """L random matches of which ``inliers`` follow a random pose (with noise): p, q, R_gt, t_gt, inlier mask."""
+    R_gt, t_gt = random_rotation(rng), rng.uniform(-1, 1, 3)
+    p = rng.uniform(0, 1, (L, 3))
+    q = rng.uniform(-1, 2, (L, 3))
+    right = np.zeros(L, dtype=bool)
+    right[rng.choice(L, inliers, replace=False)] = True
+    q[right] = p[right] @ R_gt.T + t_gt + rng.normal(0, noise, (inliers, 3))
+    return p, q, R_gt, t_gt, right
+
+
+def test_triple_hypotheses_find_the_pose_that_no_local_frame_gives():
+    # 4 % right matches, and every per-match hypothesis wrong (the failure on smooth, sparse objects):
+    # triples of compatible matches still give the pose, and the consensus then picks it
+    rng = np.random.default_rng(5)
+    p, q, R_gt, t_gt, right = _matches_with_inliers(rng, 500, 20, 0.003)
+    eps = np.full(len(p), 0.02)
+    R1 = np.stack([random_rotation(rng) for _ in range(len(p))])
+    t1 = q - np.einsum("lij,lj->li", R1, p)
+    R3, t3, used = triple_hypotheses(p, q, eps, np.random.default_rng(0), num_seeds=500)
+    assert used.shape == (len(R3), 3) and used.dtype == np.int64
+    assert len(R3) > 0
+    np.testing.assert_allclose(np.einsum("kij,kil->kjl", R3, R3)[:5], np.repeat(np.eye(3)[None], 5, 0), atol=1e-9)
+    assert np.allclose(np.linalg.det(R3), 1.0)
+    R, t = np.concatenate([R1, R3]), np.concatenate([t1, t3])
+    best, mask, counts = best_hypothesis(R, t, p, q, eps)
+    assert best >= len(p)  # a triple won
+    angle = np.degrees(np.arccos(np.clip((np.trace(R[best].T @ R_gt) - 1) / 2, -1, 1)))
+    assert angle < 1.0 and np.linalg.norm(t[best] - t_gt) < 0.01
+    assert mask[right].all() and counts[best] >= 20
+    # the same generator state gives the same hypotheses
+    again = triple_hypotheses(p, q, eps, np.random.default_rng(0), num_seeds=500)
+    np.testing.assert_array_equal(again[0], R3)
+
+
+def test_triple_hypotheses_refuse_degenerate_triples_and_small_inputs():
+    rng = np.random.default_rng(1)
+    line = np.linspace(0, 1, 50)[:, None] * np.array([[1.0, 2.0, 0.5]])  # collinear: no triangle fixes a pose
+    R, t, used = triple_hypotheses(line, line + 1.0, np.full(50, 0.01), rng, num_seeds=50)
+    assert R.shape == (0, 3, 3) and t.shape == (0, 3) and used.shape == (0, 3)
+    two = np.eye(3)[:2]
+    assert len(triple_hypotheses(two, two, np.ones(2), rng, num_seeds=10)[0]) == 0
+    p = rng.uniform(0, 1, (30, 3))
+    assert len(triple_hypotheses(p, p, np.full(30, 0.01), rng, num_seeds=0)[0]) == 0
 
 
 def test_chunk_size_must_be_positive():
     with pytest.raises(ConfigError, match="chunk_size"):
         count_inliers(np.eye(3)[None], np.zeros((1, 3)), np.zeros((2, 3)), np.zeros((2, 3)), np.ones(2), chunk_size=0)
+
+
+def test_triple_hypotheses_in_gravity_mode_are_yaws():
+    # levelled clouds: a triple's fit must not tilt (a tilted copy of the winner would pose as a rival)
+    rng = np.random.default_rng(3)
+    p = rng.uniform(0, 1, (200, 3))
+    R_gt, t_gt = rotation_z(0.7), np.array([0.3, -0.2, 0.05])
+    q = p @ R_gt.T + t_gt + rng.normal(0, 0.004, p.shape)
+    R, t, _ = triple_hypotheses(p, q, np.full(200, 0.02), np.random.default_rng(0), num_seeds=50, yaw_only=True)
+    assert len(R) > 0
+    np.testing.assert_allclose(R[:, 2], np.repeat([[0.0, 0.0, 1.0]], len(R), 0), atol=1e-12)
+    np.testing.assert_allclose(R[:, :, 2], np.repeat([[0.0, 0.0, 1.0]], len(R), 0), atol=1e-12)
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    assert np.median(np.abs(yaw - 0.7)) < np.radians(1.0)

@@ -409,3 +409,37 @@ def test_a_tilted_lidar_pair_is_solved_levelled_and_its_pose_composed_back(small
     # the per-scale trace and the verification's global pose are in the input frames too
     _, rre_global = transform_errors(np.asarray(result.verification["T_target_source_global"]), T_gt)
     assert rre_global < 2.0
+
+
+class ScrambledYaw:
+    """A yaw estimator that is always wrong: the oracle's true yaw plus 3-17 of the 20 bins (54-306 deg)."""
+
+    def yaw_index(self, eqv_source, eqv_target) -> np.ndarray:
+        right = CorrelationYaw().yaw_index(eqv_source, eqv_target)
+        return (right + np.random.default_rng(len(right)).uniform(3.0, 17.0, len(right))) % 20
+
+
+def test_triple_hypotheses_register_where_every_per_match_hypothesis_is_wrong(small_config):
+    """Right matches but wrong local yaws (what small smooth objects do to the network): with
+    consensus.triple_hypotheses the positions of compatible matches still give the pose; off, they cannot.
+    A gravity-mode pair does not use them with the default "lrf"."""
+    from bufferx.synth.pairs import make_pair
+
+    pair = make_pair(3, kind="object")
+    offset = pair.target.mean(axis=0)
+    outcomes = {}
+    for setting in ("lrf", "off"):
+        config = small_config.replace(consensus={"triple_hypotheses": setting})
+        pipeline = BufferX(config, encoder=GroundTruthOracle(pair.T_target_source, offset), yaw=ScrambledYaw())
+        result = pipeline.register(pair.source, pair.target, seed=0)
+        outcomes[setting] = transform_errors(result.T_target_source, pair.T_target_source)[1]
+        assert result.mode == "lrf"
+    assert outcomes["lrf"] < 2.0 and outcomes["off"] > 10.0, outcomes
+
+    lidar = make_pair(3, kind="outdoor_lidar")
+    runs = []
+    for setting in ("lrf", "off"):
+        config = small_config.replace(consensus={"triple_hypotheses": setting})
+        runs.append(_oracle_pipeline(lidar, config).register(lidar.source, lidar.target, seed=0))
+    assert runs[0].mode == "gravity"
+    np.testing.assert_array_equal(runs[0].T_target_source, runs[1].T_target_source)

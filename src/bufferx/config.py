@@ -155,6 +155,19 @@ class ConsensusConfig:
     range_lambda: float = 1.0 / 3.0
     voxel_factor: float = 5.0
     chunk_size: int = 256  # hypotheses per block of the N x N check
+    # [ours] hypotheses from triples of mutually compatible matches besides the per-match ones
+    # (consensus.triple_hypotheses; BENCHMARKS.md "Triple hypotheses"): "lrf" in LRF mode, where a per-match
+    # hypothesis needs a whole local frame and its yaw; "all" also in gravity mode (yaw-only fits: measured
+    # worse, a loose range-scaled threshold lets 3-point yaws a few degrees off win); "off": the reference.
+    # triple_seeds matches seed them, triple_draws triples tried per seed
+    triple_hypotheses: Literal["lrf", "all", "off"] = "lrf"
+    triple_seeds: int = 512
+    triple_draws: int = 16
+
+    def __post_init__(self) -> None:
+        if self.triple_seeds < 1 or self.triple_draws < 1:
+            raise ConfigError(f"consensus.triple_seeds and triple_draws must be at least 1 (turn the triples off with "
+                              f"triple_hypotheses = \"off\"), got {self.triple_seeds}, {self.triple_draws}")
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,9 @@
 """Per-match pose hypotheses and cross-scale consensus maximisation (ALGORITHM 5, 6).
 
 Every mutual match m gives one rigid hypothesis (R_m, t_m) from its two local
-frames and its yaw. Match m is an inlier of hypothesis n when
+frames and its yaw; [ours] in LRF mode, triples of mutually compatible matches
+give more, from the matched positions alone (``triple_hypotheses``), for
+surfaces whose local frames or yaws are unreliable. Match m is an inlier of hypothesis n when
 ``|R_n p_m + t_n - q_m| < eps_m``; the hypothesis with the most inliers wins.
 
 The H x L check is done in blocks of hypotheses, so memory is O(chunk * L). The
@@ -13,9 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.spatial.distance import cdist
 
 from .errors import ConfigError, PointCloudError
-from .geometry import rotation_z
+from .geometry import batched_kabsch, rotation_z
 from .patches import NUM_AZIMUTH
 
 
@@ -43,6 +46,71 @@ def hypotheses_from_matches(
     R = np.einsum("lji,ljk,lkm->lim", A_q, Rz, A_p)  # A_q^T @ Rz @ A_p
     t = q - np.einsum("lij,lj->li", R, p)
     return R, t
+
+
+def triple_hypotheses(
+    p: np.ndarray,
+    q: np.ndarray,
+    eps: np.ndarray,
+    rng: np.random.Generator,
+    num_seeds: int,
+    draws_per_seed: int = 16,
+    yaw_only: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """[ours] Rigid hypotheses from triples of mutually compatible matches, for where the local frames fail.
+
+    A per-match hypothesis needs both patches' local frames and their yaw to be right; on small, smooth or
+    sparse surfaces they often are not, while the matched points themselves are (measured on simulated CAD
+    samples: none of 80 right matches gave a hypothesis within 10 deg of the truth). Three right matches fix
+    a pose from their positions alone. Two matches i, j are compatible when a rigid motion can keep their
+    distance: ``| |p_i - p_j| - |q_i - q_j| | < (eps_i + eps_j) / 2``. For ``num_seeds`` matches drawn
+    at random, ``draws_per_seed`` pairs (j, k) are drawn from the seed's compatible matches; a triple is
+    kept when j and k are compatible too and its triangle is not degenerate (every side longer than twice
+    the largest of its eps, the angle at the seed between 6 and 174 deg); Kabsch fits each kept triple,
+    about z alone with ``yaw_only`` (gravity mode, where every hypothesis is a yaw).
+
+    p, q (L, 3) matches, eps (L,) their inlier thresholds -> R (K, 3, 3), t (K, 3) and the triples (K, 3)
+    int64 (match indices), K <= num_seeds * draws_per_seed (none when L < 3 or num_seeds < 1).
+    """
+    p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 3)
+    eps = np.asarray(eps, dtype=np.float64).reshape(-1)
+    L = len(p)
+    if L < 3 or int(num_seeds) < 1 or int(draws_per_seed) < 1:
+        return _no_triples()
+    seeds = rng.choice(L, size=min(int(num_seeds), L), replace=False)
+    dp, dq = cdist(p[seeds], p), cdist(q[seeds], q)  # (S, L)
+    compatible = np.abs(dp - dq) < 0.5 * (eps[seeds, None] + eps[None])
+    compatible &= dp > 2.0 * np.maximum(eps[seeds, None], eps[None])  # also drops the seed itself
+    triples = []
+    for row, seed in enumerate(seeds):
+        partners = np.flatnonzero(compatible[row])
+        if len(partners) < 2:
+            continue
+        draws = rng.choice(len(partners), size=(int(draws_per_seed), 2))
+        j, k = partners[draws[:, 0]], partners[draws[:, 1]]
+        keep = j != k
+        triples.append(np.stack([np.full(int(keep.sum()), seed), j[keep], k[keep]], axis=1))
+    if not triples:
+        return _no_triples()
+    i, j, k = np.concatenate(triples).T
+    d_jk_p = np.linalg.norm(p[j] - p[k], axis=1)
+    d_jk_q = np.linalg.norm(q[j] - q[k], axis=1)
+    keep = (np.abs(d_jk_p - d_jk_q) < 0.5 * (eps[j] + eps[k])) & (d_jk_p > 2.0 * np.maximum(eps[j], eps[k]))
+    a, b = p[j] - p[i], p[k] - p[i]
+    sine = np.linalg.norm(np.cross(a, b), axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1),
+                                                               1e-300)
+    keep &= sine > 0.1
+    i, j, k = i[keep], j[keep], k[keep]
+    if len(i) == 0:
+        return _no_triples()
+    index = np.stack([i, j, k], axis=1).astype(np.int64)  # (K, 3)
+    R, t = batched_kabsch(p[index], q[index], yaw_only=yaw_only)
+    return R, t, index
+
+
+def _no_triples() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
 
 
 def inlier_thresholds(
@@ -130,16 +198,19 @@ def best_hypothesis(
     return best, mask[0].cpu().numpy(), counts
 
 
-def consensus_margin(counts: np.ndarray, inlier_mask: np.ndarray | None = None) -> float:
+def consensus_margin(counts: np.ndarray, inlier_mask: np.ndarray | None = None,
+                     triples: np.ndarray | None = None) -> float:
     """How clearly the winner stands out: rival count / best count, in [0, 1].
 
     Lower is clearer. Without ``inlier_mask`` the rival is simply the second
     highest count; but the hypotheses of the winner's own inliers are near
     copies of the winner, so that ratio is close to 1 on every success. With
-    ``inlier_mask`` (the winner's inliers, one hypothesis per match, H == L)
-    those copies are left out and the rival is the best hypothesis whose own
-    match disagrees with the winner. 1.0 when the best count is 0; 0.0 when
-    there is no rival.
+    ``inlier_mask`` (the winner's inliers over the L matches; the first L
+    hypotheses one per match) those copies are left out and the rival is the
+    best hypothesis none of whose own matches is a winner inlier. ``triples``
+    (K, 3): the matches of hypotheses L .. L + K - 1 (``triple_hypotheses``),
+    so len(counts) == L + K. 1.0 when the best count is 0; 0.0 when there is
+    no rival.
     """
     counts = np.asarray(counts, dtype=np.int64).reshape(-1)
     if len(counts) == 0:
@@ -153,12 +224,14 @@ def consensus_margin(counts: np.ndarray, inlier_mask: np.ndarray | None = None) 
         rival = int(np.partition(counts, -2)[-2])
     else:
         inlier_mask = np.asarray(inlier_mask, dtype=bool).reshape(-1)
-        if len(inlier_mask) != len(counts):
+        triples = np.zeros((0, 3), dtype=np.int64) if triples is None else np.asarray(triples).reshape(-1, 3)
+        if len(inlier_mask) + len(triples) != len(counts):
             raise PointCloudError(
-                f"consensus_margin: inlier_mask has {len(inlier_mask)} entries but there are {len(counts)} "
-                "hypotheses; it needs one hypothesis per match"
+                f"consensus_margin: inlier_mask has {len(inlier_mask)} entries and {len(triples)} triples but there "
+                f"are {len(counts)} hypotheses; it needs one hypothesis per match, then one per triple"
             )
-        others = counts[~inlier_mask]
+        copies = np.concatenate([inlier_mask, inlier_mask[triples].any(axis=1)])
+        others = counts[~copies]
         rival = int(others.max()) if len(others) else 0
     return rival / best
 

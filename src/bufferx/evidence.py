@@ -251,15 +251,18 @@ def distinct_rival(
     max_rotation_deg: float = AGREEMENT_MAX_ROTATION_DEG,
     max_shift_voxels: float = 2.0 * AGREEMENT_MAX_SHIFT_VOXELS,
     candidates: int = 256,
+    triples: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, float]:
     """The best-supported hypothesis that is a *different* answer from T (4, 4), refined on its own inliers.
 
-    R (H, 3, 3), t (H, 3): the hypotheses (one per match, H == L); p, q (L, 3), eps (L,): the matches
+    R (H, 3, 3), t (H, 3): the hypotheses (one per match, then any triples'); p, q (L, 3), eps (L,): the matches
     and their thresholds; counts (H,): each hypothesis' inliers. A rival must be a different pose
     (rotation to T above ``max_rotation_deg`` or, at the centroid of p, a displacement above
     ``max_shift_voxels`` voxels), before and after its refinement, and be supported by other matches
     than T (at most half of its inliers are inliers of T): a noisy copy of the winner is no rival.
-    The ``candidates`` best-supported different poses are tried in order.
+    The ``candidates`` best-supported different poses are tried in order. ``triples`` (K, 3): the matches
+    the last K hypotheses were fitted to (``consensus.triple_hypotheses``); one fitted to an inlier of T is
+    left out before the candidates are chosen (thousands of such near copies would fill the list).
     Returns (T_rival (4, 4) or None when there is none, its support / the best support).
     """
     from .geometry import make_transform
@@ -277,7 +280,11 @@ def distinct_rival(
         return (angle > max_rotation_deg) | (shift > max_shift_voxels)
 
     final_inliers = np.linalg.norm(p @ T[:3, :3].T + T[:3, 3] - q, axis=1) < eps
-    order = np.flatnonzero(different(R, t))
+    candidate = different(R, t)
+    if triples is not None and len(triples):
+        triples = np.asarray(triples).reshape(-1, 3)
+        candidate[len(R) - len(triples):] &= ~final_inliers[triples].any(axis=1)
+    order = np.flatnonzero(candidate)
     order = order[np.argsort(-counts[order], kind="stable")][:candidates]
     if len(order) == 0:
         return None, 0.0

@@ -48,7 +48,7 @@ __all__ = [
 ]
 
 # the random streams of one registration after the input and bootstrap stages (any fixed, distinct numbers)
-STREAMS = {"keypoints": 1, "patches": 2, "solver": 3}
+STREAMS = {"keypoints": 1, "patches": 2, "solver": 3, "triples": 4}
 
 StageTimer = Callable[[str], AbstractContextManager]
 

@@ -173,3 +173,26 @@ def kabsch(p: np.ndarray, q: np.ndarray, weights: np.ndarray | None = None) -> n
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
     return make_transform(R, mq - R @ mp)
+
+
+def batched_kabsch(ps: np.ndarray, qs: np.ndarray, yaw_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares R (B, 3, 3), t (B, 3) with qs ~ R ps + t for point sets (B, K, 3).
+
+    yaw_only: R a rotation about z (gravity mode: both clouds levelled), the closed-form 2-D fit of the x, y
+    coordinates; t is free in all three axes."""
+    mp, mq = ps.mean(axis=1), qs.mean(axis=1)
+    if yaw_only:
+        a, b = ps - mp[:, None], qs - mq[:, None]
+        sin = np.einsum("bk,bk->b", a[..., 0], b[..., 1]) - np.einsum("bk,bk->b", a[..., 1], b[..., 0])
+        cos = np.einsum("bk,bk->b", a[..., 0], b[..., 0]) + np.einsum("bk,bk->b", a[..., 1], b[..., 1])
+        R = rotation_z(np.arctan2(sin, cos)).reshape(-1, 3, 3)
+        return R, mq - np.einsum("bij,bj->bi", R, mp)
+    H = np.einsum("bki,bkj->bij", ps - mp[:, None], qs - mq[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, 1, 2)
+    d = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
+    d[d == 0] = 1.0
+    V[:, :, 2] *= d[:, None]
+    R = V @ np.swapaxes(U, 1, 2)
+    t = mq - np.einsum("bij,bj->bi", R, mp)
+    return R, t

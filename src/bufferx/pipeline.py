@@ -319,14 +319,19 @@ class BufferX:
             eps = consensus.inlier_thresholds(
                 pooled.p, self._threshold_rule(boot), voxel_size=voxel, range_lambda=cfg.consensus.range_lambda,
                 voxel_factor=cfg.consensus.voxel_factor, origin=source_view)
-            best, mask, counts = consensus.best_hypothesis(pooled.R, pooled.t, pooled.p, pooled.q, eps,
-                                                           cfg.consensus.chunk_size)
-            margin = consensus.consensus_margin(counts, mask)
+            R, t, triples = pooled.R, pooled.t, None
+            if self._uses_triples(boot):  # after the per-match ones, as consensus_margin and distinct_rival read them
+                R3, t3, triples = consensus.triple_hypotheses(
+                    pooled.p, pooled.q, eps, stream_rng(seed, "triples", len(scales)), cfg.consensus.triple_seeds,
+                    cfg.consensus.triple_draws, yaw_only=boot.mode == "gravity")
+                R, t = np.concatenate([R, R3]), np.concatenate([t, t3])
+            best, mask, counts = consensus.best_hypothesis(R, t, pooled.p, pooled.q, eps, cfg.consensus.chunk_size)
+            margin = consensus.consensus_margin(counts, mask, triples)
         solver = make_solver(cfg.solver, voxel, match_threshold=float(np.median(eps[mask])) if mask.any() else None)
         with run.timed("solver"):
             out = solver.solve(pooled.p[mask], pooled.q[mask], stream_rng(seed, "solver", len(scales)))
             # without a valid solver result the winning hypothesis itself is the best answer the evidence gives
-            T = out.T_target_source if out.valid else make_transform(pooled.R[best], pooled.t[best])
+            T = out.T_target_source if out.valid else make_transform(R[best], t[best])
             if cfg.solver.refit == "kabsch":
                 T, _ = kabsch_refit(T, pooled.p, pooled.q, tau=solver_threshold(cfg.solver, voxel),
                                     iterations=cfg.solver.refit_iterations)
@@ -334,11 +339,16 @@ class BufferX:
             f"the {solver.name} solver found no valid solution on {int(mask.sum())} consensus inliers")
         with run.timed("confidence"):  # do the scales agree on the pose; is there a distinct rival pose?
             agreement = scale_agreement_evidence(scales, eps, T, voxel, cfg.consensus.chunk_size)
-            T_rival, rival_support = distinct_rival(pooled.R, pooled.t, pooled.p, pooled.q, eps, counts, T, voxel)
+            T_rival, rival_support = distinct_rival(R, t, pooled.p, pooled.q, eps, counts, T, voxel, triples=triples)
         evidence = Evidence(bool(out.valid), int(out.num_inliers if out.valid else 0), len(pooled), int(mask.sum()),
                             float(margin), agreement.rotation_deg, agreement.shift_voxels, rival_support=rival_support,
                             mode=boot.mode)
         return _Solution(T, solver.name, evidence, reason, T_rival, agreement.consensus)
+
+    def _uses_triples(self, boot: BootstrapEstimate) -> bool:
+        """consensus.triple_hypotheses for this pair's mode."""
+        rule = self.config.consensus.triple_hypotheses
+        return rule == "all" or (rule == "lrf" and boot.mode == "lrf")
 
     def _threshold_rule(self, boot: BootstrapEstimate) -> str:
         """consensus.threshold_rule, with "auto" resolved: "scanner" for a source with an estimated viewpoint."""

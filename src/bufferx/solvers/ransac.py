@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
-from ..geometry import kabsch, make_transform
+from ..geometry import batched_kabsch, kabsch, make_transform
 from .base import SolverOutput, as_correspondences, invalid_output
 
 _PAIRS = ((0, 1), (1, 2), (0, 2))
@@ -147,7 +147,7 @@ class RansacSolver:
         if passed == 0:
             return count, sse, R_all, t_all, 0
         keep = np.flatnonzero(ok)
-        R, t = _batched_kabsch(ps[keep], qs[keep])
+        R, t = batched_kabsch(ps[keep], qs[keep])
         # distance check on the three sampled points
         sample_residual = np.einsum("bij,bkj->bki", R, ps[keep]) + t[:, None, :] - qs[keep]
         close = np.all(np.einsum("bki,bki->bk", sample_residual, sample_residual) <= self.distance**2, axis=1)
@@ -203,17 +203,3 @@ def _distinct_triples(rng: np.random.Generator, n: int, size: int) -> np.ndarray
     c += c >= low
     c += c >= high
     return np.stack([a, b, c], axis=1)
-
-
-def _batched_kabsch(ps: np.ndarray, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares R (B, 3, 3), t (B, 3) with qs ~ R ps + t for point sets (B, K, 3)."""
-    mp, mq = ps.mean(axis=1), qs.mean(axis=1)
-    H = np.einsum("bki,bkj->bij", ps - mp[:, None], qs - mq[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    V = np.swapaxes(Vt, 1, 2)
-    d = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
-    d[d == 0] = 1.0
-    V[:, :, 2] *= d[:, None]
-    R = V @ np.swapaxes(U, 1, 2)
-    t = mq - np.einsum("bij,bj->bi", R, mp)
-    return R, t
