@@ -224,9 +224,12 @@ def _small_config(tmp_path):
     # every scale on every pair, so the count of extractions is exact (400 keypoints: confidences too low to use).
     # Mini-SpinNet + CostNet, the network this set's poses were checked with: the lite preset's compact network
     # flips scan 1 of this near-symmetric simulated object by 179 deg (recorded in BENCHMARKS.md, "Compact
-    # descriptor network"); what this test checks is align's bookkeeping and graph, not the network.
+    # descriptor network"); what this test checks is align's bookkeeping and graph, not the network. Triple
+    # hypotheses off, as when the poses were checked: with them the 2 -> 1 edge is right but finds a rival pose
+    # with 76 % of its support on this near-symmetric object, so it is no longer flagged (0.86 against 0.87).
     cfg = get_preset("lite").replace(early_exit={"enabled": False},
-                                     network={"architecture": "spinnet", "yaw_method": "costnet"})
+                                     network={"architecture": "spinnet", "yaw_method": "costnet"},
+                                     consensus={"triple_hypotheses": "off"})
     path = tmp_path / "cfg.json"
     path.write_text(cfg.to_json())
     return cfg, path

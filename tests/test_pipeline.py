@@ -114,7 +114,9 @@ def test_lite_early_exit_stops_after_one_scale(small_config):
     (step,) = result.trace
     assert step.scale == "middle" and step.exited is True and step.num_solver_inliers >= 10
     assert step.radius == result.radii["middle"] and step.source_keypoints == step.target_keypoints == 300
-    assert step.num_matches == result.num_correspondences and step.num_consensus == result.evidence["num_consensus"]
+    assert step.num_matches == result.num_correspondences
+    # the trace counts the scale's best per-match hypothesis; the winner may be a triple hypothesis (LRF mode) with more
+    assert 0 < step.num_consensus <= result.evidence["num_consensus"]
     np.testing.assert_array_equal(step.T_target_source, result.verification["T_target_source_global"])
 
 

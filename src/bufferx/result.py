@@ -48,7 +48,7 @@ class ScaleTrace:
     """What one scale of a registration did (``RegistrationResult.trace``, one per scale run, in run order).
 
     scale / radius: the scale's name and patch radius (input units); source_keypoints / target_keypoints: keypoints
-    per cloud; num_matches: mutual matches; num_consensus: inliers of the scale's own best hypothesis
+    per cloud; num_matches: mutual matches; num_consensus: inliers of the scale's own best per-match hypothesis
     among its matches (None without matches or when no consensus ran). When the scale was solved alone
     (the first scale of an early exit): T_target_source (4, 4), that pose between the input frames
     before the verification, its num_solver_inliers, and exited (whether the early exit stopped there);
