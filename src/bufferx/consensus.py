@@ -56,7 +56,7 @@ def triple_hypotheses(
     num_seeds: int,
     draws_per_seed: int = 16,
     yaw_only: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """[ours] Rigid hypotheses from triples of mutually compatible matches, for where the local frames fail.
 
     A per-match hypothesis needs both patches' local frames and their yaw to be right; on small, smooth or
@@ -79,9 +79,8 @@ def triple_hypotheses(
     if L < 3 or int(num_seeds) < 1 or int(draws_per_seed) < 1:
         return _no_triples()
     seeds = rng.choice(L, size=min(int(num_seeds), L), replace=False)
-    dp, dq = cdist(p[seeds], p), cdist(q[seeds], q)  # (S, L)
-    compatible = np.abs(dp - dq) < 0.5 * (eps[seeds, None] + eps[None])
-    compatible &= dp > 2.0 * np.maximum(eps[seeds, None], eps[None])  # also drops the seed itself
+    # (S, L); the side-length bound also drops the seed itself
+    compatible = _compatible(cdist(p[seeds], p), cdist(q[seeds], q), eps[seeds, None], eps[None])
     triples = []
     for row, seed in enumerate(seeds):
         partners = np.flatnonzero(compatible[row])
@@ -94,9 +93,7 @@ def triple_hypotheses(
     if not triples:
         return _no_triples()
     i, j, k = np.concatenate(triples).T
-    d_jk_p = np.linalg.norm(p[j] - p[k], axis=1)
-    d_jk_q = np.linalg.norm(q[j] - q[k], axis=1)
-    keep = (np.abs(d_jk_p - d_jk_q) < 0.5 * (eps[j] + eps[k])) & (d_jk_p > 2.0 * np.maximum(eps[j], eps[k]))
+    keep = _compatible(np.linalg.norm(p[j] - p[k], axis=1), np.linalg.norm(q[j] - q[k], axis=1), eps[j], eps[k])
     a, b = p[j] - p[i], p[k] - p[i]
     sine = np.linalg.norm(np.cross(a, b), axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1),
                                                                1e-300)
@@ -107,6 +104,12 @@ def triple_hypotheses(
     index = np.stack([i, j, k], axis=1).astype(np.int64)  # (K, 3)
     R, t = batched_kabsch(p[index], q[index], yaw_only=yaw_only)
     return R, t, index
+
+
+def _compatible(d_p: np.ndarray, d_q: np.ndarray, eps_a: np.ndarray, eps_b: np.ndarray) -> np.ndarray:
+    """Match pairs (a, b) a rigid motion can hold and a triangle can use: their distances in the source (d_p) and
+    the target (d_q) differ by under (eps_a + eps_b) / 2, and d_p exceeds twice the larger eps. Broadcasts."""
+    return (np.abs(d_p - d_q) < 0.5 * (eps_a + eps_b)) & (d_p > 2.0 * np.maximum(eps_a, eps_b))
 
 
 def _no_triples() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
