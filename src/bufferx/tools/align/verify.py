@@ -15,7 +15,7 @@ is kept when
 and the kept edge's pose becomes the refined one when that scores ``tie_map_ratio`` times the edge's own
 pose (else the edge keeps its own; its reason says which); the others are rejected.
 Otherwise nothing is kept and the tie stands (all tied edges rejected). The pairwise registrations
-are not redone; this uses the scans, the graph's poses and Open3D (``bufferx[open3d]``) only.
+are not redone; this uses the scans, the graph's poses and ``refinement.refine_icp`` (Open3D, ``bufferx[open3d]``) only.
 """
 from __future__ import annotations
 
@@ -24,7 +24,10 @@ from typing import Callable
 
 import numpy as np
 
+from ...config import RefineConfig
 from ...geometry import invert_transform
+from ...refinement import refine_icp
+from ...sampling import voxel_downsample
 from .graph import Edge, GraphSettings, _rotation_deg, spanning_poses
 
 __all__ = ["MapTieBreaker", "MAP_STAGES"]
@@ -91,40 +94,36 @@ class MapTieBreaker:
         return best["edge"], replace(e, T_target_source=T, reason=why)
 
     def _refine_and_score(self, s: int, poses: dict[int, np.ndarray], T_world_s: np.ndarray) -> tuple[np.ndarray, float]:
-        import open3d as o3d
+        """A placement T_world_s (4, 4) of scan ``s`` -> (the pose to keep, its score) against the nearest placed scans."""
         from scipy.spatial import cKDTree
 
-        reg = o3d.pipelines.registration
         tol = self.settings.translation_tol
         near = sorted(poses, key=lambda i: float(np.linalg.norm(poses[i][:3, 3] - T_world_s[:3, 3])))[:MAP_SCANS]
         world = np.concatenate([self.load(i) @ poses[i][:3, :3].T + poses[i][:3, 3] for i in near])
         points = np.asarray(self.load(s), dtype=np.float64)
-
-        def cloud(p: np.ndarray, voxel: float):
-            c = o3d.geometry.PointCloud()
-            c.points = o3d.utility.Vector3dVector(np.array(p, dtype=np.float64))  # a copy: scans may be read-only
-            return c.voxel_down_sample(voxel)
-
-        T = np.asarray(T_world_s, dtype=np.float64).copy()
-        for k in MAP_STAGES:
-            distance = tol / k
-            voxel = max(distance / 3.0, self.voxel)
-            src, tgt = cloud(points, voxel), cloud(world, voxel)
-            if len(src.points) < 10 or len(tgt.points) < 10:
-                continue
-            T = np.asarray(reg.registration_generalized_icp(
-                src, tgt, distance, T, reg.TransformationEstimationForGeneralizedICP(),
-                reg.ICPConvergenceCriteria(max_iteration=30)).transformation)
+        T_world_s = np.asarray(T_world_s, dtype=np.float64)
+        # the pipeline's dense refinement (refinement.refine_icp), with the map's stages: at the set's voxel
+        # the clouds are used as they come, so they come downsampled to it
+        T = refine_icp(voxel_downsample(points, self.voxel), voxel_downsample(world, self.voxel), T_world_s,
+                       self.voxel, self._gicp_stages()).T_target_source
         close = max(tol / SCORE_DIVISOR, 3.0 * self.voxel)
-        probe = np.asarray(cloud(points, max(close / 3.0, self.voxel)).points)
-        tree = cKDTree(np.asarray(cloud(world, max(close / 3.0, self.voxel)).points))
+        probe = voxel_downsample(points, max(close / 3.0, self.voxel))
+        tree = cKDTree(voxel_downsample(world, max(close / 3.0, self.voxel)))
 
         def score(M: np.ndarray) -> float:
             d, _ = tree.query(probe @ M[:3, :3].T + M[:3, 3], distance_upper_bound=close)
             return float(np.mean(np.isfinite(d)))
 
         # GICP's pose only where it lands clearly more of the scan on the map than the edge's own (the same ratio)
-        before, after = score(np.asarray(T_world_s, dtype=np.float64)), score(T)
+        before, after = score(T_world_s), score(T)
         if after >= self.settings.tie_map_ratio * before and after > 0:
             return T, after
-        return np.asarray(T_world_s, dtype=np.float64), before
+        return T_world_s, before
+
+    def _gicp_stages(self) -> RefineConfig:
+        """``MAP_STAGES`` as a GICP schedule: distance translation_tol / k, cloud voxel a third of it (at least
+        the set's voxel), both in multiples of the set's voxel; every pose kept (the score above judges it)."""
+        distances = [self.settings.translation_tol / k for k in MAP_STAGES]
+        stages = tuple((max(d / 3.0, self.voxel) / self.voxel, d / self.voxel) for d in distances)
+        return RefineConfig(method="icp", icp_variant="generalized", stages_voxels=stages, max_iterations=30,
+                            min_fitness_ratio=0.0)
