@@ -11,6 +11,7 @@ from bufferx import BufferXConfig, BufferXError
 from bufferx.confidence import (
     FEATURES,
     MODEL_PATH,
+    RIVAL_FITS_BETTER_CAP,
     ConfidenceModel,
     ConfidenceModelError,
     agreement_thresholds,
@@ -105,11 +106,36 @@ def test_confidence_is_a_probability_and_monotone_in_the_evidence(model):
     assert not model.judge(dataclasses.replace(strong, valid=False))[0]
 
 
+def test_a_distinct_rival_that_fits_better_caps_the_confidence(model):
+    """Strong sparse evidence, but a distinct rival pose overlaps the target more: a coin toss, no success.
+    A rival the verification pulled onto the pose (rival_distinct False), or one that fits less, changes nothing."""
+    strong = _evidence(num_inliers=300, num_consensus=350, margin=0.1, overlap=0.3, rival_support=0.2,
+                       rival_overlap=0.1, scale_rotation_deg=(1.0, 1.0, 1.0), scale_shift_voxels=(0.5, 0.5, 0.5),
+                       rival_distinct=True)
+    ok, confidence, reason = model.judge(strong)
+    assert ok and confidence == model.probability(strong) > RIVAL_FITS_BETTER_CAP
+    better = dataclasses.replace(strong, rival_overlap=0.35)
+    assert better.rival_fits_better and model.probability(better) >= model.threshold
+    ok, confidence, reason = model.judge(better)
+    assert not ok and confidence == RIVAL_FITS_BETTER_CAP
+    assert reason == "ambiguous: a different pose fits better (it overlaps 0.35 of the aligned clouds, this one 0.30)"
+    assert judge(better)[:2] == (False, RIVAL_FITS_BETTER_CAP)
+    for same in (dataclasses.replace(better, rival_distinct=False), dataclasses.replace(better, rival_distinct=None),
+                 dataclasses.replace(better, rival_overlap=0.3)):
+        assert not same.rival_fits_better and model.judge(same) == (True, model.probability(same), None)
+    # a weak pose keeps its own (lower) confidence under the cap
+    weak = _evidence(num_inliers=3, num_consensus=4, margin=1.0, overlap=0.02, rival_support=1.0, rival_overlap=0.3,
+                     scale_rotation_deg=(1.0, 80.0, 120.0), scale_shift_voxels=(0.5, 30.0, 50.0), rival_distinct=True)
+    assert model.judge(weak)[1] == model.probability(weak) < RIVAL_FITS_BETTER_CAP
+
+
 def test_evidence_round_trips_as_strict_json():
     e = _evidence(scale_rotation_deg=(2.0, None), scale_shift_voxels=(1.0, None))
     data = json.loads(json.dumps(evidence_to_dict(e), allow_nan=False))
     assert Evidence.from_dict(data) == e
     assert data["scale_agreement"] == 0.5 and data["inlier_ratio"] == pytest.approx(0.04)
+    distinct = _evidence(rival_overlap=0.2, rival_distinct=True)
+    assert Evidence.from_dict(json.loads(json.dumps(evidence_to_dict(distinct), allow_nan=False))) == distinct
     assert _evidence(scale_rotation_deg=(1.0,), scale_shift_voxels=(1.0,)).scale_agreement(10.0, 5.0) is None
 
 

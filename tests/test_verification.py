@@ -150,3 +150,30 @@ def test_translate_frames_and_median_displacement():
     shifted = make_transform(np.eye(3), np.array([0.0, 0.3, 0.4])) @ T
     assert median_displacement(p, shifted, T) == pytest.approx(0.5)
     assert median_displacement(p[:0], shifted, T) == 0.0
+
+
+def test_check_pose_says_whether_the_verified_rival_is_still_another_pose():
+    """A rival the verification pulls onto the pose (12 deg about the room's centre, at a coarse voxel) is no
+    rival any more; one turned 90 deg at a fine voxel stays distinct; no rival, nothing to compare."""
+    from bufferx.verification import check_pose
+
+    target, source = _room(6), _room(7)
+    voxel = 0.4  # the farthest points of the turned rival move 1.3 voxels: within the 3-voxel cut-off
+    centre = source.mean(axis=0)
+    turn = rotation_z(np.radians(12.0))
+    turned = make_transform(turn, centre - turn @ centre)
+    assert rotation_error_deg_between(turned, np.eye(4)) > 10.0
+    pulled = check_pose(source, target, np.eye(4), turned, voxel, VerificationConfig())
+    assert not pulled.rival_distinct and pulled.rival_overlap == pytest.approx(pulled.overlap, abs=0.02)
+    quarter = rotation_z(np.radians(90.0))
+    away = check_pose(source, target, np.eye(4), make_transform(quarter, centre - quarter @ centre), 0.03,
+                      VerificationConfig())
+    assert away.rival_distinct and away.rival_overlap < away.overlap
+    alone = check_pose(source, target, np.eye(4), None, voxel, VerificationConfig())
+    assert not alone.rival_distinct and alone.rival_overlap == 0.0
+    unverified = check_pose(source, target, np.eye(4), turned, voxel, VerificationConfig(enabled=False))
+    assert unverified.verification is None and unverified.rival_distinct
+
+
+def rotation_error_deg_between(A: np.ndarray, B: np.ndarray) -> float:
+    return transform_errors(A, B)[1]

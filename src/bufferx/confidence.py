@@ -5,7 +5,9 @@ regression on a few transformed evidence features, fitted on simulated pairs (po
 non-overlapping ones) by ``benchmarks/calibrate_confidence.py`` and shipped as
 ``data/confidence.json``: ``confidence`` = the model's probability that the pose is right (within the
 protocol's RTE / RRE thresholds), ``success`` = confidence >= the shipped threshold (chosen for >= 99 %
-precision on the calibration pairs) and a valid solver result.
+precision on the calibration pairs) and a valid solver result. One rule sits outside the model: when the
+distinct rival pose fits the target better than the returned pose (``Evidence.rival_fits_better``),
+the confidence is capped at ``RIVAL_FITS_BETTER_CAP`` (0.5) and the pose is no success.
 The coefficients are sign-constrained, so the confidence never decreases when an inlier count, a
 ratio, the overlap or the agreement grows, nor when the consensus margin gets clearer. The shipped
 file is part of the install: missing or malformed, it raises ``ConfidenceModelError``.
@@ -33,6 +35,7 @@ __all__ = [
     "evidence_to_dict",
     "judge",
     "load_model",
+    "RIVAL_FITS_BETTER_CAP",
 ]
 
 MODEL_PATH = Path(__file__).parent / "data" / "confidence.json"
@@ -40,6 +43,14 @@ MODEL_FORMAT = "bufferx-confidence-v1"
 # log(offset + rotation): right poses move ~0.3-2 deg under the local refinement, wrong ones several;
 # the offset keeps sub-0.1-deg moves (already converged) from dominating the feature
 VERIFY_ROTATION_OFFSET_DEG = 0.25
+
+
+# [ours] A distinct rival pose that overlaps the target more than the returned one (both after the local
+# verification, and still distinct after it) leaves the returned pose at best a coin toss between the two,
+# whatever the sparse evidence says. The linear model cannot express it: consensus, scale agreement and
+# constraint outweighed the overlaps of a heterogeneous LiDAR pair (shared, source moved by motion 3) and
+# flagged a pose 4.1 m off at 0.90 whose rival, 0.26 m off, overlapped 0.191 against its 0.085
+RIVAL_FITS_BETTER_CAP = 0.5
 
 
 class ConfidenceModelError(BufferXError):
@@ -187,8 +198,16 @@ class ConfidenceModel:
         return [FEATURES[self.features[i]][1](evidence, self.params) for i in order[:limit]]
 
     def judge(self, evidence: Evidence) -> tuple[bool, float, str | None]:
-        """-> (success, confidence, failure_reason); success needs a valid solver result too."""
+        """-> (success, confidence, failure_reason); success needs a valid solver result too.
+
+        When ``evidence.rival_fits_better`` (the verified distinct rival overlaps the target more than the
+        pose) the confidence is ``probability`` capped at ``RIVAL_FITS_BETTER_CAP`` and the pose is no success.
+        """
         confidence = self.probability(evidence)
+        if evidence.rival_fits_better:
+            return False, min(confidence, RIVAL_FITS_BETTER_CAP), (
+                f"ambiguous: a different pose fits better (it overlaps {evidence.rival_overlap or 0.0:.2f} of the "
+                f"aligned clouds, this one {evidence.overlap or 0.0:.2f})")
         if confidence >= self.threshold and evidence.valid:
             return True, confidence, None
         weak = self.weakest(evidence)
@@ -275,9 +294,10 @@ def evidence_to_dict(evidence: Evidence) -> dict[str, Any]:
 def judge(evidence: Evidence, failure_reason: str | None = None) -> tuple[bool, float, str | None]:
     """-> (success, confidence in [0, 1], failure_reason) by the shipped calibrated model.
 
-    confidence = the model's probability that the pose is right; success = confidence >= its threshold
-    and a valid solver result. ``failure_reason`` (no matches, no valid solver result), when given,
-    overrides the model's verdict and its reason.
+    confidence = the model's probability that the pose is right (capped when ``evidence.rival_fits_better``:
+    ``ConfidenceModel.judge``); success = confidence >= its threshold and a valid solver result.
+    ``failure_reason`` (no matches, no valid solver result), when given, overrides the model's verdict and
+    its reason.
     """
     success, confidence, reason = load_model().judge(evidence)
     if failure_reason:

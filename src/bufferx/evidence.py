@@ -73,7 +73,8 @@ class Evidence:
     best-supported hypothesis far from the final pose, refined on its own inliers and verified like
     the winner), its support as a share of the winner's and its overlap; high values mean an
     ambiguous answer (a symmetric object, a box-like room, repeated structure). 0 when there is no
-    rival. verify_rotation_deg / verify_shift_voxels / constraint: what the local verification
+    rival. rival_distinct: the verified rival is still a different pose from the verified one (None until
+    measured; ``verification.check_pose``). verify_rotation_deg / verify_shift_voxels / constraint: what the local verification
     (verification.py) showed: how far its ICP moved the pose and how well the overlap pins it (None
     when it did not run). mode: "gravity" or "lrf" (bootstrap), None when unknown.
     """
@@ -92,6 +93,14 @@ class Evidence:
     verify_shift_voxels: float | None = None
     constraint: float | None = None
     mode: str | None = None
+    rival_distinct: bool | None = None
+
+    @property
+    def rival_fits_better(self) -> bool:
+        """The verified rival, still a different pose, overlaps the target more than the pose (the
+        confidence's one rule outside its model: ``confidence.RIVAL_FITS_BETTER_CAP``)."""
+        return bool(self.rival_distinct) and self.overlap is not None and self.rival_overlap is not None \
+            and self.rival_overlap > self.overlap
 
     @property
     def num_scales(self) -> int:
@@ -118,8 +127,9 @@ class Evidence:
         ]
         return float(np.mean(agree))
 
-    def with_overlap(self, overlap: float, rival_overlap: float = 0.0) -> "Evidence":
-        return dataclasses.replace(self, overlap=float(overlap), rival_overlap=float(rival_overlap))
+    def with_overlap(self, overlap: float, rival_overlap: float = 0.0, rival_distinct: bool | None = None) -> "Evidence":
+        return dataclasses.replace(self, overlap=float(overlap), rival_overlap=float(rival_overlap),
+                                   rival_distinct=rival_distinct)
 
     def with_verification(self, rotation_deg: float, shift_voxels: float, constraint: float) -> "Evidence":
         return dataclasses.replace(self, verify_rotation_deg=float(rotation_deg), verify_shift_voxels=float(shift_voxels),
@@ -127,7 +137,7 @@ class Evidence:
 
     def with_check(self, check: "PoseCheck") -> "Evidence":
         """Completed by ``verification.check_pose``: the overlaps and, when it ran, what the verification showed."""
-        evidence = self.with_overlap(check.overlap, check.rival_overlap)
+        evidence = self.with_overlap(check.overlap, check.rival_overlap, check.rival_distinct)
         verified = check.verification
         if verified is None:
             return evidence
@@ -156,6 +166,7 @@ class Evidence:
             "verify_shift_voxels": _finite(self.verify_shift_voxels),
             "constraint": _finite(self.constraint),
             "mode": self.mode,
+            "rival_distinct": self.rival_distinct,
         }
 
     @classmethod
@@ -175,6 +186,7 @@ class Evidence:
             verify_shift_voxels=_optional_float(data.get("verify_shift_voxels")),
             constraint=_optional_float(data.get("constraint")),
             mode=data.get("mode"),
+            rival_distinct=None if data.get("rival_distinct") is None else bool(data["rival_distinct"]),
         )
 
 

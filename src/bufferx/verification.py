@@ -34,6 +34,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .config import VerificationConfig
+from .evidence import AGREEMENT_MAX_ROTATION_DEG, AGREEMENT_MAX_SHIFT_VOXELS
 from .geometry import local_normals, median_displacement, rotation_error_deg, strided_sample
 
 __all__ = ["OVERLAP_RADIUS_VOXELS", "PoseCheck", "TargetSurface", "Verification", "aligned_overlap", "check_pose",
@@ -43,6 +44,10 @@ OVERLAP_RADIUS_VOXELS = 2.5  # a source point overlaps when a target point lies 
 OVERLAP_MAX_POINTS = 3000  # source points (evenly strided) in aligned_overlap
 CONSTRAINT_RADIUS_VOXELS = 1.5  # pairs closer than this enter the information matrix
 CONSTRAINT_FLOOR = 1e-6  # eigenvalues are reported at least this (log-friendly)
+# a verified rival is still a different pose when this far from the verified pose (the bounds of
+# evidence.distinct_rival; the shift as the median displacement of the source sample)
+RIVAL_MIN_ROTATION_DEG = AGREEMENT_MAX_ROTATION_DEG
+RIVAL_MIN_SHIFT_VOXELS = 2.0 * AGREEMENT_MAX_SHIFT_VOXELS
 
 
 @dataclass(frozen=True)
@@ -153,12 +158,14 @@ class PoseCheck:
 
     verification: the local verification of the pose (None when ``verify.enabled`` is off); overlap: the
     aligned overlap at the verified pose (at the pose itself when off); rival_overlap: the same for the
-    rival pose, verified the same way (0 without a rival).
+    rival pose, verified the same way (0 without a rival); rival_distinct: the verified rival is still a
+    different pose from the verified one (the ICP can pull a rival onto the pose: then it is no rival).
     """
 
     verification: Verification | None
     overlap: float
     rival_overlap: float
+    rival_distinct: bool = False
 
 
 def check_pose(
@@ -172,12 +179,17 @@ def check_pose(
     """Verify T (4, 4) and the rival pose (4, 4) or None on the downsampled clouds (N, 3), (M, 3)."""
     surface = TargetSurface(target_down, cfg.normal_neighbours)
     sample = strided_sample(source_down, cfg.max_points)
-    if not cfg.enabled:
+    if not cfg.enabled:  # the rival is distinct from the pose by construction (evidence.distinct_rival)
         rival = 0.0 if T_rival is None else aligned_overlap(sample, surface, T_rival, voxel)
-        return PoseCheck(None, aligned_overlap(sample, surface, T_target_source, voxel), rival)
+        return PoseCheck(None, aligned_overlap(sample, surface, T_target_source, voxel), rival, T_rival is not None)
     verified = verify_pose(sample, surface, T_target_source, voxel, cfg)
-    rival = 0.0 if T_rival is None else verify_pose(sample, surface, T_rival, voxel, cfg).overlap
-    return PoseCheck(verified, verified.overlap, rival)
+    if T_rival is None:
+        return PoseCheck(verified, verified.overlap, 0.0)
+    rival = verify_pose(sample, surface, T_rival, voxel, cfg)
+    distinct = (rotation_error_deg(rival.T_target_source[:3, :3], verified.T_target_source[:3, :3]) > RIVAL_MIN_ROTATION_DEG
+                or median_displacement(sample, rival.T_target_source, verified.T_target_source) / voxel
+                > RIVAL_MIN_SHIFT_VOXELS)
+    return PoseCheck(verified, verified.overlap, rival.overlap, bool(distinct))
 
 
 def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, w: np.ndarray) -> np.ndarray:
