@@ -445,24 +445,3 @@ def test_triple_hypotheses_register_where_every_per_match_hypothesis_is_wrong(sm
         runs.append(_oracle_pipeline(lidar, config).register(lidar.source, lidar.target, seed=0))
     assert runs[0].mode == "gravity"
     np.testing.assert_array_equal(runs[0].T_target_source, runs[1].T_target_source)
-
-
-def test_of_two_attempts_an_ambiguous_one_ranks_below_one_without_a_better_fitting_rival():
-    """The retry choice (pipeline._attempt_rank): a result whose distinct rival fits the target better has only a
-    capped confidence, so it loses to a less confident one without; otherwise the more confident wins."""
-    from types import SimpleNamespace
-
-    from bufferx.evidence import Evidence
-    from bufferx.pipeline import _attempt_rank
-
-    def attempt(confidence: float, overlap: float, rival_overlap: float, distinct: bool = True):
-        evidence = Evidence(True, 10, 500, 40, 0.6, overlap=overlap, rival_overlap=rival_overlap,
-                            rival_distinct=distinct)
-        return SimpleNamespace(confidence=confidence, evidence=evidence.to_dict(10.0, 5.0))
-
-    ambiguous = attempt(0.5, overlap=0.085, rival_overlap=0.191)
-    clean = attempt(0.4, overlap=0.184, rival_overlap=0.044)
-    assert _attempt_rank(clean) > _attempt_rank(ambiguous)
-    assert _attempt_rank(attempt(0.6, 0.3, 0.1)) > _attempt_rank(attempt(0.4, 0.3, 0.1))
-    # a rival the verification pulled onto the pose is no rival: the confidence decides
-    assert _attempt_rank(attempt(0.5, 0.085, 0.191, distinct=False)) > _attempt_rank(clean)

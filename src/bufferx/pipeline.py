@@ -175,12 +175,9 @@ class BufferX:
             if fallback is not None:
                 retry = self._register_from(fallback, prepared, models, seed, run)
                 first = "the levelled clouds" if boot.levelling is not None else "the overlap region"
-                ranks = _attempt_rank(result), _attempt_rank(retry)
-                kept, which, other = (retry, "the second", "the first") if ranks[1] > ranks[0] else \
-                    (result, "the first", "the second")
-                why = f"a different pose fits {other} better" if ranks[0][0] != ranks[1][0] else "the more confident"
+                kept, which = (retry, "the second") if retry.confidence > result.confidence else (result, "the first")
                 note = (f"the pose from {first} was not judged a success (confidence {result.confidence:.2f}); "
-                        f"solved again on {what} (confidence {retry.confidence:.2f}): kept {which}, {why}")
+                        f"solved again on {what} (confidence {retry.confidence:.2f}): kept {which}, the more confident")
                 result = dataclasses.replace(kept, notes=kept.notes + (note,))
         return dataclasses.replace(result, timings={**run.seconds, "total": run.elapsed()},
                                    warnings=tuple(dict.fromkeys(run.warnings)))
@@ -407,13 +404,6 @@ class BufferX:
             T_target_source_global=_to_input(prepared, boot, T_work),  # the pose before refinement
         )
         return out.T_target_source, refinement
-
-
-def _attempt_rank(result: RegistrationResult) -> tuple[bool, float]:
-    """Which of two attempts on one pair to keep (the larger): one whose distinct rival fits the target better
-    (``Evidence.rival_fits_better``: its confidence is only capped, it is ambiguous) loses to one without; then
-    the more confident."""
-    return not Evidence.from_dict(result.evidence).rival_fits_better, float(result.confidence)
 
 
 def _to_input(prepared: PreparedPair, boot: BootstrapEstimate, T: np.ndarray) -> np.ndarray:
