@@ -34,6 +34,11 @@ __all__ = [
 # defaults of a model without agreement ``params``, and of ``distinct_rival``)
 AGREEMENT_MAX_ROTATION_DEG = 10.0
 AGREEMENT_MAX_SHIFT_VOXELS = 5.0  # median displacement over that hypothesis' own inlier matches
+# a distinct rival fits better when its paired overlap advantage (PoseCheck.rival_advantage, ~N(0, 1) when the
+# two poses fit alike) exceeds this: 3 sigma. A bare "overlaps more" capped the bundled demo pair's right pose,
+# whose weakly supported rival overlapped 0.419 against its 0.414; the wrong Hesai pose the rule is for: 0.085
+# against 0.191
+RIVAL_ADVANTAGE_Z = 3.0
 
 
 @dataclass(frozen=True)
@@ -73,8 +78,9 @@ class Evidence:
     best-supported hypothesis far from the final pose, refined on its own inliers and verified like
     the winner), its support as a share of the winner's and its overlap; high values mean an
     ambiguous answer (a symmetric object, a box-like room, repeated structure). 0 when there is no
-    rival. rival_distinct: the verified rival is still a different pose from the verified one (None until
-    measured; ``verification.check_pose``). verify_rotation_deg / verify_shift_voxels / constraint: what the local verification
+    rival. rival_distinct: the verified rival is still a different pose from the verified one;
+    rival_advantage: how significantly it overlaps more, a paired z statistic (both None until measured;
+    ``verification.PoseCheck``). verify_rotation_deg / verify_shift_voxels / constraint: what the local verification
     (verification.py) showed: how far its ICP moved the pose and how well the overlap pins it (None
     when it did not run). mode: "gravity" or "lrf" (bootstrap), None when unknown.
     """
@@ -94,13 +100,14 @@ class Evidence:
     constraint: float | None = None
     mode: str | None = None
     rival_distinct: bool | None = None
+    rival_advantage: float | None = None
 
     @property
     def rival_fits_better(self) -> bool:
-        """The verified rival, still a different pose, overlaps the target more than the pose (the
-        confidence's one rule outside its model: ``confidence.RIVAL_FITS_BETTER_CAP``)."""
-        return bool(self.rival_distinct) and self.overlap is not None and self.rival_overlap is not None \
-            and self.rival_overlap > self.overlap
+        """The verified rival, still a different pose, overlaps the target significantly more than the pose:
+        ``rival_advantage`` (a paired z statistic) above ``RIVAL_ADVANTAGE_Z`` (the confidence's one rule
+        outside its model: ``confidence.RIVAL_FITS_BETTER_CAP``)."""
+        return bool(self.rival_distinct) and self.rival_advantage is not None and self.rival_advantage > RIVAL_ADVANTAGE_Z
 
     @property
     def num_scales(self) -> int:
@@ -127,9 +134,11 @@ class Evidence:
         ]
         return float(np.mean(agree))
 
-    def with_overlap(self, overlap: float, rival_overlap: float = 0.0, rival_distinct: bool | None = None) -> "Evidence":
+    def with_overlap(self, overlap: float, rival_overlap: float = 0.0, rival_distinct: bool | None = None,
+                     rival_advantage: float | None = None) -> "Evidence":
         return dataclasses.replace(self, overlap=float(overlap), rival_overlap=float(rival_overlap),
-                                   rival_distinct=rival_distinct)
+                                   rival_distinct=rival_distinct,
+                                   rival_advantage=None if rival_advantage is None else float(rival_advantage))
 
     def with_verification(self, rotation_deg: float, shift_voxels: float, constraint: float) -> "Evidence":
         return dataclasses.replace(self, verify_rotation_deg=float(rotation_deg), verify_shift_voxels=float(shift_voxels),
@@ -137,7 +146,7 @@ class Evidence:
 
     def with_check(self, check: "PoseCheck") -> "Evidence":
         """Completed by ``verification.check_pose``: the overlaps and, when it ran, what the verification showed."""
-        evidence = self.with_overlap(check.overlap, check.rival_overlap, check.rival_distinct)
+        evidence = self.with_overlap(check.overlap, check.rival_overlap, check.rival_distinct, check.rival_advantage)
         verified = check.verification
         if verified is None:
             return evidence
@@ -167,6 +176,7 @@ class Evidence:
             "constraint": _finite(self.constraint),
             "mode": self.mode,
             "rival_distinct": self.rival_distinct,
+            "rival_advantage": _finite(self.rival_advantage),
         }
 
     @classmethod
@@ -187,6 +197,7 @@ class Evidence:
             constraint=_optional_float(data.get("constraint")),
             mode=data.get("mode"),
             rival_distinct=None if data.get("rival_distinct") is None else bool(data["rival_distinct"]),
+            rival_advantage=_optional_float(data.get("rival_advantage")),
         )
 
 

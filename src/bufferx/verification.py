@@ -159,13 +159,17 @@ class PoseCheck:
     verification: the local verification of the pose (None when ``verify.enabled`` is off); overlap: the
     aligned overlap at the verified pose (at the pose itself when off); rival_overlap: the same for the
     rival pose, verified the same way (0 without a rival); rival_distinct: the verified rival is still a
-    different pose from the verified one (the ICP can pull a rival onto the pose: then it is no rival).
+    different pose from the verified one (the ICP can pull a rival onto the pose: then it is no rival);
+    rival_advantage: how much better the rival fits, as a paired (McNemar) statistic on the one source sample
+    both overlaps count: (b - c) / sqrt(b + c), b the points only the rival lands on the target, c those only
+    the pose does (0 without a rival or when b + c = 0; about N(0, 1) when the two fit alike).
     """
 
     verification: Verification | None
     overlap: float
     rival_overlap: float
     rival_distinct: bool = False
+    rival_advantage: float = 0.0
 
 
 def check_pose(
@@ -181,7 +185,9 @@ def check_pose(
     sample = strided_sample(source_down, cfg.max_points)
     if not cfg.enabled:  # the rival is distinct from the pose by construction (evidence.distinct_rival)
         rival = 0.0 if T_rival is None else aligned_overlap(sample, surface, T_rival, voxel)
-        return PoseCheck(None, aligned_overlap(sample, surface, T_target_source, voxel), rival, T_rival is not None)
+        advantage = 0.0 if T_rival is None else _advantage(sample, surface, T_target_source, T_rival, voxel)
+        return PoseCheck(None, aligned_overlap(sample, surface, T_target_source, voxel), rival, T_rival is not None,
+                         advantage)
     verified = verify_pose(sample, surface, T_target_source, voxel, cfg)
     if T_rival is None:
         return PoseCheck(verified, verified.overlap, 0.0)
@@ -189,7 +195,16 @@ def check_pose(
     distinct = (rotation_error_deg(rival.T_target_source[:3, :3], verified.T_target_source[:3, :3]) > RIVAL_MIN_ROTATION_DEG
                 or median_displacement(sample, rival.T_target_source, verified.T_target_source) / voxel
                 > RIVAL_MIN_SHIFT_VOXELS)
-    return PoseCheck(verified, verified.overlap, rival.overlap, bool(distinct))
+    return PoseCheck(verified, verified.overlap, rival.overlap, bool(distinct),
+                     _advantage(sample, surface, verified.T_target_source, rival.T_target_source, voxel))
+
+
+def _advantage(sample: np.ndarray, target: "TargetSurface", T: np.ndarray, T_rival: np.ndarray, voxel: float) -> float:
+    """PoseCheck.rival_advantage: McNemar's statistic of the two poses' overlap masks on one sample."""
+    pose, rival = _overlap_mask(sample, target, T, voxel), _overlap_mask(sample, target, T_rival, voxel)
+    only_rival, only_pose = int(np.sum(rival & ~pose)), int(np.sum(pose & ~rival))
+    discordant = only_rival + only_pose
+    return (only_rival - only_pose) / math.sqrt(discordant) if discordant else 0.0
 
 
 def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -227,9 +242,14 @@ def aligned_overlap(
 def _overlap(source_sample: np.ndarray, target: TargetSurface, T: np.ndarray, voxel: float) -> float:
     if len(source_sample) == 0:
         return 0.0
+    return float(np.mean(_overlap_mask(source_sample, target, T, voxel)))
+
+
+def _overlap_mask(source_sample: np.ndarray, target: TargetSurface, T: np.ndarray, voxel: float) -> np.ndarray:
+    """(S,) True where a sample point mapped by T (4, 4) has a target point within ``OVERLAP_RADIUS_VOXELS`` voxels."""
     mapped = source_sample @ T[:3, :3].T + T[:3, 3]
     distance, _ = target.tree.query(mapped, k=1, distance_upper_bound=OVERLAP_RADIUS_VOXELS * voxel)
-    return float(np.mean(np.isfinite(distance)))
+    return np.isfinite(distance)
 
 
 def _constraint(source_sample: np.ndarray, target: TargetSurface, T: np.ndarray, voxel: float) -> float:
