@@ -19,7 +19,7 @@ from bufferx.confidence import (
     judge,
     load_model,
 )
-from bufferx.evidence import Evidence, ScaleMatches, scale_agreement_evidence
+from bufferx.evidence import RIVAL_ADVANTAGE_Z, Evidence, ScaleMatches, scale_agreement_evidence
 from bufferx.geometry import make_transform, rotation_z
 from bufferx.verification import aligned_overlap
 
@@ -107,25 +107,28 @@ def test_confidence_is_a_probability_and_monotone_in_the_evidence(model):
 
 
 def test_a_distinct_rival_that_fits_better_caps_the_confidence(model):
-    """Strong sparse evidence, but a distinct rival pose overlaps the target more: a coin toss, no success.
-    A rival the verification pulled onto the pose (rival_distinct False), or one that fits less, changes nothing."""
+    """Strong sparse evidence, but a distinct rival pose overlaps the target significantly more (paired z above 3):
+    a coin toss, no success. A rival the verification pulled onto the pose (rival_distinct False), or one whose
+    advantage is within chance, changes nothing."""
     strong = _evidence(num_inliers=300, num_consensus=350, margin=0.1, overlap=0.3, rival_support=0.2,
                        rival_overlap=0.1, scale_rotation_deg=(1.0, 1.0, 1.0), scale_shift_voxels=(0.5, 0.5, 0.5),
                        rival_distinct=True)
     ok, confidence, reason = model.judge(strong)
     assert ok and confidence == model.probability(strong) > RIVAL_FITS_BETTER_CAP
-    better = dataclasses.replace(strong, rival_overlap=0.35)
+    assert RIVAL_ADVANTAGE_Z == 3.0
+    better = dataclasses.replace(strong, rival_overlap=0.35, rival_advantage=5.0)
     assert better.rival_fits_better and model.probability(better) >= model.threshold
     ok, confidence, reason = model.judge(better)
     assert not ok and confidence == RIVAL_FITS_BETTER_CAP
     assert reason == "ambiguous: a different pose fits better (it overlaps 0.35 of the aligned clouds, this one 0.30)"
     assert judge(better)[:2] == (False, RIVAL_FITS_BETTER_CAP)
     for same in (dataclasses.replace(better, rival_distinct=False), dataclasses.replace(better, rival_distinct=None),
-                 dataclasses.replace(better, rival_overlap=0.3)):
+                 dataclasses.replace(better, rival_advantage=2.9), dataclasses.replace(better, rival_advantage=None)):
         assert not same.rival_fits_better and model.judge(same) == (True, model.probability(same), None)
     # a weak pose keeps its own (lower) confidence under the cap
     weak = _evidence(num_inliers=3, num_consensus=4, margin=1.0, overlap=0.02, rival_support=1.0, rival_overlap=0.3,
-                     scale_rotation_deg=(1.0, 80.0, 120.0), scale_shift_voxels=(0.5, 30.0, 50.0), rival_distinct=True)
+                     scale_rotation_deg=(1.0, 80.0, 120.0), scale_shift_voxels=(0.5, 30.0, 50.0), rival_distinct=True,
+                     rival_advantage=8.0)
     assert model.judge(weak)[1] == model.probability(weak) < RIVAL_FITS_BETTER_CAP
 
 
@@ -134,7 +137,7 @@ def test_evidence_round_trips_as_strict_json():
     data = json.loads(json.dumps(evidence_to_dict(e), allow_nan=False))
     assert Evidence.from_dict(data) == e
     assert data["scale_agreement"] == 0.5 and data["inlier_ratio"] == pytest.approx(0.04)
-    distinct = _evidence(rival_overlap=0.2, rival_distinct=True)
+    distinct = _evidence(rival_overlap=0.2, rival_distinct=True, rival_advantage=-4.5)
     assert Evidence.from_dict(json.loads(json.dumps(evidence_to_dict(distinct), allow_nan=False))) == distinct
     assert _evidence(scale_rotation_deg=(1.0,), scale_shift_voxels=(1.0,)).scale_agreement(10.0, 5.0) is None
 

@@ -168,9 +168,11 @@ def test_check_pose_says_whether_the_verified_rival_is_still_another_pose():
     quarter = rotation_z(np.radians(90.0))
     away = check_pose(source, target, np.eye(4), make_transform(quarter, centre - quarter @ centre), 0.03,
                       VerificationConfig())
-    assert away.rival_distinct and away.rival_overlap < away.overlap
+    assert away.rival_distinct and away.rival_overlap < away.overlap and away.rival_advantage < -3.0
+    # the advantage is the paired statistic of the two poses' overlap masks: the pose against itself is 0
+    assert check_pose(source, target, np.eye(4), np.eye(4), 0.03, VerificationConfig()).rival_advantage == 0.0
     alone = check_pose(source, target, np.eye(4), None, voxel, VerificationConfig())
-    assert not alone.rival_distinct and alone.rival_overlap == 0.0
+    assert not alone.rival_distinct and alone.rival_overlap == 0.0 and alone.rival_advantage == 0.0
     unverified = check_pose(source, target, np.eye(4), turned, voxel, VerificationConfig(enabled=False))
     assert unverified.verification is None and unverified.rival_distinct
 

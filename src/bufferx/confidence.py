@@ -6,7 +6,7 @@ non-overlapping ones) by ``benchmarks/calibrate_confidence.py`` and shipped as
 ``data/confidence.json``: ``confidence`` = the model's probability that the pose is right (within the
 protocol's RTE / RRE thresholds), ``success`` = confidence >= the shipped threshold (chosen for >= 99 %
 precision on the calibration pairs) and a valid solver result. One rule sits outside the model: when the
-distinct rival pose fits the target better than the returned pose (``Evidence.rival_fits_better``),
+distinct rival pose fits the target significantly better than the returned pose (``Evidence.rival_fits_better``),
 the confidence is capped at ``RIVAL_FITS_BETTER_CAP`` (0.5) and the pose is no success.
 The coefficients are sign-constrained, so the confidence never decreases when an inlier count, a
 ratio, the overlap or the agreement grows, nor when the consensus margin gets clearer. The shipped
@@ -45,9 +45,9 @@ MODEL_FORMAT = "bufferx-confidence-v1"
 VERIFY_ROTATION_OFFSET_DEG = 0.25
 
 
-# [ours] A distinct rival pose that overlaps the target more than the returned one (both after the local
-# verification, and still distinct after it) leaves the returned pose at best a coin toss between the two,
-# whatever the sparse evidence says. The linear model cannot express it: consensus, scale agreement and
+# [ours] A distinct rival pose that overlaps the target significantly more than the returned one (both after
+# the local verification, still distinct after it; evidence.RIVAL_ADVANTAGE_Z) leaves the returned pose at best
+# a coin toss between the two, whatever the sparse evidence says. The linear model cannot express it: consensus, scale agreement and
 # constraint outweighed the overlaps of a heterogeneous LiDAR pair (shared, source moved by motion 3) and
 # flagged a pose 4.1 m off at 0.90 whose rival, 0.26 m off, overlapped 0.191 against its 0.085
 RIVAL_FITS_BETTER_CAP = 0.5
@@ -200,8 +200,8 @@ class ConfidenceModel:
     def judge(self, evidence: Evidence) -> tuple[bool, float, str | None]:
         """-> (success, confidence, failure_reason); success needs a valid solver result too.
 
-        When ``evidence.rival_fits_better`` (the verified distinct rival overlaps the target more than the
-        pose) the confidence is ``probability`` capped at ``RIVAL_FITS_BETTER_CAP`` and the pose is no success.
+        When ``evidence.rival_fits_better`` (the verified distinct rival overlaps the target significantly more
+        than the pose) the confidence is ``probability`` capped at ``RIVAL_FITS_BETTER_CAP`` and the pose is no success.
         """
         confidence = self.probability(evidence)
         if evidence.rival_fits_better:
