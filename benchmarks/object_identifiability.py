@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from bufferx.bench.metrics import registration_errors
 from bufferx.datasets import get_dataset, load_cloud
+from bufferx.geometry import invert_transform, transform_points
 
 FIT_VOXELS = 1.5
 FREE_SPACE_VOXELS = 2.0
@@ -65,10 +66,6 @@ class RangeImage:
         return float(np.mean(seen & nearer))
 
 
-def _transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
-    return points @ T[:3, :3].T + T[:3, 3]
-
-
 def examine(source: np.ndarray, target: np.ndarray, T_true: np.ndarray, starts: int) -> dict:
     import open3d as o3d
 
@@ -85,9 +82,10 @@ def examine(source: np.ndarray, target: np.ndarray, T_true: np.ndarray, starts: 
     tree = cKDTree(T)
 
     def score(M: np.ndarray) -> tuple[float, float]:
-        fit = float(np.mean(tree.query(_transform(S, M))[0] < FIT_VOXELS * v))
-        violation = max(views[1].violations(_transform(S, M), FREE_SPACE_VOXELS * v),
-                        views[0].violations(_transform(T, np.linalg.inv(M)), FREE_SPACE_VOXELS * v))
+        mapped = transform_points(M, S)
+        fit = float(np.mean(tree.query(mapped)[0] < FIT_VOXELS * v))
+        violation = max(views[1].violations(mapped, FREE_SPACE_VOXELS * v),
+                        views[0].violations(transform_points(invert_transform(M), T), FREE_SPACE_VOXELS * v))
         return fit, violation
 
     rows = []
