@@ -37,9 +37,20 @@ def test_algorithm_modules_never_import_the_layers_on_top():
     assert offenders == {}
 
 
+def test_training_never_imports_the_tools():
+    """training/ may use the algorithm (and datasets, synth); the command line sits on top of it."""
+    training = sorted((PACKAGE / "training").rglob("*.py"))
+    assert len(training) >= 5
+    offenders = {str(p.relative_to(PACKAGE)): bad for p in training
+                 if (bad := sorted(m for m in _imported_modules(p) if m == "bufferx.tools" or m.startswith("bufferx.tools.")))}
+    assert offenders == {}
+
+
 def test_the_check_resolves_relative_and_lazy_imports():
     # nn/encoders.py imports .yaw inside a method and ..patches at module level
     encoders = _imported_modules(PACKAGE / "nn" / "encoders.py")
     assert {"bufferx.nn.yaw", "bufferx.nn.weights"} <= encoders
     assert any(m.startswith("bufferx.patches") for m in encoders)
     assert "bufferx.refinement" in _imported_modules(PACKAGE / "pipeline.py")  # lazy, inside _refine
+    # training/ reaches its neighbours with two dots: ..io is bufferx.io, not bufferx.training.io
+    assert "bufferx.io.atomic_write" in _imported_modules(PACKAGE / "training" / "distill.py")

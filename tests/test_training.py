@@ -114,7 +114,7 @@ def test_train_further_from_the_shipped_weights_on_chosen_kinds(tmp_path):
     with pytest.raises(ConfigError, match="unknown kind.*teapot.*choose from"):
         _parse_kinds("object,teapot")
 
-    from bufferx.tools.commands.train import build_synthetic_cache
+    from bufferx.training.cache import build_synthetic_cache
 
     shards = build_synthetic_cache(tmp_path / "cache", seed=3, num_pairs=1, workers=1, log=lambda _: None,
                                    kinds=("cad",))
@@ -129,3 +129,19 @@ def test_train_further_from_the_shipped_weights_on_chosen_kinds(tmp_path):
     moved = [n for n, v in shipped.spinnet.state_dict().items()
              if v.dtype.is_floating_point and not torch.equal(trainer.spinnet.state_dict()[n], v)]
     assert moved  # one step from the shipped weights changed them
+
+
+def test_distill_command_smoke_run_writes_loadable_compact_weights_and_resumes(tmp_path):
+    """`bufferx distill`: one simulated pair, two steps; a rerun resumes from the finished checkpoint."""
+    from bufferx.nn.weights import load_compact
+    from bufferx.tools.cli import main
+
+    out, workdir = tmp_path / "compact.pt", tmp_path / "run"
+    args = ["distill", "--workdir", str(workdir), "--out", str(out), "--pairs", "1", "--workers", "1", "--steps", "2",
+            "--batch-size", "8", "--lr-halve-every", "1", "--threads", "1", "--seed", "3"]
+    assert main(args) == 0
+    loaded = load_compact(out, device="cpu")
+    assert loaded.trained and loaded.meta["steps_done"] == 2 and loaded.meta["seed"] == 3
+    assert (workdir / "teacher.pt").exists() and (workdir / "history.json").exists()
+    assert main(args) == 0  # resumed at step 2: nothing left to do, same weights
+    assert load_compact(out, device="cpu").meta["steps_done"] == 2

@@ -17,7 +17,7 @@ Loss per step (B positive pairs, both sides through the student):
   yaw bins (temperature 10, as the cross-entropy) to the student's.
 
 Adam, learning rate halved on a fixed schedule, a checkpoint every few minutes (resumable),
-``max_minutes`` to stop cleanly.
+``max_minutes`` to stop cleanly. The command is ``bufferx distill`` (tools/commands/distill.py).
 """
 from __future__ import annotations
 
@@ -264,45 +264,3 @@ class Distiller:
                 "train_seconds": round(self.state.seconds), "samples": int(len(self.train_idx)),
                 "history": self.state.history[-6:], **(meta or {})}
         return save_compact(path, self.net.eval(), info)
-
-
-
-def main(argv: list[str] | None = None) -> None:
-    """``python -m bufferx.training.distill``: build the cache (if missing), distil, export (resumable)."""
-    import argparse
-    import json
-
-    parser = argparse.ArgumentParser(description="Distil CompactSpinNet from the shipped Mini-SpinNet on simulated scans.")
-    parser.add_argument("--workdir", type=Path, default=Path("runs/compact"))
-    parser.add_argument("--out", type=Path, default=Path("runs/compact/compact.pt"))
-    parser.add_argument("--pairs", type=int, default=500, help="simulated pairs to cut samples from (seed --seed)")
-    parser.add_argument("--workers", type=int, default=2, help="processes that simulate pairs")
-    parser.add_argument("--steps", type=int, default=6000)
-    parser.add_argument("--lr-halve-every", type=int, default=2000)
-    parser.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this long")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-
-    from ..tools.commands.train import build_synthetic_cache
-
-    shards = build_synthetic_cache(args.workdir / "cache", args.seed, args.pairs, args.workers)
-    cfg = DistillConfig(steps=args.steps, lr_halve_every=args.lr_halve_every, num_threads=args.threads, seed=args.seed)
-    distiller = Distiller(shards, args.workdir, cfg)
-    print(f"{len(distiller.train_idx)} train / {len(distiller.val_idx)} validation samples", flush=True)
-    print(json.dumps(distiller.teacher_validation()), flush=True)
-    keys = ("loss", "match_acc", "eqv_acc", "val_loss", "val_match_acc", "val_eqv_acc")
-
-    def report(step: int, figures: dict) -> None:
-        if "val_loss" in figures:
-            print(step, " ".join(f"{k} {figures[k]:.3f}" for k in keys if k in figures), flush=True)
-
-    state = distiller.run(resume=True, max_minutes=args.max_minutes, progress=report)
-    atomic_write(args.workdir / "history.json", json.dumps(state.history, indent=1))
-    distiller.export(args.out, {"data": "synthetic", "pairs": args.pairs, "seed": args.seed})
-    done = "finished" if state.step >= cfg.steps else "not finished (rerun to resume)"
-    print(f"{done}: step {state.step}, {state.seconds:.0f} s of training; wrote {args.out}", flush=True)
-
-
-if __name__ == "__main__":
-    main()
