@@ -1,4 +1,4 @@
-"""Per-match pose hypotheses and cross-scale consensus maximisation (ALGORITHM 5, 6).
+"""Per-match pose hypotheses and cross-scale consensus maximisation (docs/ALGORITHM.md sections 5.3 and 6).
 
 Every mutual match m gives one rigid hypothesis (R_m, t_m) from its two local
 frames and its yaw; [ours] in LRF mode, triples of mutually compatible matches

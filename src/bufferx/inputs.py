@@ -1,4 +1,4 @@
-"""The input stage (ALGORITHM 0): whatever a user hands us -> validated clouds in one working frame.
+"""The input stage (docs/ALGORITHM.md section 0): whatever a user hands us -> validated clouds in one working frame.
 
 ``as_points`` turns a path, array, torch tensor, open3d cloud or nested list into a ``CloudInput``
 ((N, 3) float64, finite, not a point or a line) or raises ``PointCloudError`` naming the input.
@@ -321,7 +321,7 @@ class PreparedPair:
 def prepare_pair(
     source: Any, target: Any, cfg: InputConfig, rng: np.random.Generator, *, target_is_source: bool = False
 ) -> PreparedPair:
-    """ALGORITHM 0: finite rows, point caps, units, a common offset for far-from-origin frames.
+    """docs/ALGORITHM.md section 0: finite rows, point caps, units, a common offset for far-from-origin frames.
 
     ``target_is_source``: the source stands in for both sides (``bufferx inspect`` of one
     cloud); ``target`` is then ignored and the file is read once. The units check draws no

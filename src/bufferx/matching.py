@@ -1,4 +1,4 @@
-"""Mutual nearest-neighbour matching of descriptors (ALGORITHM 5).
+"""Mutual nearest-neighbour matching of descriptors (docs/ALGORITHM.md section 5.1).
 
 Euclidean distance between descriptors, no ratio test. The distance matrix is
 built in row blocks so memory stays bounded (about ``_BLOCK_BYTES``) for tens of

@@ -1,4 +1,4 @@
-"""Patch radii from density (ALGORITHM 1.2): the exact, memory-bounded pooled-distance quantile.
+"""Patch radii from density (docs/ALGORITHM.md section 1.2): the exact, memory-bounded pooled-distance quantile.
 
 ``estimate_radii`` finds, per neighbourhood share tau, the smallest radius whose balls around FPS
 queries hold on average tau % of the points: the K-th smallest of the Q * N query-point distances,
@@ -126,7 +126,7 @@ def estimate_radii(
     min_neighbours: int = 0,
     count_sample: int | None = None,
 ) -> tuple[float, ...]:
-    """Patch radius per neighbourhood share tau (ALGORITHM 1.2), exact, one per share.
+    """Patch radius per neighbourhood share tau (docs/ALGORITHM.md section 1.2), exact, one per share.
 
     points_down (N, 3); queries = FPS of min(num_queries, N) of its points. r(tau) is the
     smallest r at which a closed ball (distance <= r, the query itself included) holds

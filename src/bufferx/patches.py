@@ -1,5 +1,5 @@
 """Keypoint patches, their local reference frames and the spherical input grid
-(ALGORITHM 3 and the input side of 4).
+(docs/ALGORITHM.md sections 3 and 4.1).
 
 Shapes: M keypoints, P points per patch (512), 420 = 3 shells x 7 polar x 20 azimuth
 cells, 10 samples per cell.
@@ -81,7 +81,7 @@ def gather_patches(
 
 
 def lrf_rotations(patches: np.ndarray, view_directions: np.ndarray) -> np.ndarray:
-    """PCA local frames A_m (M, 3, 3) with A_m @ z_m = +Z (ALGORITHM 3, mode A).
+    """PCA local frames A_m (M, 3, 3) with A_m @ z_m = +Z (docs/ALGORITHM.md section 3.2, mode A).
 
     patches (M, P, 3) offsets about the keypoint; view_directions (M, 3) = keypoint -
     sensor origin. z_m = eigenvector of the smallest eigenvalue of the uncentred scatter
@@ -149,7 +149,7 @@ def _binning_tables() -> _BinningTables:
 
 
 def spherical_binning(patches: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """Spherical input grid of ALGORITHM 4: (M, P, 3) unit-ball patches -> (M, 3, 420, 10) float32.
+    """Spherical input grid of docs/ALGORITHM.md section 4.1: (M, P, 3) unit-ball patches -> (M, 3, 420, 10) float32.
 
     For each of the 420 cell centres, the first (in patch order) up to 10 points strictly
     within 0.8 / 3 of it; missing slots are zero vectors. Values are the points'

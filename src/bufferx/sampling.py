@@ -1,4 +1,4 @@
-"""Voxel downsampling and farthest point sampling (ALGORITHM 1.1 step 5 and 2).
+"""Voxel downsampling and farthest point sampling (docs/ALGORITHM.md sections 1.1 and 2).
 
 Both are deterministic: the voxel centroids come out sorted by voxel key, and FPS
 draws its start from an explicit ``numpy.random.Generator``.

@@ -1,4 +1,4 @@
-"""Evaluation metrics of the benchmark (ALGORITHM.md section 10).
+"""Evaluation metrics of the benchmark (docs/ALGORITHM.md section 10).
 
 - RTE = |t_est - t_gt|, RRE = arccos((tr(R_est^T R_gt) - 1) / 2) in degrees;
   success when RTE < tau_t and RRE < tau_r.

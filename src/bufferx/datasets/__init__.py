@@ -14,7 +14,7 @@ This module: ``Pair``, ``CloudFile``, ``load_cloud``, the registry and the loade
 - ``pairs_csv``: the one reader of the shared pairs.csv format (and of the minimal ``source,target``
   CSVs ``bufferx register-many`` accepts); the ``pairs`` loader.
 - ``results_csv``: the one reader / writer of resumable results CSVs (register-many, benchmark).
-- ``thresholds``: the success thresholds per protocol family (ALGORITHM.md section 10).
+- ``thresholds``: the success thresholds per protocol family (docs/ALGORITHM.md section 10).
 - ``trajectories``: Redwood / 3DMatch logs, KITTI poses and calibration, pair selection along a trajectory.
 - the public layouts as published: ``threedmatch`` (3dmatch, 3dlomatch), ``kitti``, ``eth``,
   ``modelnet`` (modelnet40), ``lidar`` (lidar, tiers, kaist, mit, oxford, wod).

@@ -1,8 +1,8 @@
 """Success thresholds (RTE metres, RRE degrees): a pair succeeds when RTE < tau_t and RRE < tau_r.
 
-The protocol of ALGORITHM.md section 10, per family: RGB-D 0.3 m / 15 deg, ModelNet40 0.1 / 15 deg,
+The protocol of docs/ALGORITHM.md section 10, per family: RGB-D 0.3 m / 15 deg, ModelNet40 0.1 / 15 deg,
 outdoor LiDAR 2 m / 5 deg, ETH 0.3 m / 2 deg. Scanned objects have no fixed value: 15 deg and 5 %
-of the *target's* bounding-box diagonal (../shared/data/SOURCES.md), written in each row of
+of the *target's* bounding-box diagonal (docs/ALGORITHM.md section 10), written in each row of
 pairs.csv (``bufferx.synth.success_thresholds`` computes it the same way for simulated pairs).
 
 The one rule for a pairs.csv row (``pair_thresholds``): its own ``success_rte`` /

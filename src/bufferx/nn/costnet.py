@@ -1,4 +1,4 @@
-"""CostNet: the learned yaw head on a pair of equivariant maps (ALGORITHM.md section 5).
+"""CostNet: the learned yaw head on a pair of equivariant maps (docs/ALGORITHM.md section 5.2).
 
 Shift convention (shared with ``nn.yaw``): if the target patch is the source patch
 rotated by +theta about z (counter-clockwise), every azimuth index grows by

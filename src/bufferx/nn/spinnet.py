@@ -1,4 +1,4 @@
-"""Mini-SpinNet: the SO(2)-equivariant patch descriptor network (ALGORITHM.md section 4).
+"""Mini-SpinNet: the SO(2)-equivariant patch descriptor network (docs/ALGORITHM.md section 4.2).
 
 Input: the spherical binning of a normalised, z-aligned patch, (B, 3, 420, 10): 3
 coordinates, 420 cells ordered [radial 3][polar 7][azimuth 20], 10 samples per cell,

@@ -1,4 +1,4 @@
-"""Solvers: correspondences -> T_target_source (ALGORITHM 7)."""
+"""Solvers: correspondences -> T_target_source (docs/ALGORITHM.md section 7)."""
 from __future__ import annotations
 
 from ..config import SolverConfig

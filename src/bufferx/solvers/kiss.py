@@ -1,4 +1,4 @@
-"""KISS-Matcher solver (BUFFER-X-Lite, ALGORITHM 7) through the ``kiss_matcher`` binding.
+"""KISS-Matcher solver (BUFFER-X-Lite, docs/ALGORITHM.md section 7.2) through the ``kiss_matcher`` binding.
 
 ``KISSMatcher.prune_and_solve`` builds the pairwise-compatibility graph, keeps
 its maximum k-core (ROBIN), then runs GNC-TLS for the rotation and a
@@ -10,7 +10,7 @@ KISS-Matcher 1.0 sources and checked by experiment):
 
 - ``robin_noise_bound = voxel_size * robin_noise_bound_gain``; ROBIN links
   correspondences i, j when | |q_i - q_j| - |p_i - p_j| | <= robin_noise_bound.
-  ALGORITHM 7 asks for an edge at <= 2 beta, so the gain is 2 with voxel_size = beta.
+  docs/ALGORITHM.md section 7.2 asks for an edge at <= 2 beta, so the gain is 2 with voxel_size = beta.
 - ``solver_noise_bound = voxel_size * solver_noise_bound_gain``; GNC-TLS
   truncates the residuals of the chained translation-invariant differences at
   2 * solver_noise_bound, and the translation TLS accepts a component when

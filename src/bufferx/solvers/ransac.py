@@ -1,4 +1,4 @@
-"""RANSAC on correspondences (ALGORITHM 7), vectorised over batches of samples.
+"""RANSAC on correspondences (docs/ALGORITHM.md section 7.1), vectorised over batches of samples.
 
 Same recipe as Open3D's ``registration_ransac_based_on_correspondence`` with
 ``CorrespondenceCheckerBasedOnEdgeLength`` and ``...BasedOnDistance``:

@@ -1,4 +1,4 @@
-"""Optional least-squares re-fit of a solver pose: iteratively re-weighted Kabsch (ALGORITHM 7; `solver.refit`)."""
+"""Optional least-squares re-fit of a solver pose: iteratively re-weighted Kabsch (docs/ALGORITHM.md section 7.4; `solver.refit`)."""
 from __future__ import annotations
 
 import math

@@ -14,7 +14,7 @@ outside [MIN_OVERLAP, MAX_OVERLAP] or with a cloud under MIN_POINTS are redrawn.
 
 Overlap: the share of (GT-aligned) source points with a target point within
 ``overlap_radius(target) = 2 * max(v, s)``: v is the BUFFER-X bootstrap voxel of the
-target (ALGORITHM 1.1: 0.010/0.015 * sqrt(extent along the smallest PCA axis), about
+target (docs/ALGORITHM.md section 1.1: 0.010/0.015 * sqrt(extent along the smallest PCA axis), about
 2.5 cm for RGB-D fragments) and s the target's median nearest-neighbour spacing, so the
 radius is "two voxels" and still scale- and density-relative for sparse LiDAR scans.
 """

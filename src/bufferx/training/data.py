@@ -59,7 +59,7 @@ def yaw_label(frame_source: np.ndarray, frame_target: np.ndarray, R_target_sourc
 
 
 def _random_rotation_for_mode(mode: str, rng: np.random.Generator) -> np.ndarray:
-    """Full SO(3) for LRF data, yaw only for gravity-aligned data (ALGORITHM 9)."""
+    """Full SO(3) for LRF data, yaw only for gravity-aligned data (docs/ALGORITHM.md section 9)."""
     if mode == "lrf":
         return random_rotation(rng)
     return rotation_z(rng.uniform(0, 2 * np.pi))

@@ -1,4 +1,4 @@
-"""Losses of the two training stages (ALGORITHM.md section 9)."""
+"""Losses of the two training stages (docs/ALGORITHM.md section 9)."""
 from __future__ import annotations
 
 import torch

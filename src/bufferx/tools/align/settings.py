@@ -1,7 +1,7 @@
 """Step 1 of ``bufferx align``: the settings every pair of a set shares, in ``DIR/settings.json``.
 
 Every scan is read once for its shape; the voxel size is the median of the scans' own voxel sizes
-(ALGORITHM 1.1), the patch radii come from the median-size scan, the mode (LRF / gravity) is gravity
+(docs/ALGORITHM.md section 1.1), the patch radii come from the median-size scan, the mode (LRF / gravity) is gravity
 only if every scan is disc-like and level. These are pinned in the configuration of every pair, and
 clouds are registered in their own frames (``input.subtract_offset`` off), so a scan's features depend
 on the scan alone and the feature cache can reuse them in every pair the scan is in, as source or as
