@@ -2,7 +2,7 @@
 
 ``None`` means "estimate from the data" (voxel size, radii, mode, thresholds).
 Estimated values never go back into the config: they are reported in the result.
-Items that differ from the reference implementation ("[ours]" in ALGORITHM.md)
+Items that differ from the reference implementation ("[ours]" in docs/ALGORITHM.md; the list is its section 16)
 are switches here, with the reference behaviour as one of the choices, so the
 benchmark can compare them. Two presets: ``default`` and ``lite``.
 """
@@ -33,7 +33,7 @@ class InputConfig:
 
 @dataclass(frozen=True)
 class BootstrapConfig:
-    voxel_size: float | None = None  # None: from sphericity (ALGORITHM 1.1)
+    voxel_size: float | None = None  # None: from sphericity (docs/ALGORITHM.md section 1.1)
     sample_ratio: float = 0.10  # share of the reference cloud used for the PCA
     sphericity_threshold: float = 0.05
     voxel_coef_disc: float = 0.010  # v = coef * sqrt(extent along v3)
@@ -67,7 +67,7 @@ class BootstrapConfig:
     # level_max_tilt_deg of the cloud's +z (bootstrap.ground_normal_direction), else v3; "v3" = the
     # smallest principal axis (before). A near-field scanner's v3 can lie 37 deg off up (shared Hesai QT)
     up_start: Literal["ground_normals", "v3"] = "ground_normals"
-    # [ours] tilted scanners (ALGORITHM 3): "level" = when both clouds are disc-like but mode B is refused
+    # [ours] tilted scanners (docs/ALGORITHM.md section 3.5): "level" = when both clouds are disc-like but mode B is refused
     # only for their tilt (a cloud not level, or the up-direction guard), rotate each cloud so its own up
     # direction (estimate_up) is +z, about the sensor origin, and solve the levelled pair in gravity mode
     # (the pose is composed back; a note says so). Only for tilts up to level_max_tilt_deg: beyond that the
@@ -91,7 +91,7 @@ class BootstrapConfig:
     # one in a hall), the far cloud's keypoints and the radius estimate come from its points within
     # overlap_margin x the near reach of its viewpoint; a pair so treated whose pose is not judged a success
     # is solved again on the whole clouds. Viewpoint: where the raw points are densest (estimate_viewpoint).
-    # where each cloud's sensor stood, which orients the local frames (z toward it, ALGORITHM 3) and centres
+    # where each cloud's sensor stood, which orients the local frames (z toward it, docs/ALGORITHM.md sections 1.3 and 3.2) and centres
     # the "range" consensus threshold: "origin" (reference): the frame origin; [ours] "estimated": a scan's
     # estimated viewpoint (estimate_viewpoint; the origin for a cloud without one), which moves with the
     # cloud, so a scan given in any pose gets the frames it has in its sensor's frame
@@ -226,7 +226,7 @@ class RefineConfig:
 
 @dataclass(frozen=True)
 class EarlyExitConfig:
-    """Stop after the first scale when its pose is good enough (ALGORITHM 8, BUFFER-X-Lite), else run the rest.
+    """Stop after the first scale when its pose is good enough (docs/ALGORITHM.md section 8, BUFFER-X-Lite), else run the rest.
 
     The reference runs every scale in the full pipeline (``enabled=False``) and exits in Lite on
     ``rule="inliers"`` after the middle scale. [ours] The default preset exits too, after the global scale,
@@ -252,6 +252,10 @@ class EarlyExitConfig:
     rule: Literal["inliers", "confidence", "support"] = "confidence"
     min_inliers: int = 50  # tau_N
     min_consensus: int = 100  # the "support" rule's bar on the consensus inliers
+    # [ours] a cheap first look: the first scale with the compact network and the correlation yaw, kept when
+    # the calibrated success flag accepts its pose; otherwise the configured networks run as if it had not
+    # (the same pose). Off when the pipeline runs the compact network already or has an injected encoder.
+    cascade: bool = True
 
 
 @dataclass(frozen=True)
@@ -420,7 +424,7 @@ def _coerce(hint: Any, value: Any, where: str):
 
 PRESETS: dict[str, BufferXConfig] = {
     "default": BufferXConfig(),
-    # BUFFER-X-Lite (ALGORITHM 8): one scale first, KISS solver, early exit on tau_N solver inliers.
+    # BUFFER-X-Lite (docs/ALGORITHM.md section 8): one scale first, KISS solver, early exit on tau_N solver inliers.
     # Chosen by figures (benchmarks/lite_design.py, BENCHMARKS.md "Lite design", 17 shared + 18
     # simulated pairs): the global scale first (reference code) registers 23/35 alone, the middle
     # (paper) 18/35; tau_N = 20 then gives 26/35 at 1,500 keypoints. 750 keypoints are 2x faster per
@@ -433,7 +437,7 @@ PRESETS: dict[str, BufferXConfig] = {
     "lite": BufferXConfig(
         network=NetworkConfig(architecture="compact", yaw_method="correlation"),
         solver=SolverConfig(name="kiss"),
-        early_exit=EarlyExitConfig(enabled=True, first_scale="global", min_inliers=20, rule="support"),
+        early_exit=EarlyExitConfig(enabled=True, first_scale="global", min_inliers=20, rule="support", cascade=False),
     ),
 }
 

@@ -1,4 +1,4 @@
-"""One cloud's per-scale features (ALGORITHM 2-4) and a cache of them shared across registrations.
+"""One cloud's per-scale features (docs/ALGORITHM.md sections 2-4) and a cache of them shared across registrations.
 
 ``scale_features(points_down, settings, scale, radius, encoder, role=)`` is the one function that
 computes a cloud's keypoints, local frames, descriptors and equivariant maps at one scale, for the
@@ -43,6 +43,7 @@ __all__ = [
     "ScaleFeatures",
     "cloud_fingerprint",
     "scale_features",
+    "scale_patches",
     "select_keypoints",
     "stream_rng",
 ]
@@ -136,6 +137,28 @@ def select_keypoints(points_down: np.ndarray, settings: FeatureSettings, scale: 
     return candidates[sampling.farthest_point_sampling(candidates, settings.num_keypoints, rng)]
 
 
+def scale_patches(
+    points_down: np.ndarray,
+    settings: FeatureSettings,
+    scale: str,
+    radius: float,
+    *,
+    keypoints: np.ndarray | None = None,
+    region: Ball | None = None,
+    timer: StageTimer = _untimed,
+) -> tuple[np.ndarray, patches.FramedPatches]:
+    """One cloud's keypoints and framed patches at one scale: what its features are computed from, with any
+    encoder. -> (keypoints (M, 3), ``patches.FramedPatches``); arguments as in ``scale_features``."""
+    if keypoints is None:
+        with timer("keypoints"):
+            keypoints = select_keypoints(points_down, settings, scale, region)
+    with timer("patches"):
+        framed = patches.framed_patches(points_down, keypoints, radius, settings.points_per_patch, settings.mode,
+                                        np.asarray(settings.sensor_origin),
+                                        stream_rng(settings.seed, "patches", SCALE_NAMES.index(scale)))
+    return keypoints, framed
+
+
 def scale_features(
     points_down: np.ndarray,
     settings: FeatureSettings,
@@ -147,6 +170,7 @@ def scale_features(
     keypoints: np.ndarray | None = None,
     region: Ball | None = None,
     timer: StageTimer = _untimed,
+    framed: tuple[np.ndarray, patches.FramedPatches] | None = None,
 ) -> ScaleFeatures:
     """One cloud's features at one scale: keypoints -> framed patches -> descriptors, equivariant maps.
 
@@ -154,21 +178,18 @@ def scale_features(
     position numbers the patch stream); radius: the patch radius. role ("source" / "target") only
     reaches the encoder (``PatchBatch.role``). keypoints (M, 3): ``select_keypoints(points_down,
     settings, scale, region)`` when already drawn (scales share them), else drawn here (region: where they
-    may lie, ``select_keypoints``; patches take their points from the whole cloud). ``timer(stage)``: a
-    context manager timing "keypoints", "patches" and "descriptor".
+    may lie, ``select_keypoints``; patches take their points from the whole cloud). framed: this scale's
+    ``scale_patches`` when already built (another encoder used them). ``timer(stage)``: a context manager
+    timing "keypoints", "patches" and "descriptor".
     """
     from .nn.encoders import PatchBatch
 
-    if keypoints is None:
-        with timer("keypoints"):
-            keypoints = select_keypoints(points_down, settings, scale, region)
-    with timer("patches"):
-        framed = patches.framed_patches(points_down, keypoints, radius, settings.points_per_patch, settings.mode,
-                                        np.asarray(settings.sensor_origin),
-                                        stream_rng(settings.seed, "patches", SCALE_NAMES.index(scale)))
+    if framed is None:
+        framed = scale_patches(points_down, settings, scale, radius, keypoints=keypoints, region=region, timer=timer)
+    keypoints, patch_set = framed
     with timer("descriptor"):
-        descriptors, equivariant = encoder.encode(PatchBatch(framed.offsets, keypoints, framed.frames, role))
-    return ScaleFeatures(keypoints, framed.frames, descriptors, equivariant)
+        descriptors, equivariant = encoder.encode(PatchBatch(patch_set.offsets, keypoints, patch_set.frames, role))
+    return ScaleFeatures(keypoints, patch_set.frames, descriptors, equivariant)
 
 
 class FeatureCache:
@@ -215,27 +236,39 @@ class FeatureCache:
 
 class CloudFeatures:
     """One cloud's ``scale_features`` during one registration, scale by scale (``at``): its keypoints
-    are drawn once per keypoint stream, and each scale's features come from ``cache`` when given."""
+    are drawn once per keypoint stream, a scale's patches can be kept for a second encoder (the default
+    preset's compact screening, then the full network: ``early_exit.cascade``), and each scale's features
+    come from ``cache`` when given."""
 
     def __init__(self, points_down: np.ndarray, role: str, settings: FeatureSettings, encoder: "PatchEncoder",
                  cache: FeatureCache | None = None, timer: StageTimer = _untimed, region: Ball | None = None) -> None:
         self.points_down, self.role, self.settings, self.region = points_down, role, settings, region
         self.encoder, self.cache, self.timer = encoder, cache, timer
         self._keypoints: dict[int, np.ndarray] = {}
+        self._patches: dict[tuple[str, float], tuple[np.ndarray, patches.FramedPatches]] = {}
         self._fingerprint: str | None = None
 
-    def at(self, scale: str, radius: float) -> ScaleFeatures:
+    def at(self, scale: str, radius: float, encoder: "PatchEncoder | None" = None, *, keep_patches: bool = False
+           ) -> ScaleFeatures:
+        """The features at ``scale`` with ``encoder`` (None: the one given at construction). keep_patches: hold
+        this scale's patches for the next call at it (with another encoder), which takes them."""
+        encoder = self.encoder if encoder is None else encoder
         if self.cache is None:
-            return self._compute(scale, radius)
+            return self._compute(scale, radius, encoder, keep_patches)
         if self._fingerprint is None:
             self._fingerprint = cloud_fingerprint(self.points_down)
-        key = FeatureKey(self._fingerprint, self.settings, scale, float(radius), _encoder_identity(self.encoder),
+        key = FeatureKey(self._fingerprint, self.settings, scale, float(radius), _encoder_identity(encoder),
                          self.region)
-        return self.cache.get_or_compute(key, lambda: self._compute(scale, radius))
+        return self.cache.get_or_compute(key, lambda: self._compute(scale, radius, encoder, keep_patches))
 
-    def _compute(self, scale: str, radius: float) -> ScaleFeatures:
+    def _compute(self, scale: str, radius: float, encoder: "PatchEncoder", keep_patches: bool) -> ScaleFeatures:
         draw = self.settings.keypoint_draw(scale)
-        features = scale_features(self.points_down, self.settings, scale, radius, self.encoder, role=self.role,
-                                  keypoints=self._keypoints.get(draw), region=self.region, timer=self.timer)
-        self._keypoints[draw] = features.keypoints
-        return features
+        framed = self._patches.pop((scale, float(radius)), None)
+        if framed is None:
+            framed = scale_patches(self.points_down, self.settings, scale, radius, keypoints=self._keypoints.get(draw),
+                                   region=self.region, timer=self.timer)
+        if keep_patches:
+            self._patches[(scale, float(radius))] = framed
+        self._keypoints[draw] = framed[0]
+        return scale_features(self.points_down, self.settings, scale, radius, encoder, role=self.role,
+                              timer=self.timer, framed=framed)

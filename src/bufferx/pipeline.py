@@ -1,6 +1,6 @@
 """The orchestrator: ``BufferX(config).register(source, target)``.
 
-``_register`` reads like ALGORITHM.md: input hygiene, geometric bootstrapping, then per scale
+``_register`` reads like docs/ALGORITHM.md ("The pipeline at a glance"): input hygiene, geometric bootstrapping, then per scale
 keypoints, patches + local frames and descriptors (feature_cache.scale_features), mutual matching
 and per-match yaw; cross-scale consensus and the solver (with the early exit after the first
 scale), the local verification, the optional dense refinement and the calibrated judgement. Each
@@ -117,8 +117,10 @@ class BufferX:
             raise ConfigError(f"config must be a BufferXConfig, got {type(self.config).__name__}")
         self._encoder = encoder
         self._yaw = yaw
+        self._injected = encoder is not None or yaw is not None
         self.feature_cache = feature_cache
         self._loaded: Models | None = None
+        self._screening: Models | None = None
         self._threads: ThreadPolicy | None = None
 
     # ---- networks, loaded once and reused across calls ---------------------
@@ -132,6 +134,18 @@ class BufferX:
             self._loaded = load_models(self.config.network, self._encoder, self._yaw)
             self._encoder, self._yaw = self._loaded.encoder, self._loaded.yaw
         return self._loaded
+
+    def _screen_models(self) -> Models | None:
+        """The compact network and correlation yaw of ``early_exit.cascade``; None when it does not apply (off,
+        the configured network is the compact one already, or the networks were injected)."""
+        cfg = self.config
+        if not (cfg.early_exit.enabled and cfg.early_exit.cascade) or cfg.network.architecture == "compact" \
+                or self._injected:
+            return None
+        if self._screening is None:
+            self._screening = load_models(dataclasses.replace(cfg.network, architecture="compact",
+                                                              yaw_method="correlation"))
+        return self._screening
 
     def _thread_policy(self) -> ThreadPolicy:
         if self._threads is None:
@@ -184,17 +198,38 @@ class BufferX:
 
     def _register_from(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: _Run
                        ) -> RegistrationResult:
-        """Steps 2-9 on one bootstrap estimate -> the result (timings and warnings: so far)."""
+        """Steps 2-9 on one bootstrap estimate -> the result (timings and warnings: so far).
+
+        With ``early_exit.cascade`` the compact network screens the first scale first: its result when the
+        calibrated flag accepts it, else the configured networks' result as without the screening (the same
+        pose; its trace starts with the screening's step)."""
+        clouds = self._cloud_features(boot, prepared, models, seed, run)
+        screen = self._screen_models()
+        if screen is None:
+            return self._attempt(boot, prepared, models, clouds, seed, run, _scale_order(self.config))
+        screened = self._attempt(boot, prepared, screen, clouds, seed, run, _scale_order(self.config)[:1], True)
+        if screened.success:
+            return screened
+        result = self._attempt(boot, prepared, models, clouds, seed, run, _scale_order(self.config))
+        return dataclasses.replace(result, trace=screened.trace + result.trace)
+
+    def _attempt(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, clouds: list[CloudFeatures],
+                 seed: int, run: _Run, order: list[str], screening: bool = False) -> RegistrationResult:
+        """Steps 2-9 with ``models`` over the scales of ``order``; ``screening``: the cascade's compact first look
+        (its patches are kept for the configured networks, its trace step says it was the screening)."""
         cfg = self.config
-        # 2-7. per scale: features, matches, hypotheses; consensus and solver (early exit after the first)
-        solution, check, trace = self._solve_scales(boot, prepared, models, seed, run)
-        # 8. the local verification's pose, then the optional dense refinement (config.refine)
+        # per scale: features, matches, hypotheses; consensus and solver (early exit after the first)
+        solution, check, trace = self._solve_scales(boot, prepared, models, clouds, seed, run, order, screening)
+        # the local verification's pose (docs/ALGORITHM.md section 12), then the optional refinement (section 14)
         verified = check.verification
         T_work = verified.T_target_source if verified is not None and cfg.verify.apply else solution.T_target_source
         T_work, refinement = self._refine(T_work, boot, prepared, run)
-        # 9. the calibrated success / confidence on the evidence at the verified pose
+        # the calibrated success / confidence on the evidence at the verified pose (docs/ALGORITHM.md section 13)
         evidence = solution.evidence.with_check(check)
         success, confidence, reason = judge(evidence, solution.failure_reason)
+        if screening:
+            trace = (dataclasses.replace(trace[0], T_target_source=_to_input(prepared, boot, solution.T_target_source),
+                                         num_solver_inliers=evidence.num_inliers, exited=success, cascade=True),)
         run.seconds["total"] = run.elapsed()
         return RegistrationResult(
             T_target_source=_to_input(prepared, boot, T_work),  # undo levelling, offset, units
@@ -225,31 +260,38 @@ class BufferX:
         )
 
     # ---- steps --------------------------------------------------------------
-    def _solve_scales(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: _Run
+    def _cloud_features(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: _Run
+                        ) -> list[CloudFeatures]:
+        """The source's and the target's ``CloudFeatures`` for one bootstrap estimate."""
+        cfg = self.config
+        clouds = []
+        for role, points in (("source", boot.source_down), ("target", boot.target_down)):
+            view = boot.view_point(role, prepared.sensor_origin, cfg.bootstrap)
+            settings = FeatureSettings(boot.mode, tuple(float(v) for v in view), int(seed),
+                                       cfg.keypoints.num_keypoints, cfg.keypoints.per_scale, cfg.patches.points_per_patch)
+            clouds.append(CloudFeatures(points, role, settings, models.encoder, self.feature_cache, run.timed,
+                                        region=boot.keypoint_region(role)))
+        return clouds
+
+    def _solve_scales(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models,
+                      clouds: list[CloudFeatures], seed: int, run: _Run, order: list[str], screening: bool
                       ) -> tuple[_Solution, PoseCheck, tuple[ScaleTrace, ...]]:
-        """Scale by scale (``_scale_order``): matches and hypotheses, pooled; solved after the last scale,
-        and after the first one alone with the early exit (a failed exit goes on to the other scales).
+        """Scale by scale (``order``): matches and hypotheses, pooled; solved after the last scale, and after
+        the first one alone with the early exit (a failed exit goes on to the other scales).
 
         -> (the solution, its pose check, one ScaleTrace per scale run).
         """
         cfg = self.config
-        views = {role: self._view_point(boot, role, prepared.sensor_origin) for role in ("source", "target")}
-        clouds = [CloudFeatures(points, role,
-                                FeatureSettings(boot.mode, tuple(float(v) for v in views[role]), int(seed),
-                                                cfg.keypoints.num_keypoints, cfg.keypoints.per_scale,
-                                                cfg.patches.points_per_patch),
-                                models.encoder, self.feature_cache, run.timed, region=boot.keypoint_region(role))
-                  for role, points in (("source", boot.source_down), ("target", boot.target_down))]
-        order = _scale_order(cfg)
+        source_view = np.asarray(clouds[0].settings.sensor_origin)
         scales: list[ScaleMatches] = []
         trace: list[ScaleTrace] = []
         check: PoseCheck | None = None
         for index, scale in enumerate(order):
-            matches, step = self._match_scale(scale, boot.radii[scale], clouds, models.yaw, run)
+            matches, step = self._match_scale(scale, boot.radii[scale], clouds, models, run, screening)
             scales.append(matches)
             trace.append(step)
             if cfg.early_exit.enabled and index == 0 and len(order) > 1:
-                solution = self._solve(scales, boot, views["source"], seed, run)
+                solution = self._solve(scales, boot, source_view, seed, run)
                 exited, check = self._exits_early(solution, boot, run)
                 trace[-1] = dataclasses.replace(
                     step, T_target_source=_to_input(prepared, boot, solution.T_target_source),
@@ -258,7 +300,7 @@ class BufferX:
                     break
                 check = None  # it checked the first scale's pose, not the pooled one
         else:
-            solution = self._solve(scales, boot, views["source"], seed, run)
+            solution = self._solve(scales, boot, source_view, seed, run)
             trace[-1] = dataclasses.replace(trace[-1], elapsed_s=run.elapsed())
         if check is None:
             check = self._check_pose(solution, boot, run)
@@ -266,28 +308,12 @@ class BufferX:
                  for step, n in zip(trace, solution.scale_consensus)]
         return solution, check, tuple(trace)
 
-    def _view_point(self, boot: BootstrapEstimate, role: str, origin: np.ndarray) -> np.ndarray:
-        """Where ``role``'s sensor stood (working frame), per ``bootstrap.viewpoint``: the sensor origin, or the
-        cloud's estimated viewpoint when it has one; without one, ``bootstrap.viewpoint_fallback``."""
-        cfg = self.config.bootstrap
-        if cfg.viewpoint not in ("origin", "estimated"):
-            raise ConfigError(f"bootstrap.viewpoint: {cfg.viewpoint!r} is not one of origin, estimated")
-        if cfg.viewpoint_fallback not in ("origin", "centroid"):
-            raise ConfigError(f"bootstrap.viewpoint_fallback: {cfg.viewpoint_fallback!r} is not one of origin, centroid")
-        estimate = boot.viewpoint.get(role)
-        if cfg.viewpoint == "origin":  # the reference, for every cloud
-            return origin
-        if estimate is not None:
-            return estimate
-        if cfg.viewpoint_fallback == "centroid":
-            return (boot.source_down if role == "source" else boot.target_down).mean(axis=0)
-        return origin
-
-    def _match_scale(self, scale: str, radius: float, clouds: list[CloudFeatures], yaw: YawEstimator, run: _Run
-                     ) -> tuple[ScaleMatches, ScaleTrace]:
+    def _match_scale(self, scale: str, radius: float, clouds: list[CloudFeatures], models: Models, run: _Run,
+                     keep_patches: bool) -> tuple[ScaleMatches, ScaleTrace]:
         """Both clouds' features at one scale -> mutual matches (L) -> per-match yaw -> one hypothesis each."""
         run.announce(f"features {scale}")
-        source, target = (cloud.at(scale, radius) for cloud in clouds)
+        source, target = (cloud.at(scale, radius, models.encoder, keep_patches=keep_patches) for cloud in clouds)
+        yaw = models.yaw
         run.announce(f"matching {scale}")
         with run.timed("matching"):
             pairs = matching.mutual_nearest_neighbours(source.descriptors, target.descriptors)  # (L, 2)

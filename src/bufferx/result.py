@@ -54,7 +54,9 @@ class ScaleTrace:
     before the verification, its num_solver_inliers, and exited (whether the early exit stopped there);
     otherwise None. elapsed_s: seconds from the start of the registration to the end of the scale's
     step: its features and matches, and the solve that followed it (alone with the early exit, the
-    exit's check included; pooled at the last scale).
+    exit's check included; pooled at the last scale). cascade: the step is the compact network's screening
+    of the first scale (``early_exit.cascade``; exited: whether its pose was kept), not a scale of the
+    configured networks, so ``RegistrationResult.scales_used`` leaves it out unless it was kept.
     """
 
     scale: str
@@ -67,6 +69,7 @@ class ScaleTrace:
     num_solver_inliers: int | None = None
     exited: bool | None = None
     elapsed_s: float = 0.0
+    cascade: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -80,6 +83,7 @@ class ScaleTrace:
             "num_solver_inliers": None if self.num_solver_inliers is None else int(self.num_solver_inliers),
             "exited": self.exited,
             "elapsed_s": round(float(self.elapsed_s), 6),
+            "cascade": self.cascade,
         }
 
 

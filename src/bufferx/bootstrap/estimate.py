@@ -5,13 +5,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config import BootstrapConfig
+from ..errors import ConfigError
 from .shape import CloudShape, Mode, Role
 from .viewpoint import OverlapRegion
 
 
 @dataclass(frozen=True, eq=False)
 class BootstrapEstimate:
-    """Everything ALGORITHM 1 decides for a pair.
+    """Everything docs/ALGORITHM.md section 1 decides for a pair.
 
     radii: scale name -> radius, keys in SCALE_NAMES order (global, middle, local).
     source_down (K, 3), target_down (K', 3): the voxel-downsampled clouds.
@@ -57,3 +59,19 @@ class BootstrapEstimate:
     def keypoint_region(self, role: Role) -> tuple[float, float, float, float] | None:
         """(x, y, z, radius): the ball ``role``'s keypoints are drawn in; None: anywhere."""
         return None if self.region is None else self.region.keypoint_region(role)
+
+    def view_point(self, role: Role, origin: np.ndarray, cfg: BootstrapConfig) -> np.ndarray:
+        """Where ``role``'s sensor stood (working frame, (3,)), per ``bootstrap.viewpoint``: the sensor ``origin``,
+        or the cloud's estimated viewpoint when it has one; without one, ``bootstrap.viewpoint_fallback``."""
+        if cfg.viewpoint not in ("origin", "estimated"):
+            raise ConfigError(f"bootstrap.viewpoint: {cfg.viewpoint!r} is not one of origin, estimated")
+        if cfg.viewpoint_fallback not in ("origin", "centroid"):
+            raise ConfigError(f"bootstrap.viewpoint_fallback: {cfg.viewpoint_fallback!r} is not one of origin, centroid")
+        estimate = self.viewpoint.get(role)
+        if cfg.viewpoint == "origin":  # the reference, for every cloud
+            return origin
+        if estimate is not None:
+            return estimate
+        if cfg.viewpoint_fallback == "centroid":
+            return (self.source_down if role == "source" else self.target_down).mean(axis=0)
+        return origin

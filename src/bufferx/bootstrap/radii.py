@@ -35,7 +35,7 @@ def pinned_radii(cfg: BootstrapConfig) -> tuple[float, ...] | None:
 
 def pair_radii(source_down: np.ndarray, target_down: np.ndarray, region: OverlapRegion | None, cfg: BootstrapConfig,
            cap: float | None, rng: np.random.Generator) -> tuple[tuple[float, ...], Role, list[str]]:
-    """ALGORITHM 1.2 on the denser downsampled cloud, within its keypoint region when there is one.
+    """docs/ALGORITHM.md section 1.2 on the denser downsampled cloud, within its keypoint region when there is one.
 
     -> (radii per scale, the density reference role, notes). Draws: the FPS start of the radius queries.
     """

@@ -1,4 +1,4 @@
-"""The second try of a pair whose pose is not judged a success (docs/ALGORITHM.md section 1.4):
+"""The second try of a pair whose pose is not judged a success (docs/ALGORITHM.md section 1.6):
 the bootstrap without the assumption the first one made (levelling, or the overlap region)."""
 from __future__ import annotations
 

@@ -22,7 +22,7 @@ Role = Literal["source", "target"]
 
 @dataclass(frozen=True, eq=False)
 class CloudShape:
-    """PCA shape of one cloud (ALGORITHM 1.1 steps 2-3).
+    """PCA shape of one cloud (docs/ALGORITHM.md section 1.1, steps 2-3).
 
     eigenvalues (3,) descending l1 >= l2 >= l3 of the sample's covariance; v3 (3,) the
     unit axis of l3; extent_v3 = max - min of ALL points projected on v3;

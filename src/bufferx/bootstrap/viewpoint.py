@@ -1,4 +1,4 @@
-"""Where a scanner stood, and the region two co-located scans can share ([ours], docs/ALGORITHM.md section 1.3)."""
+"""Where a scanner stood, and the region two co-located scans can share ([ours], docs/ALGORITHM.md sections 1.3 and 1.4)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
