@@ -67,7 +67,7 @@ def _app_options(
 
 # One module per command in tools/commands/, each exposing ``<name>_command``; the order is the help's.
 COMMANDS = ("register", "register-many", "inspect", "localize", "align", "demo", "synth", "synth-set", "train",
-            "distill", "benchmark")
+            "distill", "calibrate", "benchmark")
 
 
 def _add_commands() -> None:

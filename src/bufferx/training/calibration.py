@@ -1,8 +1,10 @@
-"""Fit the calibrated success / confidence model (src/bufferx/data/confidence.json) on simulated pairs.
+"""Fit the calibrated success / confidence model (the package's data/confidence.json) on simulated pairs.
 
-    python benchmarks/calibrate_confidence.py                 # resume, fit, write the JSON, print Markdown
-    python benchmarks/calibrate_confidence.py --fresh         # start over (after the pipeline changed)
-    python benchmarks/calibrate_confidence.py --fit-only      # refit on the records collected so far
+    bufferx calibrate                 # resume, fit, write the JSON, print Markdown
+    bufferx calibrate --fresh         # start over (after the pipeline changed)
+    bufferx calibrate --fit-only      # refit on the records collected so far
+
+The command is tools/commands/calibrate.py; everything it does is ``calibrate(CalibrationOptions(...))``.
 
 1. Simulated pairs (bufferx.synth, all six kinds cycling) from seeds disjoint from the training
    seeds (0-499), the demo pair (11) and the simulated test set (``--seed 2026``): a calibration
@@ -27,32 +29,33 @@
    all presets together (the agreement's rotation / shift thresholds picked from a small grid by
    cross-validated log loss); the threshold is the lowest one with precision >= ``--precision`` on
    the calibration split (floor 0.5; ``--cv-threshold``: with 5-fold cross-validated probabilities too).
-5. ``--model-out`` (default: the package's data/confidence.json) written atomically with the
-   coefficients, threshold and the fit report; the confusion matrices printed as Markdown.
+5. ``--model-out`` (default: the package's data/confidence.json, ``confidence.MODEL_PATH``) written
+   atomically with the coefficients, threshold and the fit report; the confusion matrices returned as
+   Markdown (the command prints them) and written to ``OUT/report.md``.
 
 Use ``--workers 1`` on a 2-core machine. ``--max-minutes`` stops collecting cleanly (then fits on what
 there is); rerunning continues.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import math
 import os
-import statistics
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_OUT = ROOT / "runs" / "confidence"
-DEFAULT_SHARED = ROOT / ".." / "shared" / "data" / "pairs.csv"
-DEFAULT_MODEL = ROOT / "src" / "bufferx" / "data" / "confidence.json"
+from ..confidence import MODEL_PATH
+from ..errors import BufferXError, ConfigError
+
+DEFAULT_OUT = Path("runs") / "confidence"  # relative to the working directory (runs/ is gitignored)
+DEFAULT_SHARED = str(Path("..") / "shared" / "data" / "pairs.csv")  # the shared real pairs, from the repository root
+DEFAULT_MODEL = MODEL_PATH
 
 # base seeds of the splits: case i uses case_seed(base, i) (bufferx.synth.pairs), like `bufferx synth`
 SPLIT_SEEDS = {"calibration": 61, "heldout": 62}
@@ -88,6 +91,54 @@ L2 = 1e-2  # ridge on the standardised coefficients (mean loss + L2 / 2 |w|^2)
 FOLDS = 5
 
 
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True)
+class CalibrationOptions:
+    """What ``bufferx calibrate`` does (its options, one field each)."""
+
+    out: Path = DEFAULT_OUT  # records.jsonl and report.md go here
+    calibration_pairs: int = 204
+    heldout_pairs: int = 84
+    negative_every: int = 4  # every k-th block of six cases has no overlap (4: 25 %)
+    presets: tuple[str, ...] = ("default", "lite")
+    shared: str = DEFAULT_SHARED  # real pairs CSV for evaluation ('' = none)
+    workers: int = 1
+    max_minutes: float | None = None
+    fresh: bool = False  # set the old records aside and start over
+    fit_only: bool = False  # no new registrations
+    no_fit: bool = False  # collect only
+    no_write: bool = False  # do not write the model JSON
+    any_config: bool = False  # fit on records of any preset configuration
+    model_out: Path = DEFAULT_MODEL
+    precision: float = 0.99
+    cv_threshold: bool = False  # the threshold must also give the precision with cross-validated probabilities
+    l2: float = L2
+    features: tuple[str, ...] = DEFAULT_FEATURES
+    agreement_rotation_deg: float | None = None  # None: chosen from a grid by cross-validation
+    agreement_shift_voxels: float | None = None
+
+    def __post_init__(self) -> None:
+        unknown = [f for f in self.features if f not in FEATURE_SIGNS]
+        if unknown:
+            raise ConfigError(f"unknown features {unknown}; choose from {sorted(FEATURE_SIGNS)}")
+        if not self.presets:
+            raise ConfigError("no presets to calibrate")
+
+
+@dataclass
+class Calibration:
+    """What a run did: where its records are, the fitted model (None with ``no_fit``) and its Markdown report."""
+
+    records_path: Path
+    model: dict | None = None
+    report: str | None = None
+    collection_seconds: float = 0.0
+    written: list[Path] = field(default_factory=list)
+
+
 # --------------------------------------------------------------------------- #
 # cases
 # --------------------------------------------------------------------------- #
@@ -106,7 +157,7 @@ class Case:
 
 
 def synthetic_cases(split: str, n: int, negative_every: int) -> list[Case]:
-    from bufferx.synth.pairs import PAIR_KINDS, case_seed
+    from ..synth.pairs import PAIR_KINDS, case_seed
 
     base = SPLIT_SEEDS[split]
     cases = []
@@ -119,7 +170,7 @@ def synthetic_cases(split: str, n: int, negative_every: int) -> list[Case]:
             negative = ("cross_scene", "disjoint")[(i + block // negative_every) % 2]
         seed, other = case_seed(base, i), case_seed(base + OTHER_SCENE_OFFSET, i)
         if seed in forbidden or other in forbidden:
-            raise SystemExit(f"seed collision with the training / test seeds at {split} case {i}")
+            raise BufferXError(f"seed collision with the training / test seeds at {split} case {i}")
         cases.append(Case(split, i, kind, negative, seed, other))
     return cases
 
@@ -128,8 +179,8 @@ def build_case(case: Case):
     """-> (source, target, T_gt or None, thresholds, info dict)."""
     from scipy.spatial import cKDTree
 
-    from bufferx.geometry import transform_points
-    from bufferx.synth.pairs import MIN_POINTS, make_pair, success_thresholds
+    from ..geometry import transform_points
+    from ..synth.pairs import MIN_POINTS, make_pair, success_thresholds
 
     pair = make_pair(case.seed, case.kind)
     info: dict[str, Any] = {"overlap_gt": float(pair.overlap), "negative": case.negative}
@@ -156,7 +207,7 @@ def build_case(case: Case):
 # registration records
 # --------------------------------------------------------------------------- #
 def config_hash(preset: str) -> str:
-    from bufferx.config import get_preset
+    from ..config import get_preset
 
     return hashlib.sha1(get_preset(preset).to_json().encode()).hexdigest()[:12]
 
@@ -165,8 +216,8 @@ _PIPELINES: dict[str, Any] = {}
 
 
 def pipeline(preset: str):
-    from bufferx.config import get_preset
-    from bufferx.pipeline import BufferX
+    from ..config import get_preset
+    from ..pipeline import BufferX
 
     if preset not in _PIPELINES:
         _PIPELINES[preset] = BufferX(get_preset(preset)).load()
@@ -174,7 +225,7 @@ def pipeline(preset: str):
 
 
 def register_record(source, target, T_gt, thresholds, preset: str, base: dict) -> dict:
-    from bufferx.bench.metrics import is_success, registration_errors
+    from ..datasets.thresholds import is_success
 
     start = time.perf_counter()
     try:
@@ -215,6 +266,13 @@ def register_record(source, target, T_gt, thresholds, preset: str, base: dict) -
     }
 
 
+def registration_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(RTE in cloud units, RRE in degrees) of an estimate against the ground truth (as bench.metrics)."""
+    from ..geometry import transform_errors
+
+    return transform_errors(np.asarray(T_est, dtype=np.float64), np.asarray(T_gt, dtype=np.float64))
+
+
 def run_synthetic_case(case: Case, presets: list[str]) -> list[dict]:
     start = time.perf_counter()
     base = {"split": case.split, "case_id": case.case_id, "kind": case.kind, "seed": case.seed}
@@ -228,7 +286,7 @@ def run_synthetic_case(case: Case, presets: list[str]) -> list[dict]:
 
 
 def run_shared_pair(pair, presets: list[str]) -> list[dict]:
-    from bufferx.datasets import load_cloud
+    from ..datasets import load_cloud
 
     source, target = load_cloud(pair.source), load_cloud(pair.target)
     base = {"split": "shared", "case_id": pair.case_id, "kind": pair.domain, "negative": None}
@@ -250,7 +308,7 @@ def shared_negatives(dataset) -> list[tuple[Any, Any]]:
 
 
 def run_shared_negative(item, presets: list[str]) -> list[dict]:
-    from bufferx.datasets import load_cloud
+    from ..datasets import load_cloud
 
     a, b = item
     source, target = load_cloud(a.source), load_cloud(b.target)
@@ -295,21 +353,23 @@ def append_records(path: Path, records: Iterable[dict]) -> None:
         os.fsync(fh.fileno())
 
 
-def collect(args, records_path: Path) -> None:
-    presets = args.presets
+def collect(options: CalibrationOptions, records_path: Path, log: Callable[[str], None] = _stderr) -> None:
+    """Register every case not yet recorded under the current preset configurations, appending records
+    to ``records_path`` as they finish (resumable: rerunning continues; ``max_minutes`` stops cleanly)."""
+    presets = list(options.presets)
     hashes = {p: config_hash(p) for p in presets}
     done = {(r["split"], r["case_id"], r["preset"]) for r in read_records(records_path)
             if r.get("config") == hashes.get(r.get("preset")) and not _stale(r)}
     jobs: list[tuple[str, Any, list[str]]] = []
-    for split, n in (("calibration", args.calibration_pairs), ("heldout", args.heldout_pairs)):
-        for case in synthetic_cases(split, n, args.negative_every):
+    for split, n in (("calibration", options.calibration_pairs), ("heldout", options.heldout_pairs)):
+        for case in synthetic_cases(split, n, options.negative_every):
             missing = [p for p in presets if (split, case.case_id, p) not in done]
             if missing:
                 jobs.append(("synthetic", case, missing))
-    if args.shared and Path(args.shared).exists():
-        from bufferx.datasets import get_dataset
+    if options.shared and Path(options.shared).exists():
+        from ..datasets import get_dataset
 
-        dataset = get_dataset("pairs", root=str(args.shared))
+        dataset = get_dataset("pairs", root=str(options.shared))
         for i in range(len(dataset)):
             pair = dataset[i]
             missing = [p for p in presets if ("shared", pair.case_id, p) not in done]
@@ -319,40 +379,39 @@ def collect(args, records_path: Path) -> None:
             missing = [p for p in presets if ("shared", f"{a.case_id}__against__{b.case_id}", p) not in done]
             if missing:
                 jobs.append(("shared_negative", (a, b), missing))
-    elif args.shared:
-        print(f"note: {args.shared} not found; no real-pair evaluation", file=sys.stderr)
-    print(f"{len(jobs)} cases to run ({len(done)} records done)", file=sys.stderr)
-    deadline = time.monotonic() + 60.0 * args.max_minutes if args.max_minutes else None
+    elif options.shared:
+        log(f"note: {options.shared} not found; no real-pair evaluation")
+    log(f"{len(jobs)} cases to run ({len(done)} records done)")
+    deadline = time.monotonic() + 60.0 * options.max_minutes if options.max_minutes else None
 
     def report(records: list[dict]) -> None:
         append_records(records_path, records)
         for r in records:
             ev = r.get("evidence") or {}
-            print(f"{r['split']} {r['case_id']} {r['preset']}: "
-                  + (f"ERROR {r['error']}" if "error" in r else
-                     f"{'right' if r['correct'] else 'wrong'} inliers {ev.get('num_inliers')} "
-                     f"overlap {ev.get('overlap', 0) or 0:.2f} agree {ev.get('scale_agreement')} {r['seconds']:.1f}s"),
-                  file=sys.stderr, flush=True)
+            log(f"{r['split']} {r['case_id']} {r['preset']}: "
+                + (f"ERROR {r['error']}" if "error" in r else
+                   f"{'right' if r['correct'] else 'wrong'} inliers {ev.get('num_inliers')} "
+                   f"overlap {ev.get('overlap', 0) or 0:.2f} agree {ev.get('scale_agreement')} {r['seconds']:.1f}s"))
 
-    if args.workers <= 1:
+    if options.workers <= 1:
         for kind, item, missing in jobs:
             if deadline is not None and time.monotonic() > deadline:
-                print("--max-minutes reached; stopping the collection (rerun to continue)", file=sys.stderr)
+                log("--max-minutes reached; stopping the collection (rerun to continue)")
                 return
             report(RUNNERS[kind](item, missing))
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    threads = max(1, (os.cpu_count() or 1) // args.workers)
+    threads = max(1, (os.cpu_count() or 1) // options.workers)
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(args.workers, mp_context=context, initializer=_worker_init, initargs=(threads,)) as pool:
+    with ProcessPoolExecutor(options.workers, mp_context=context, initializer=_worker_init, initargs=(threads,)) as pool:
         futures = [pool.submit(RUNNERS[kind], item, missing)
                    for kind, item, missing in jobs]
         for future in as_completed(futures):
             report(future.result())
             if deadline is not None and time.monotonic() > deadline:
-                print("--max-minutes reached; cancelling the rest (rerun to continue)", file=sys.stderr)
+                log("--max-minutes reached; cancelling the rest (rerun to continue)")
                 for f in futures:
                     f.cancel()
                 break
@@ -373,8 +432,8 @@ def usable(records: list[dict], split: str, hashes: dict[str, str] | None) -> li
 
 def feature_matrix(records: list[dict], features: tuple[str, ...], params: dict) -> np.ndarray:
     """Raw feature values (n, f); NaN where the evidence does not know one (imputed later)."""
-    from bufferx.confidence import FEATURES
-    from bufferx.evidence import Evidence
+    from ..confidence import FEATURES
+    from ..evidence import Evidence
 
     X = np.full((len(records), len(features)), np.nan)
     for i, r in enumerate(records):
@@ -469,16 +528,19 @@ def old_rule(records: list[dict]) -> np.ndarray:
     return np.array([bool(r["evidence"]["valid"]) and r["evidence"]["num_inliers"] >= 10 for r in records], dtype=bool)
 
 
-def fit_and_report(args, records_path: Path) -> dict:
-    from bufferx.confidence import ConfidenceModel
-    from bufferx.evidence import Evidence
+def fit_and_report(options: CalibrationOptions, records_path: Path,
+                   log: Callable[[str], None] = _stderr) -> tuple[dict, str]:
+    """Fit the model on the calibration records, evaluate it on every split; write ``OUT/report.md`` and
+    (unless ``no_write``) the model JSON at ``model_out``. -> (the model's dict, the Markdown report)."""
+    from ..confidence import ConfidenceModel
+    from ..evidence import Evidence
 
-    records = [r for r in read_records(records_path) if r.get("preset") in args.presets]
-    hashes = None if args.any_config else {p: config_hash(p) for p in args.presets}
+    records = [r for r in read_records(records_path) if r.get("preset") in options.presets]
+    hashes = None if options.any_config else {p: config_hash(p) for p in options.presets}
     calib = usable(records, "calibration", hashes)
     if len(calib) < 20 or len({r["correct"] for r in calib}) < 2:
-        raise SystemExit(f"only {len(calib)} usable calibration records (need >= 20 with both outcomes); collect more")
-    features = tuple(args.features)
+        raise BufferXError(f"only {len(calib)} usable calibration records (need >= 20 with both outcomes); collect more")
+    features = tuple(options.features)
     signs = [FEATURE_SIGNS[f] for f in features]
     y = np.array([r["correct"] for r in calib], dtype=bool)
     valid = np.array([bool(r["evidence"]["valid"]) for r in calib], dtype=bool)
@@ -497,7 +559,7 @@ def fit_and_report(args, records_path: Path) -> dict:
         for f in range(FOLDS):
             train, test = folds != f, folds == f
             if test.any() and len(set(y[train])) == 2:
-                m, sc, c, b = fit_logistic(X[train], y[train], signs, args.l2)
+                m, sc, c, b = fit_logistic(X[train], y[train], signs, options.l2)
                 p_cv[test] = predict(X[test], m, sc, c, b)
         return p_cv
 
@@ -506,8 +568,8 @@ def fit_and_report(args, records_path: Path) -> dict:
         return float(-np.mean(np.where(t, np.log(p), np.log(1 - p))))
 
     # the agreement's thresholds: given, or the pair with the best cross-validated log loss
-    rotations = [args.agreement_rotation_deg] if args.agreement_rotation_deg else list(AGREEMENT_ROTATION_GRID)
-    shifts = [args.agreement_shift_voxels] if args.agreement_shift_voxels else list(AGREEMENT_SHIFT_GRID)
+    rotations = [options.agreement_rotation_deg] if options.agreement_rotation_deg else list(AGREEMENT_ROTATION_GRID)
+    shifts = [options.agreement_shift_voxels] if options.agreement_shift_voxels else list(AGREEMENT_SHIFT_GRID)
     grid = []
     for rot in rotations:
         for shift in shifts:
@@ -516,27 +578,27 @@ def fit_and_report(args, records_path: Path) -> dict:
     grid.sort(key=lambda item: item[0])
     params = grid[0][1]
     if "agreement" in features and len(grid) > 1:
-        print("agreement thresholds by cross-validated log loss: " + ", ".join(
-            f"{g[1]['max_rotation_deg']:g} deg / {g[1]['max_shift_voxels']:g} vox: {g[0]:.4f}" for g in grid[:5]), file=sys.stderr)
+        log("agreement thresholds by cross-validated log loss: " + ", ".join(
+            f"{g[1]['max_rotation_deg']:g} deg / {g[1]['max_shift_voxels']:g} vox: {g[0]:.4f}" for g in grid[:5]))
 
     X, fill = design(params)
-    mean, scale, coef, intercept = fit_logistic(X, y, signs, args.l2)
+    mean, scale, coef, intercept = fit_logistic(X, y, signs, options.l2)
     p_in = predict(X, mean, scale, coef, intercept)
     p_cv = cross_validated(X)
     # the brief: precision >= target on the calibration set (in-sample); --cv-threshold also asks it of the
     # cross-validated probabilities (more conservative: the tail of a few hundred records is coarse)
-    threshold = choose_threshold([p_in, p_cv] if args.cv_threshold else [p_in], y, valid, args.precision)
+    threshold = choose_threshold([p_in, p_cv] if options.cv_threshold else [p_in], y, valid, options.precision)
 
     reference = {name: float(np.median(X[y, k])) for k, name in enumerate(features)} if y.any() else {}
     impute_values = {name: float(fill[k]) for k, name in enumerate(features)}
 
     model_meta: dict[str, Any] = {
-        "fitted_by": "benchmarks/calibrate_confidence.py",
+        "fitted_by": "bufferx calibrate (bufferx.training.calibration)",
         "created": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "presets": {p: sorted({r["config"] for r in calib if r["preset"] == p}) for p in args.presets},
-        "presets_now": {p: config_hash(p) for p in args.presets},
-        "target_precision": args.precision,
-        "l2": args.l2,
+        "presets": {p: sorted({r["config"] for r in calib if r["preset"] == p}) for p in options.presets},
+        "presets_now": {p: config_hash(p) for p in options.presets},
+        "target_precision": options.precision,
+        "l2": options.l2,
         "calibration": {"records": len(calib), "right": int(y.sum()), "cases": len(cases),
                         "negative_cases": len({r["case_id"] for r in calib if r.get("negative")}),
                         "log_loss": logloss(p_in, y), "log_loss_cv": logloss(p_cv, y),
@@ -560,7 +622,7 @@ def fit_and_report(args, records_path: Path) -> dict:
         if not rs:
             continue
         rows, entry = [], {}
-        for preset in [None, *args.presets]:
+        for preset in [None, *options.presets]:
             sub = [r for r in rs if preset is None or r["preset"] == preset]
             if not sub:
                 continue
@@ -621,7 +683,7 @@ def fit_and_report(args, records_path: Path) -> dict:
         trade.append(f"| {t:.3f}{' (shipped)' if t == round(threshold, 3) else ''} | " + " | ".join(cells) + " |")
     markdown.append("\n".join(trade))
 
-    seconds = sum(r.get("seconds", 0.0) + r.get("simulation_seconds", 0.0) / max(1, len(args.presets))
+    seconds = sum(r.get("seconds", 0.0) + r.get("simulation_seconds", 0.0) / max(1, len(options.presets))
                   for r in records if hashes is None or r.get("config") == hashes.get(r.get("preset")))
     coef_lines = ["| feature | sign | coefficient (standardised) | mean | scale | typical on right poses |",
                   "|---|---|---|---|---|---|"]
@@ -629,8 +691,8 @@ def fit_and_report(args, records_path: Path) -> dict:
         coef_lines.append(f"| {name} | {'+' if signs[k] > 0 else '-' if signs[k] < 0 else 'free'} | {coef[k]:+.3f} | "
                           f"{mean[k]:.4g} | {scale[k]:.4g} | {reference.get(name, float('nan')):.4g} |")
     coef_lines.append(f"| (intercept) | | {intercept:+.3f} | | | |")
-    header = (f"Threshold **{threshold:.3f}** (lowest with precision >= {100 * args.precision:.0f} % on the calibration "
-              f"split, {'in-sample and 5-fold cross-validated' if args.cv_threshold else 'in-sample'}); "
+    header = (f"Threshold **{threshold:.3f}** (lowest with precision >= {100 * options.precision:.0f} % on the calibration "
+              f"split, {'in-sample and 5-fold cross-validated' if options.cv_threshold else 'in-sample'}); "
               f"log loss {model_meta['calibration']['log_loss']:.3f} "
               f"(cross-validated {model_meta['calibration']['log_loss_cv']:.3f}); about {seconds / 60:.0f} min of "
               "registration and simulation in all.")
@@ -638,57 +700,29 @@ def fit_and_report(args, records_path: Path) -> dict:
     model_meta["report"] = report
     model_meta["collection_seconds"] = seconds
     model = ConfidenceModel(features, mean, scale, coef, intercept, threshold, impute_values, reference, params, model_meta)
-    if not args.no_write:
-        from bufferx.io import atomic_write
+    if not options.no_write:
+        from ..io import atomic_write
 
-        atomic_write(args.model_out, json.dumps(model.to_dict(), indent=2, allow_nan=False) + "\n")
-        print(f"wrote {args.model_out}", file=sys.stderr)
+        atomic_write(options.model_out, json.dumps(model.to_dict(), indent=2, allow_nan=False) + "\n")
+        log(f"wrote {options.model_out}")
     (records_path.parent / "report.md").write_text(text + "\n")
-    print(text)
-    return model.to_dict()
+    return model.to_dict(), text
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="records.jsonl and report.md go here (runs/ is gitignored)")
-    parser.add_argument("--calibration-pairs", type=int, default=204)
-    parser.add_argument("--heldout-pairs", type=int, default=84)
-    parser.add_argument("--negative-every", type=int, default=4, help="every k-th block of six cases has no overlap (4: 25 %%)")
-    parser.add_argument("--presets", type=lambda s: [p for p in s.split(",") if p], default=["default", "lite"])
-    parser.add_argument("--shared", default=str(DEFAULT_SHARED), help="real pairs CSV for evaluation ('' = none)")
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--max-minutes", type=float, default=None)
-    parser.add_argument("--fresh", action="store_true", help="set the old records aside and start over")
-    parser.add_argument("--fit-only", action="store_true", help="no new registrations")
-    parser.add_argument("--no-fit", action="store_true", help="collect only")
-    parser.add_argument("--no-write", action="store_true", help="do not write the model JSON")
-    parser.add_argument("--any-config", action="store_true",
-                        help="fit on records of any preset configuration (with --fit-only: before a stale rerun)")
-    parser.add_argument("--model-out", type=Path, default=DEFAULT_MODEL)
-    parser.add_argument("--precision", type=float, default=0.99)
-    parser.add_argument("--cv-threshold", action="store_true",
-                        help="the threshold must also give the precision with cross-validated probabilities")
-    parser.add_argument("--l2", type=float, default=L2)
-    parser.add_argument("--features", type=lambda s: [f for f in s.split(",") if f], default=list(DEFAULT_FEATURES))
-    parser.add_argument("--agreement-rotation-deg", type=float, default=None, help="default: chosen from a grid by CV")
-    parser.add_argument("--agreement-shift-voxels", type=float, default=None, help="default: chosen from a grid by CV")
-    args = parser.parse_args(argv)
-
-    unknown = [f for f in args.features if f not in FEATURE_SIGNS]
-    if unknown:
-        parser.error(f"unknown features {unknown}; choose from {sorted(FEATURE_SIGNS)}")
-    records_path = args.out / "records.jsonl"
-    if args.fresh and records_path.exists():
+def calibrate(options: CalibrationOptions = CalibrationOptions(), log: Callable[[str], None] = _stderr) -> Calibration:
+    """Collect the records (resuming), then fit, write and report: the whole of ``bufferx calibrate``."""
+    records_path = Path(options.out) / "records.jsonl"
+    if options.fresh and records_path.exists():
         aside = records_path.with_name(f"records.{time.strftime('%Y%m%d-%H%M%S')}.jsonl")
         records_path.rename(aside)
-        print(f"old records set aside as {aside}", file=sys.stderr)
+        log(f"old records set aside as {aside}")
     start = time.perf_counter()
-    if not args.fit_only:
-        collect(args, records_path)
-    print(f"collection: {time.perf_counter() - start:.0f} s this run", file=sys.stderr)
-    if not args.no_fit:
-        fit_and_report(args, records_path)
-
-
-if __name__ == "__main__":
-    main()
+    if not options.fit_only:
+        collect(options, records_path, log)
+    run = Calibration(records_path, collection_seconds=time.perf_counter() - start)
+    log(f"collection: {run.collection_seconds:.0f} s this run")
+    if not options.no_fit:
+        run.model, run.report = fit_and_report(options, records_path, log)
+        if not options.no_write:
+            run.written.append(Path(options.model_out))
+    return run
