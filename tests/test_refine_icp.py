@@ -117,6 +117,24 @@ def test_pipeline_hook_refines_after_the_global_pose():
     assert np.array(payload["refinement"]["T_target_source_global"]).shape == (4, 4)
 
 
+def test_the_result_records_the_icp_quality_it_was_given(box_pair):
+    """IcpOutput and Refinement share IcpQuality's six fields; Refinement.of copies them, JSON keeps its keys."""
+    from dataclasses import fields
+
+    from bufferx.refinement import IcpOutput, refine_icp
+    from bufferx.result import IcpQuality, Refinement
+
+    quality = [f.name for f in fields(IcpQuality)]
+    assert quality == ["fitness", "inlier_rmse", "fitness_before", "inlier_rmse_before", "max_correspondence_distance",
+                       "accepted"]
+    assert issubclass(IcpOutput, IcpQuality) and issubclass(Refinement, IcpQuality)
+    source, target, T_gt = box_pair
+    out = refine_icp(source, target, T_gt, 0.05, RefineConfig(method="icp"))
+    ref = Refinement.of(out, method="icp", variant="generalized", T_target_source_global=T_gt)
+    assert all(getattr(ref, name) == getattr(out, name) for name in quality)
+    assert list(ref.to_dict()) == ["method", "variant", *quality, "T_target_source_global"]
+
+
 def test_missing_open3d_is_a_clear_error(monkeypatch):
     import sys
 

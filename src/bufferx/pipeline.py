@@ -418,17 +418,8 @@ class BufferX:
         with run.stage("refine"):
             out = refine_icp(boot.source_down, boot.target_down, T_work, boot.voxel_size, refine_cfg)
         run.warnings += out.warnings
-        refinement = Refinement(
-            method=refine_cfg.method,
-            variant=refine_cfg.icp_variant,
-            fitness=out.fitness,
-            inlier_rmse=out.inlier_rmse,
-            fitness_before=out.fitness_before,
-            inlier_rmse_before=out.inlier_rmse_before,
-            max_correspondence_distance=out.max_correspondence_distance,
-            accepted=out.accepted,
-            T_target_source_global=_to_input(prepared, boot, T_work),  # the pose before refinement
-        )
+        refinement = Refinement.of(out, method=refine_cfg.method, variant=refine_cfg.icp_variant,
+                                   T_target_source_global=_to_input(prepared, boot, T_work))  # the pose before
         return out.T_target_source, refinement
 
 

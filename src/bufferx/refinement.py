@@ -16,24 +16,19 @@ import numpy as np
 
 from .config import RefineConfig
 from .errors import PointCloudError, require
+from .result import IcpQuality
 
 __all__ = ["IcpOutput", "refine_icp", "stage_schedule"]
 
 
 @dataclass(frozen=True)
-class IcpOutput:
-    """T_target_source (4, 4) to use (the refined pose, or the initial one when rejected) and the evidence.
-
-    fitness / inlier_rmse: at the returned pose, with the last stage's distance; *_before: at the initial pose.
+class IcpOutput(IcpQuality):
+    """T_target_source (4, 4) to use (the refined pose, or the initial one when rejected), the fit's
+    ``IcpQuality`` (fitness / inlier_rmse at the returned pose, with the last stage's distance; *_before: at
+    the initial pose; accepted) and the warnings. ``result.Refinement.of(output, ...)`` records it.
     """
 
     T_target_source: np.ndarray
-    fitness: float
-    inlier_rmse: float
-    fitness_before: float
-    inlier_rmse_before: float
-    max_correspondence_distance: float
-    accepted: bool
     warnings: tuple[str, ...]
 
 

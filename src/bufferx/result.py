@@ -1,33 +1,49 @@
 """The frozen result of one registration."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
 
 @dataclass(frozen=True)
-class Refinement:
-    """What the dense refinement after the global pose did (``config.refine``, e.g. ICP).
+class IcpQuality:
+    """How well a dense refinement (ICP) fits, shared by ``refinement.IcpOutput`` and ``Refinement``.
 
     ``fitness``: share of the source's downsampled points with a target point within
     ``max_correspondence_distance`` (the last stage's) at the returned pose; ``inlier_rmse``: RMS
-    distance of those pairs. The ``_before`` values are the same measures at the global pose.
+    distance of those pairs. The ``_before`` values are the same measures at the initial (global) pose.
     ``accepted``: False when the refined pose lost too much fitness (``refine.min_fitness_ratio``)
-    and the global pose was kept.
-    ``T_target_source_global`` (4, 4): the pose before refinement.
+    and the initial pose was kept.
     """
 
-    method: str
-    variant: str
     fitness: float
     inlier_rmse: float
     fitness_before: float
     inlier_rmse_before: float
     max_correspondence_distance: float
     accepted: bool
+
+
+@dataclass(frozen=True)
+class Refinement(IcpQuality):
+    """What the dense refinement after the global pose did (``config.refine``, e.g. ICP): the ICP's
+    ``IcpQuality`` (fitness, inlier_rmse, their ``_before`` values, max_correspondence_distance,
+    accepted), the ``method`` and ``variant`` that ran, and ``T_target_source_global`` (4, 4): the pose
+    before refinement.
+    """
+
+    method: str
+    variant: str
     T_target_source_global: np.ndarray
+
+    @classmethod
+    def of(cls, icp: IcpQuality, method: str, variant: str, T_target_source_global: np.ndarray) -> "Refinement":
+        """The record of one refinement: the quality fields of ``icp`` (a ``refinement.IcpOutput``) with the
+        method, the variant and the pose before refinement."""
+        quality = {f.name: getattr(icp, f.name) for f in fields(IcpQuality)}
+        return cls(**quality, method=method, variant=variant, T_target_source_global=T_target_source_global)
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -321,9 +321,6 @@ def _refine_winner(submap_points, tile_points, T_map_submap, voxel, cfg: BufferX
     out = refine_icp(source, target, T_local, voxel, cfg.refine)
     R_out = out.T_target_source[:3, :3]
     T_refined = make_transform(R_out, out.T_target_source[:3, 3] + center)
-    refinement = Refinement(method=cfg.refine.method, variant=cfg.refine.icp_variant, fitness=out.fitness,
-                            inlier_rmse=out.inlier_rmse, fitness_before=out.fitness_before,
-                            inlier_rmse_before=out.inlier_rmse_before,
-                            max_correspondence_distance=out.max_correspondence_distance, accepted=out.accepted,
-                            T_target_source_global=np.asarray(T_map_submap, dtype=np.float64))
+    refinement = Refinement.of(out, method=cfg.refine.method, variant=cfg.refine.icp_variant,
+                               T_target_source_global=np.asarray(T_map_submap, dtype=np.float64))
     return T_refined, refinement, list(out.warnings)
