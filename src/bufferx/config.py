@@ -425,7 +425,7 @@ def _coerce(hint: Any, value: Any, where: str):
 PRESETS: dict[str, BufferXConfig] = {
     "default": BufferXConfig(),
     # BUFFER-X-Lite (docs/ALGORITHM.md section 8): one scale first, KISS solver, early exit on tau_N solver inliers.
-    # Chosen by figures (benchmarks/lite_design.py, BENCHMARKS.md "Lite design", 17 shared + 18
+    # Chosen by figures (benchmarks/investigations/lite_design.py, BENCHMARKS.md "Lite design", 17 shared + 18
     # simulated pairs): the global scale first (reference code) registers 23/35 alone, the middle
     # (paper) 18/35; tau_N = 20 then gives 26/35 at 1,500 keypoints. 750 keypoints are 2x faster per
     # scale but register 24/35, and exit early less often (3DMatch 4 -> 0: 16 inliers, not 75).

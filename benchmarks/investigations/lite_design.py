@@ -1,6 +1,6 @@
 """Choose BUFFER-X-Lite's first scale, early-exit threshold tau_N and keypoint count by figures.
 
-    python benchmarks/lite_design.py --csv ../shared/data/pairs.csv --csv runs/synth_test/pairs.csv \\
+    python benchmarks/investigations/lite_design.py --csv ../shared/data/pairs.csv --csv runs/synth_test/pairs.csv \\
         --keypoints 1500,750,400 --first middle,global --out runs/lite_design.jsonl
 
 For every pair, keypoint count and first scale, runs the lite preset with early exit disabled

@@ -1,6 +1,6 @@
 """How far each LiDAR-like pair's up directions can be trusted: ground flatness against up error.
 
-    python benchmarks/ground_flatness.py ../shared/data/pairs.csv runs/synth_test/pairs.csv runs/synth_new/pairs.csv
+    python benchmarks/investigations/ground_flatness.py ../shared/data/pairs.csv runs/synth_test/pairs.csv runs/synth_new/pairs.csv
 
 For every LiDAR-like pair (object, RGB-D and CAD cases skipped): each cloud's tilt (``estimate_up``
 from its own z), its ``ground_flatness`` (l3 / l2 of its lowest 20 % of downsampled points) and the

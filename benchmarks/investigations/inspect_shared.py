@@ -1,6 +1,6 @@
 """Print the bootstrap estimates (``bufferx inspect``) for every pair of a pairs.csv as Markdown.
 
-    python benchmarks/inspect_shared.py ../shared/data/pairs.csv > docs/INSPECT.md
+    python benchmarks/investigations/inspect_shared.py ../shared/data/pairs.csv > docs/INSPECT.md
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from bufferx.tools.inspection import inspect_pair
 def main(csv_path: str) -> None:
     root = Path(csv_path).resolve().parent
     print("# `bufferx inspect` on the shared pairs\n")
-    print("Default configuration, seed 0; produced by `python benchmarks/inspect_shared.py ../shared/data/pairs.csv`.")
+    print("Default configuration, seed 0; produced by `python benchmarks/investigations/inspect_shared.py ../shared/data/pairs.csv`.")
     print("Sphericity = l3/l1 of a 10 % sample; |v3.z| = alignment of the smallest principal axis with z;")
     print("radii are in metres (global / middle / local); points are raw / after voxel downsampling.\n")
     print("| case | domain | points src / tgt | downsampled src / tgt | sphericity src / tgt | abs(v3.z) src / tgt | voxel (m) | radii g / m / l (m) | mode |")

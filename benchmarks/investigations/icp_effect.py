@@ -1,7 +1,7 @@
 """Before/after table of ICP refinement from one ``bufferx-icp`` benchmark run (Markdown, for the docs).
 
     bufferx benchmark pairs ../shared/data/pairs.csv --methods bufferx-icp --workers 1 --out runs/shared-icp
-    python benchmarks/icp_effect.py runs/shared-icp [--pairs ../shared/data/pairs.csv]
+    python benchmarks/investigations/icp_effect.py runs/shared-icp [--pairs ../shared/data/pairs.csv]
 
 The global pose (before) is the one the pipeline kept in ``extra.refinement.T_target_source_global``;
 with the same seed it is the pose the plain ``bufferx`` method returns. Success uses each pair's
@@ -19,7 +19,7 @@ import numpy as np
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("run", type=Path, help="benchmark results folder holding details.jsonl")
-    parser.add_argument("--pairs", type=Path, default=Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "pairs.csv")
+    parser.add_argument("--pairs", type=Path, default=Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "pairs.csv")
     parser.add_argument("--method", default="bufferx-icp")
     args = parser.parse_args()
 

@@ -1,7 +1,7 @@
 """ONNX Runtime against the torch path for Mini-SpinNet and CompactSpinNet (issue 14, item 4).
 
     pip install onnxruntime onnx onnxscript
-    python benchmarks/runtimes.py [--repeats 7] [--threads 1] [--compact-weights PATH]
+    python benchmarks/investigations/runtimes.py [--repeats 7] [--threads 1] [--compact-weights PATH]
 
 Both networks' frozen inference copies (nn/inference.py, nn/compact.py: BatchNorm folded, float32)
 are exported from ``from_point_features`` ((B, 420, 16) point-layer features -> descriptor (B, 32),

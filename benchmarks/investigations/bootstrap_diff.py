@@ -1,6 +1,6 @@
 """Which pairs a bootstrap switch reaches: the mode and the levelling of every pair, before and after.
 
-    python benchmarks/bootstrap_diff.py --before bootstrap.level_above_tilt_deg=null \\
+    python benchmarks/investigations/bootstrap_diff.py --before bootstrap.level_above_tilt_deg=null \\
         runs/moved/seed0/pairs.csv runs/synth_test/pairs.csv
 
 Runs the input stage and the bootstrap alone (no features, no solve) with the default preset, and with the
@@ -11,6 +11,8 @@ where the mode or the levelling differ: the pairs a same-run registration A/B mu
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -19,7 +21,8 @@ from bufferx.config import get_preset
 from bufferx.datasets import get_dataset, load_cloud
 from bufferx.inputs import prepare_pair
 
-from ablation import parse_variant  # this folder is on sys.path when run as a script
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/, for ablation.py
+from ablation import parse_variant  # noqa: E402
 
 
 def summary(boot: bootstrap.BootstrapEstimate) -> tuple:

@@ -1,6 +1,6 @@
 """Can any geometric criterion pick the true pose of a scanned pair? An oracle that does not use bufferx.
 
-    python benchmarks/object_identifiability.py --csv runs/synth_test/pairs.csv --case _object [--starts 200]
+    python benchmarks/investigations/object_identifiability.py --csv runs/synth_test/pairs.csv --case _object [--starts 200]
 
 For each pair (clouds with their scanner at the frame origin: ``bufferx synth`` sets, whose sources are
 re-oriented about their own origin; not ``move_pairs.py`` copies, which translate the source):

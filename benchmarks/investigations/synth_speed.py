@@ -1,6 +1,6 @@
 """Speed of the simulator: ray-casting throughput per sensor and seconds per pair by kind.
 
-    PYTHONPATH=src python benchmarks/synth_speed.py --pairs 10
+    PYTHONPATH=src python benchmarks/investigations/synth_speed.py --pairs 10
 
 Prints rays/s per sensor (one scan = directions + cast + float64 refinement + noise),
 then for each pair kind: seconds per pair, point counts, overlap spread and attempts.

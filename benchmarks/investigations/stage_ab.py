@@ -1,6 +1,6 @@
 """A/B timings of the speed steps of issue 5 on real patches: each new stage against the one it replaced.
 
-    python benchmarks/stage_ab.py [--case rgbd_3dm_redkitchen_4_to_0] [--repeats 5] [--old-patches FILE]
+    python benchmarks/investigations/stage_ab.py [--case rgbd_3dm_redkitchen_4_to_0] [--repeats 5] [--old-patches FILE]
 
 Alternates old and new in one process (medians of repeats; ratios are what to compare on a noisy
 machine). ``--old-patches``: a copy of the previous patches.py (``git show <rev>:src/bufferx/patches.py``)
@@ -40,7 +40,7 @@ def ab(name: str, variants: dict, repeats: int) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--csv", default=str(Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "pairs.csv"))
+    parser.add_argument("--csv", default=str(Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "pairs.csv"))
     parser.add_argument("--case", default="rgbd_3dm_redkitchen_4_to_0")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--keypoints", type=int, default=1500)
