@@ -116,6 +116,19 @@ def _no_triples() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
 
 
+def resolve_threshold_rule(rule: str, source_has_viewpoint: bool) -> str:
+    """``consensus.threshold_rule`` with "auto" resolved: "scanner" for a source with an estimated view point
+    (bootstrap.estimate_viewpoint), else "voxel"."""
+    if rule != "auto":
+        return rule
+    return "scanner" if source_has_viewpoint else "voxel"
+
+
+def uses_triples(rule: str, mode: str) -> bool:
+    """``consensus.triple_hypotheses`` for a pair in ``mode``: "all" always, "lrf" in LRF mode only."""
+    return rule == "all" or (rule == "lrf" and mode == "lrf")
+
+
 def inlier_thresholds(
     p: np.ndarray,
     rule: str,

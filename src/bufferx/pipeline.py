@@ -13,10 +13,8 @@ back to the input frames and units for the result; lengths the result reports go
 from __future__ import annotations
 
 import dataclasses
-import time
-from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -33,45 +31,11 @@ from .inputs import PreparedPair, prepare_pair
 from .nn.encoders import Models, PatchEncoder, YawEstimator, load_models, thread_probe
 from .nn.yaw import yaw_radians
 from .result import Refinement, RegistrationResult, ScaleTrace
+from .run_log import Progress, RunLog
 from .solvers import make_solver, solver_threshold
 from .solvers.refit import kabsch_refit
 from .threads import ThreadPolicy
 from .verification import PoseCheck, check_pose
-
-Progress = Callable[[str], None]
-
-
-class _Run:
-    """One registration's bookkeeping: stage timings (seconds per stage), warnings, the progress hook."""
-
-    def __init__(self, progress: Progress | None) -> None:
-        self.start = time.perf_counter()
-        self.seconds: dict[str, float] = {}
-        self.warnings: list[str] = []
-        self.progress = progress
-
-    @contextmanager
-    def timed(self, stage: str) -> Iterator[None]:
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
-
-    def announce(self, stage: str) -> None:
-        if self.progress is not None:
-            self.progress(stage)
-
-    @contextmanager
-    def stage(self, name: str) -> Iterator[None]:
-        """A stage the progress hook hears about, timed under its own name."""
-        self.announce(name)
-        with self.timed(name):
-            yield
-
-    def elapsed(self) -> float:
-        return time.perf_counter() - self.start
-
 
 @dataclass(frozen=True)
 class _Solution:
@@ -166,9 +130,9 @@ class BufferX:
         """
         self._models()
         with self._thread_policy().applied():
-            return self._register(source, target, seed, _Run(progress))
+            return self._register(source, target, seed, RunLog(progress))
 
-    def _register(self, source: Any, target: Any, seed: int, run: _Run) -> RegistrationResult:
+    def _register(self, source: Any, target: Any, seed: int, run: RunLog) -> RegistrationResult:
         cfg = self.config
         rng = np.random.default_rng(seed)  # input and bootstrap; features and solver draw from their own streams
         with run.stage("input"):  # 0. finite rows, caps, a common offset for far-from-origin frames
@@ -196,7 +160,7 @@ class BufferX:
         return dataclasses.replace(result, timings={**run.seconds, "total": run.elapsed()},
                                    warnings=tuple(dict.fromkeys(run.warnings)))
 
-    def _register_from(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: _Run
+    def _register_from(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog
                        ) -> RegistrationResult:
         """Steps 2-9 on one bootstrap estimate -> the result (timings and warnings: so far).
 
@@ -214,7 +178,7 @@ class BufferX:
         return dataclasses.replace(result, trace=screened.trace + result.trace)
 
     def _attempt(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, clouds: list[CloudFeatures],
-                 seed: int, run: _Run, order: list[str], screening: bool = False) -> RegistrationResult:
+                 seed: int, run: RunLog, order: list[str], screening: bool = False) -> RegistrationResult:
         """Steps 2-9 with ``models`` over the scales of ``order``; ``screening``: the cascade's compact first look
         (its patches are kept for the configured networks, its trace step says it was the screening)."""
         cfg = self.config
@@ -260,7 +224,7 @@ class BufferX:
         )
 
     # ---- steps --------------------------------------------------------------
-    def _cloud_features(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: _Run
+    def _cloud_features(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog
                         ) -> list[CloudFeatures]:
         """The source's and the target's ``CloudFeatures`` for one bootstrap estimate."""
         cfg = self.config
@@ -274,7 +238,7 @@ class BufferX:
         return clouds
 
     def _solve_scales(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models,
-                      clouds: list[CloudFeatures], seed: int, run: _Run, order: list[str], screening: bool
+                      clouds: list[CloudFeatures], seed: int, run: RunLog, order: list[str], screening: bool
                       ) -> tuple[_Solution, PoseCheck, tuple[ScaleTrace, ...]]:
         """Scale by scale (``order``): matches and hypotheses, pooled; solved after the last scale, and after
         the first one alone with the early exit (a failed exit goes on to the other scales).
@@ -308,7 +272,7 @@ class BufferX:
                  for step, n in zip(trace, solution.scale_consensus)]
         return solution, check, tuple(trace)
 
-    def _match_scale(self, scale: str, radius: float, clouds: list[CloudFeatures], models: Models, run: _Run,
+    def _match_scale(self, scale: str, radius: float, clouds: list[CloudFeatures], models: Models, run: RunLog,
                      keep_patches: bool) -> tuple[ScaleMatches, ScaleTrace]:
         """Both clouds' features at one scale -> mutual matches (L) -> per-match yaw -> one hypothesis each."""
         run.announce(f"features {scale}")
@@ -327,7 +291,7 @@ class BufferX:
         return ScaleMatches(source.keypoints[i], target.keypoints[j], R, t), step
 
     def _solve(self, scales: list[ScaleMatches], boot: BootstrapEstimate, source_view: np.ndarray, seed: int,
-               run: _Run) -> _Solution:
+               run: RunLog) -> _Solution:
         """Consensus over the pooled hypotheses, the solver on the winner's inliers, the evidence of the pose.
 
         source_view (3,): where the source's sensor stood (the "range" threshold grows with the distance from it).
@@ -342,11 +306,12 @@ class BufferX:
             return _Solution(np.eye(4), cfg.solver.name, nothing, "no mutual matches between the clouds", None,
                              unknown)
         with run.stage("consensus"):
-            eps = consensus.inlier_thresholds(
-                pooled.p, self._threshold_rule(boot), voxel_size=voxel, range_lambda=cfg.consensus.range_lambda,
-                voxel_factor=cfg.consensus.voxel_factor, origin=source_view)
+            rule = consensus.resolve_threshold_rule(cfg.consensus.threshold_rule, boot.viewpoint.get("source") is not None)
+            eps = consensus.inlier_thresholds(pooled.p, rule, voxel_size=voxel, range_lambda=cfg.consensus.range_lambda,
+                                              voxel_factor=cfg.consensus.voxel_factor, origin=source_view)
             R, t, triples = pooled.R, pooled.t, None
-            if self._uses_triples(boot):  # after the per-match ones, as consensus_margin and distinct_rival read them
+            # triples after the per-match ones, as consensus_margin and distinct_rival read them
+            if consensus.uses_triples(cfg.consensus.triple_hypotheses, boot.mode):
                 R3, t3, triples = consensus.triple_hypotheses(
                     pooled.p, pooled.q, eps, stream_rng(seed, "triples", len(scales)), cfg.consensus.triple_seeds,
                     cfg.consensus.triple_draws, yaw_only=boot.mode == "gravity")
@@ -371,19 +336,7 @@ class BufferX:
                             mode=boot.mode)
         return _Solution(T, solver.name, evidence, reason, T_rival, agreement.consensus)
 
-    def _uses_triples(self, boot: BootstrapEstimate) -> bool:
-        """consensus.triple_hypotheses for this pair's mode."""
-        rule = self.config.consensus.triple_hypotheses
-        return rule == "all" or (rule == "lrf" and boot.mode == "lrf")
-
-    def _threshold_rule(self, boot: BootstrapEstimate) -> str:
-        """consensus.threshold_rule, with "auto" resolved: "scanner" for a source with an estimated viewpoint."""
-        rule = self.config.consensus.threshold_rule
-        if rule != "auto":
-            return rule
-        return "scanner" if boot.viewpoint.get("source") is not None else "voxel"
-
-    def _exits_early(self, solution: _Solution, boot: BootstrapEstimate, run: _Run) -> tuple[bool, PoseCheck | None]:
+    def _exits_early(self, solution: _Solution, boot: BootstrapEstimate, run: RunLog) -> tuple[bool, PoseCheck | None]:
         """Is the first scale's pose good enough to stop (config.early_exit.rule)?
 
         -> (stop, the pose check the "confidence" rule took, reused when it stops; None for "inliers").
@@ -398,13 +351,13 @@ class BufferX:
         success, _, _ = judge(solution.evidence.with_check(check), solution.failure_reason)
         return success, check
 
-    def _check_pose(self, solution: _Solution, boot: BootstrapEstimate, run: _Run) -> PoseCheck:
+    def _check_pose(self, solution: _Solution, boot: BootstrapEstimate, run: RunLog) -> PoseCheck:
         """The local verification of the pose and the overlaps the confidence reads (config.verify)."""
         with run.stage("verify"):
             return check_pose(boot.source_down, boot.target_down, solution.T_target_source, solution.T_rival,
                               boot.voxel_size, self.config.verify)
 
-    def _refine(self, T_work: np.ndarray, boot: BootstrapEstimate, prepared: PreparedPair, run: _Run
+    def _refine(self, T_work: np.ndarray, boot: BootstrapEstimate, prepared: PreparedPair, run: RunLog
                 ) -> tuple[np.ndarray, Refinement | None]:
         """Dense refinement after the global pose (``config.refine``) on the downsampled clouds.
 

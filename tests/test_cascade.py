@@ -1,0 +1,76 @@
+"""The default preset's cascade (early_exit.cascade): the compact network screens the first scale, its pose is
+kept when the calibrated flag accepts it, and otherwise the configured networks give the pose they give
+without the screening."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import bufferx.pipeline as pipeline_module
+from bufferx import BufferXConfig
+from bufferx.bench.metrics import is_success, registration_errors
+from bufferx.datasets import PairsCsv, load_cloud
+from bufferx.pipeline import BufferX
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+CASE = "rgbd_3dm_redkitchen_4_to_0"
+
+
+@pytest.fixture(scope="module")
+def pair():
+    if not (DATA / "pairs.csv").exists():
+        pytest.skip("shared data not found")
+    dataset = PairsCsv(DATA / "pairs.csv")
+    found = next(dataset[i] for i in range(len(dataset)) if dataset[i].case_id == CASE)
+    return found, load_cloud(found.source), load_cloud(found.target)
+
+
+@pytest.mark.slow
+def test_an_accepted_screen_is_the_result_and_says_so(pair):
+    case, source, target = pair
+    result = BufferX(BufferXConfig()).register(source, target, seed=0)
+    (step,) = result.trace
+    assert step.cascade is True and step.exited is True and step.scale == "global"
+    assert result.scales_used == ("global",) and result.success
+    assert is_success(*registration_errors(result.T_target_source, case.T_target_source_gt), case.thresholds)
+    assert result.to_dict()["trace"][0]["cascade"] is True
+
+
+@pytest.mark.slow
+def test_a_rejected_screen_leaves_the_full_networks_pose_bit_for_bit(pair, monkeypatch):
+    case, source, target = pair
+    without = BufferX(BufferXConfig().replace(early_exit={"cascade": False})).register(source, target, seed=0)
+    judged = []
+    real_judge = pipeline_module.judge
+
+    def reject_the_screen(evidence, reason):
+        judged.append(evidence)
+        if len(judged) == 1:  # the screening's judgement comes first
+            return False, 0.1, "rejected by the test"
+        return real_judge(evidence, reason)
+
+    monkeypatch.setattr(pipeline_module, "judge", reject_the_screen)
+    result = BufferX(BufferXConfig()).register(source, target, seed=0)
+    np.testing.assert_array_equal(result.T_target_source, without.T_target_source)
+    assert result.confidence == without.confidence and result.scales_used == without.scales_used
+    screen, *rest = result.trace
+    assert screen.cascade is True and screen.exited is False
+    assert [s.cascade for s in rest] == [False] * len(without.trace)
+    assert [s.num_matches for s in rest] == [s.num_matches for s in without.trace]
+
+
+def test_the_cascade_stays_off_for_lite_injected_networks_and_when_switched_off():
+    from bufferx.config import get_preset
+
+    assert BufferXConfig().early_exit.cascade is True
+    assert BufferX(get_preset("lite"))._screen_models() is None  # lite runs the compact network already
+    assert BufferX(BufferXConfig().replace(early_exit={"cascade": False}))._screen_models() is None
+    assert BufferX(BufferXConfig().replace(early_exit={"enabled": False}))._screen_models() is None
+
+    class Encoder:
+        def encode(self, batch):  # pragma: no cover - never called here
+            raise AssertionError
+
+    assert BufferX(BufferXConfig(), encoder=Encoder())._screen_models() is None
