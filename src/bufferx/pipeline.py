@@ -91,6 +91,7 @@ class BufferX:
     def load(self) -> "BufferX":
         """Load the networks now (otherwise the first ``register`` does); returns self."""
         self._models()
+        self._screen_models()
         return self
 
     def _models(self) -> Models:

@@ -200,6 +200,14 @@ class BufferXAllScalesMethod(BufferXMethod):
     config_changes = {"early_exit": {"enabled": False}}
 
 
+@register_method("bufferx-no-cascade")
+class BufferXNoCascadeMethod(BufferXMethod):
+    """The default preset without the compact network's screening (``early_exit.cascade = False``): the
+    same-run baseline of the cascade's timing."""
+
+    config_changes = {"early_exit": {"cascade": False}}
+
+
 @register_method("bufferx-icp")
 class BufferXIcpMethod(BufferXMethod):
     """The default preset followed by ICP refinement (``refine.method = "icp"``, needs open3d)."""
