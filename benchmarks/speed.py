@@ -73,13 +73,19 @@ def main() -> None:
         cells = " | ".join(f"{med[n]:.2f} ({ok[n]})" for n in names)
         print(f"| {pair.case_id} | {cells} | {ratio_lite:.2f} | {ratio_default:.2f} |")
     if len(pairs) > 1 and {"bufferx", "fpfh-ransac"} <= set(names):
-        # issue 14's bar for the default: its median time over the pairs against FPFH + RANSAC's
+        # the default against FPFH + RANSAC: its median time over the pairs against FPFH + RANSAC's
         per_method = {n: statistics.median(statistics.median(seconds[(p.case_id, n)]) for p in pairs) for n in names}
         ratios = [statistics.median(seconds[(p.case_id, "bufferx")]) / statistics.median(seconds[(p.case_id, "fpfh-ransac")])
                   for p in pairs]
         print("\nmedian over the pairs: " + ", ".join(f"{n} {v:.2f} s" for n, v in per_method.items()))
         print(f"default / fpfh-ransac: ratio of the medians {per_method['bufferx'] / per_method['fpfh-ransac']:.2f}, "
               f"median of the per-pair ratios {statistics.median(ratios):.2f}")
+        if "bufferx-no-cascade" in names:
+            print(f"default / bufferx-no-cascade (the compact screening off): ratio of the medians "
+                  f"{per_method['bufferx'] / per_method['bufferx-no-cascade']:.2f}")
+        for n in names:  # the worst pair against the median one
+            per_pair = [statistics.median(seconds[(p.case_id, n)]) for p in pairs]
+            print(f"{n}: slowest pair {max(per_pair):.2f} s = {max(per_pair) / statistics.median(per_pair):.2f}x the median")
         if "bufferx-all-scales" in names:
             print(f"default / bufferx-all-scales (the early exit off): ratio of the medians "
                   f"{per_method['bufferx'] / per_method['bufferx-all-scales']:.2f}")
