@@ -3,7 +3,7 @@
     python benchmarks/descriptor_by_kind.py --weights shipped --weights runs/train_ft/weights.pt [--pairs-per-kind 4]
 
 Per kind, ``--pairs-per-kind`` simulated pairs from a seed no training run used (``--seed``, default 9; the
-shipped weights used seed 0, the fine-tune of issue 13 seed 1), cut into positive patch pairs exactly as
+shipped weights used seed 0, the further training of BENCHMARKS.md "Tried and not kept" seed 1), cut into positive patch pairs exactly as
 training cuts them (``training.data.extract_samples``). For each weights file and kind, the mean over the pairs
 of the in-batch top-1 match (a source patch's nearest target descriptor among the pair's positives is its own
 partner: the trainer's ``match_acc``, over a batch of that pair's up-to-96 samples) and of the equivariance

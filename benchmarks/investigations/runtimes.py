@@ -1,4 +1,4 @@
-"""ONNX Runtime against the torch path for Mini-SpinNet and CompactSpinNet (issue 14, item 4).
+"""ONNX Runtime against the torch path for Mini-SpinNet and CompactSpinNet.
 
     pip install onnxruntime onnx onnxscript
     python benchmarks/investigations/runtimes.py [--repeats 7] [--threads 1] [--compact-weights PATH]

@@ -1,4 +1,4 @@
-"""A/B timings of the speed steps of issue 5 on real patches: each new stage against the one it replaced.
+"""A/B timings of the speed steps (compiled kernels, inference copies, bf16) on real patches: each new stage against the one it replaced.
 
     python benchmarks/investigations/stage_ab.py [--case rgbd_3dm_redkitchen_4_to_0] [--repeats 5] [--old-patches FILE]
 
