@@ -5,6 +5,10 @@ Estimated values never go back into the config: they are reported in the result.
 Items that differ from the reference implementation ("[ours]" in docs/ALGORITHM.md; the list is its section 16)
 are switches here, with the reference behaviour as one of the choices, so the
 benchmark can compare them. Two presets: ``default`` and ``lite``.
+
+Each field's comment says what it means, in which unit (metres in the working frame, docs/ALGORITHM.md
+section 0; "_voxels" fields in multiples of the voxel size v; degrees; shares in [0, 1]), which values it
+takes, and why it has its value, citing where the figures behind it are (docs/ALGORITHM.md or BENCHMARKS.md).
 """
 from __future__ import annotations
 
@@ -21,147 +25,228 @@ SCALE_NAMES = ("global", "middle", "local")
 
 @dataclass(frozen=True)
 class InputConfig:
-    min_points: int = 30  # refuse clouds with fewer finite points than this
-    subtract_offset: bool = True  # [ours] subtract the target centroid first (far-from-origin precision)
-    max_points: int = 2_000_000  # random cap before anything else; a warning says when it applied
-    # the clouds' unit: "m", "cm", "mm" scale them to metres internally (the estimation rules assume metres) and
-    # return the pose in these units; None: as given, with a warning when they do not look like metres (median
-    # point spacing >= 0.4 units, inputs.check_units); "auto": the unit that check finds likely (a note says which).
-    # The pipeline then works in metres: lengths pinned elsewhere in the config are metres
+    """Input hygiene (docs/ALGORITHM.md section 0)."""
+
+    # refuse a cloud with fewer finite points than this; >= 1
+    min_points: int = 30
+    # [ours] subtract the target's centroid from both clouds first and add it back into the pose; True / False.
+    # Why: clouds in far-from-origin frames (UTM, ECEF) keep their float precision (docs/ALGORITHM.md section 0)
+    subtract_offset: bool = True
+    # each cloud is capped at this many points by a uniform random subset, as the first step (a warning says
+    # so); >= 1. Why: bounds memory on huge inputs (BENCHMARKS.md "Memory")
+    max_points: int = 2_000_000
+    # the clouds' unit: "m", "cm", "mm" scale them to metres internally and return the pose in these units;
+    # None: as given, with a warning when they do not look like metres (inputs.check_units); "auto": the unit
+    # that check finds likely (a note says which). The pipeline then works in metres: lengths pinned elsewhere
+    # in the config are metres. Why: every estimation rule is written for metres (docs/ALGORITHM.md section 0)
     units: Literal["m", "cm", "mm", "auto"] | None = None
 
 
 @dataclass(frozen=True)
 class BootstrapConfig:
-    voxel_size: float | None = None  # None: from sphericity (docs/ALGORITHM.md section 1.1)
-    sample_ratio: float = 0.10  # share of the reference cloud used for the PCA
+    """Geometric bootstrapping: voxel size, radii, mode, levelling, view points, overlap region
+    (docs/ALGORITHM.md sections 1 and 3.3-3.5). A value pinned here is used as given."""
+
+    # voxel size v, metres; None: from the reference cloud's sphericity (v = c sqrt(extent along v3)); > 0 pins it.
+    # Why: no per-dataset setting (docs/ALGORITHM.md section 1.1)
+    voxel_size: float | None = None
+    # share of the reference cloud's points in the seeded random sample whose PCA gives v3 and the sphericity;
+    # (0, 1]. Why: the reference's figure (docs/ALGORITHM.md section 1.1)
+    sample_ratio: float = 0.10
+    # a cloud is disc-like (LiDAR) when its sphericity l3 / l1 is under this, else spheric (RGB-D, objects);
+    # (0, 1). Why: separates the shared LiDAR scans from the RGB-D and object clouds (docs/ALGORITHM.md section 3.3)
     sphericity_threshold: float = 0.05
-    voxel_coef_disc: float = 0.010  # v = coef * sqrt(extent along v3)
+    # c in v = c sqrt(s) for a disc-like cloud, s its extent along v3 in metres (c in m^1/2); > 0.
+    # Why: the reference code's figures, not the paper's swapped ones (docs/ALGORITHM.md section 1.1)
+    voxel_coef_disc: float = 0.010
+    # the same c for a spheric cloud; > 0. Why: as voxel_coef_disc (docs/ALGORITHM.md section 1.1)
     voxel_coef_spheric: float = 0.015
+    # smallest estimated v, metres; > 0 (docs/ALGORITHM.md section 1.1)
     voxel_floor: float = 0.001
-    # [ours] v <= this share of the cloud's bounding-box diagonal (applied last): the sqrt formula is not
-    # scale-free, and below ~1 cm extent it (or the floor) gives a voxel as large as the cloud itself;
-    # 0.03 binds on none of the shared clouds (at most 0.75 of the cap) nor 480 simulated ones (at most 0.84)
+    # [ours] cap: v <= this share of the reference cloud's bounding-box diagonal, applied last; (0, 1].
+    # Why: the sqrt rule is not scale-free (a cloud under ~1 cm gets a voxel its own size); the cap binds on none
+    # of the measured clouds (docs/ALGORITHM.md section 1.1)
     voxel_max_diagonal_fraction: float = 0.03
-    radii: tuple[float, float, float] | None = None  # None: from density, one per scale (global, middle, local)
+    # patch radii, metres, one per scale (global, middle, local); None: from density; three values > 0 pin them
+    # (docs/ALGORITHM.md section 1.2)
+    radii: tuple[float, float, float] | None = None
+    # percent of the density reference's points a patch ball holds on average, per scale (global, middle,
+    # local); each in (0, 100]. Why: the paper's and the reference's; larger shares gained nothing
+    # (docs/ALGORITHM.md section 1.2; BENCHMARKS.md "Tried and not kept")
     scale_shares_percent: tuple[float, float, float] = (5.0, 2.0, 0.5)
+    # farthest-point-sampled query points of the radius estimate; >= 1. Why: fewer move the radii by several
+    # percent (BENCHMARKS.md "Tried and not kept")
     radius_queries: int = 2000
-    radius_sample_points: int | None = 20_000  # radii from a random subsample this large (None: all points)
-    # reference: absolute 5.0 in cloud units; [ours] "voxel": cap = radius_cap_voxels * v
+    # the radius estimate counts pairs against a uniform random subsample of this many points; None: all points;
+    # >= 1. Why: shares are fractions, so the radii agree in expectation at a fraction of the cost
+    # (docs/ALGORITHM.md section 1.2)
+    radius_sample_points: int | None = 20_000
+    # cap on every patch radius: "absolute" (reference): radius_cap metres; [ours] "voxel": radius_cap_voxels * v;
+    # "none": no cap. Why: the voxel cap equals the reference's at the common 2.5 cm voxel and scales with the
+    # cloud (docs/ALGORITHM.md section 1.2)
     radius_cap_rule: Literal["absolute", "voxel", "none"] = "voxel"
+    # the "absolute" cap, metres; > 0. Why: the reference's figure (docs/ALGORITHM.md section 1.2)
     radius_cap: float = 5.0
+    # the "voxel" cap, multiples of v; > 0. Why: see radius_cap_rule (docs/ALGORITHM.md section 1.2)
     radius_cap_voxels: float = 200.0
-    # None: automatic per pair ([ours]); True/False pins gravity-aligned (mode B) / LRF (mode A)
+    # the mode: None: chosen per pair from both clouds ([ours]); True pins gravity-aligned (mode B, yaw-only
+    # hypotheses), False the PCA local frames (mode A). Why: the reference picks by dataset name, and bufferx
+    # has none (docs/ALGORITHM.md section 3.3)
     gravity_aligned: bool | None = None
-    # [ours] "both": gravity only if both clouds are disc-like and level; "reference_cloud": look at the larger cloud only
+    # [ours] the mode test: "both": mode B only if both clouds are disc-like and level; "reference_cloud": look
+    # at the larger cloud only. Why: a tilted side LiDAR beside a level one must not get mode B
+    # (docs/ALGORITHM.md section 3.3)
     gravity_rule: Literal["both", "reference_cloud"] = "both"
+    # a cloud is level when |v3 . e_z| > this (a cosine: 0.98 is about 11.5 deg); (0, 1].
+    # Why: passes the shared level LiDAR scans, not the tilted ones (docs/ALGORITHM.md section 3.3)
     gravity_min_abs_cos: float = 0.98
-    # [ours] the up-direction guard: never gravity when the clouds' up directions (bootstrap.estimate_up)
-    # are more than this many degrees apart over all yaws (None: no guard, the reference). Measured
-    # (BENCHMARKS.md "Tilted sensors"): at most 0.64 deg on the shared level LiDAR pairs, 2.6-4.8 deg
-    # with a level KITTI source tilted 5 deg; 2.5 leaves 4x the level maximum and stays at half the 5 deg
-    # success bound, so gravity mode's least rotation error cannot alone make a pair fail
+    # [ours] the up-direction guard: never mode B when the clouds' up directions (bootstrap.estimate_up) are
+    # more than this many degrees apart over all yaws; None: no guard (the reference); degrees >= 0.
+    # Why: well above the level pairs' disagreement and half the LiDAR success bound, so mode B's least rotation
+    # error cannot alone make a pair fail (docs/ALGORITHM.md section 3.4; BENCHMARKS.md "Tilted sensors")
     gravity_max_up_disagreement_deg: float | None = 2.5
-    up_lowest_share: float = 0.2  # share of the lowest points whose plane gives a cloud's up direction
-    # [ours] where estimate_up starts: "ground_normals" = the most common surface normal within
-    # level_max_tilt_deg of the cloud's +z (bootstrap.ground_normal_direction), else v3; "v3" = the
-    # smallest principal axis (before). A near-field scanner's v3 can lie 37 deg off up (shared Hesai QT)
+    # share of a cloud's lowest points (along its current up) whose plane gives its up direction; (0, 1].
+    # Why: the most consistent up estimator measured (docs/ALGORITHM.md section 3.4; BENCHMARKS.md "Tilted sensors")
+    up_lowest_share: float = 0.2
+    # [ours] where estimate_up starts: "ground_normals": the most common surface normal within level_max_tilt_deg
+    # of the cloud's +z (bootstrap.ground_normal_direction), else v3; "v3": the smallest principal axis.
+    # Why: a near-field scanner's v3 can lie far off up, its ground normal does not (docs/ALGORITHM.md section 3.4;
+    # BENCHMARKS.md "Ground-normal levelling")
     up_start: Literal["ground_normals", "v3"] = "ground_normals"
-    # [ours] tilted scanners (docs/ALGORITHM.md section 3.5): "level" = when both clouds are disc-like but mode B is refused
-    # only for their tilt (a cloud not level, or the up-direction guard), rotate each cloud so its own up
-    # direction (estimate_up) is +z, about the sensor origin, and solve the levelled pair in gravity mode
-    # (the pose is composed back; a note says so). Only for tilts up to level_max_tilt_deg: beyond that the
-    # cloud is no tilted scanner (a wall, a handheld scan pointing down) and LRF mode stays.
-    # "lrf": such pairs go to LRF mode (the behaviour before).
+    # [ours] tilted scanners: "level": when mode B is refused only for the clouds' tilt (a cloud not level, or the
+    # up-direction guard), or passes with a cloud tilted more than level_above_tilt_deg, rotate each cloud about
+    # the sensor origin so its own up (estimate_up) is +z and solve the levelled pair in mode B (the pose is
+    # composed back; a note says so); clouds tilted more than level_max_tilt_deg stay in mode A. "lrf": such
+    # pairs go to mode A. Why: a tilted scanner's ground still gives its up (docs/ALGORITHM.md section 3.5;
+    # BENCHMARKS.md "Levelling tilted scanners")
     tilt_rule: Literal["level", "lrf"] = "level"
+    # largest tilt of a cloud (degrees between its up and its own +z) for levelling, and the cone in which
+    # up_start looks for the ground normal; (0, 90]. Why: beyond it a cloud is no tilted scanner (a wall, a
+    # handheld scan pointing down) (docs/ALGORITHM.md section 3.5)
     level_max_tilt_deg: float = 60.0
-    level_max_ground_flatness: float = 0.005  # bootstrap.ground_flatness of each cloud's lowest points
-    # [ours] how many of the two clouds must be disc-like for levelling: 1 lets a near-field or wide-field
-    # scanner (not disc-like: it sees walls, its own vehicle) be levelled by its flat ground beside a ground
-    # vehicle's LiDAR; 2 = both (before). Either way each cloud needs its flat ground
+    # a cloud is levelled only when its lowest points are flat: bootstrap.ground_flatness (l3 / l2 of their
+    # covariance) <= this; >= 0. Why: a LiDAR's ground lies under it, lowest points that are no ground (whose
+    # normal is far off up) above it (docs/ALGORITHM.md section 3.5; BENCHMARKS.md "Levelling tilted scanners")
+    level_max_ground_flatness: float = 0.005
+    # [ours] how many of the two clouds must be disc-like for levelling; 0, 1 or 2 (each cloud needs its flat
+    # ground either way). Why: a near-field or wide-field scanner is not disc-like (it sees walls, its own vehicle)
+    # yet has a flat ground beside a ground vehicle's LiDAR (docs/ALGORITHM.md section 3.5; BENCHMARKS.md
+    # "Ground-normal levelling")
     level_min_disc_like: int = 1
-    # [ours] a pair that passes the gravity test is levelled too when a cloud is tilted more than this (deg):
-    # the guard compares tilts from z, so two clouds tilted 8 and 9 deg different ways pass it, and yaw-only
-    # leaves their ~15 deg relative tilt (simulated handheld pair: 25 deg off). None: only pairs refused
-    # mode B are levelled (before). 2.5 = the guard's own bound: a level pair is solved exactly as before
+    # [ours] a pair that passes the mode B test is levelled too when a cloud is tilted more than this many
+    # degrees; None: only pairs refused mode B are levelled; degrees >= 0. Why: the guard compares tilts from z,
+    # so two clouds tilted alike in different directions pass it and yaw-only leaves their relative tilt; at the
+    # guard's own bound a level pair is solved exactly as without the rule (docs/ALGORITHM.md section 3.5)
     level_above_tilt_deg: float | None = 2.5
-    # [ours] overlap-aware sampling (bootstrap.overlap_region; "whole" = the reference: keypoints and radii
-    # from the whole clouds). "co_located": when one cloud reaches overlap_min_reach_ratio times farther from
-    # its viewpoint than the other (a near-field sensor beside a long-range one, a scan in a corridor against
-    # one in a hall), the far cloud's keypoints and the radius estimate come from its points within
-    # overlap_margin x the near reach of its viewpoint; a pair so treated whose pose is not judged a success
-    # is solved again on the whole clouds. Viewpoint: where the raw points are densest (estimate_viewpoint).
-    # where each cloud's sensor stood, which orients the local frames (z toward it, docs/ALGORITHM.md sections 1.3 and 3.2) and centres
-    # the "range" consensus threshold: "origin" (reference): the frame origin; [ours] "estimated": a scan's
-    # estimated viewpoint (estimate_viewpoint; the origin for a cloud without one), which moves with the
-    # cloud, so a scan given in any pose gets the frames it has in its sensor's frame
-    # Measured (BENCHMARKS.md "Overlap region and view points"): with consensus "auto", shared pairs moved by a
-    # random motion 14 -> 16 / 18, simulated 13 -> 15 / 18, no wrong pose claimed
+    # where each cloud's sensor stood, which orients the local frames (z toward it) and centres the range-scaled
+    # consensus threshold: "origin" (reference): the sensor origin, the input frames' origin; [ours] "estimated":
+    # a scan's view point (bootstrap.estimate_viewpoint: where its raw points are densest; viewpoint_fallback for
+    # a cloud without one), which moves with the cloud. Why: a scan given in any pose gets the frames it has in
+    # its sensor's frame (docs/ALGORITHM.md section 1.3; BENCHMARKS.md "Overlap region and view points")
     viewpoint: Literal["origin", "estimated"] = "estimated"
-    # [ours] with viewpoint "estimated": what a cloud without a view point (fused RGB-D, CAD, merged object scans) turns its
-    # LRFs toward: "origin" (the frame origin, as the reference; it moves with the cloud only if the frame
-    # does) or "centroid" (the cloud's own downsampled centroid, which moves with the cloud). Measured
-    # (BENCHMARKS.md "Rotation robustness: LRF sign"): the 10 LRF-mode shared pairs under 5 SO(3) motions,
-    # 47 -> 50 / 50 right; the bunny 180 -> 270 flip, missed at every motion before, is gone
+    # [ours] with viewpoint "estimated": what a cloud without a view point (fused RGB-D, CAD, merged object scans)
+    # turns its local frames toward: "centroid": its own downsampled centroid, which moves with the cloud;
+    # "origin": the sensor origin (the reference's; it moves with the cloud only if the input frame does).
+    # Why: such clouds given in any pose keep their frames (docs/ALGORITHM.md section 1.3; BENCHMARKS.md
+    # "Rotation robustness: LRF sign of clouds without a view point")
     viewpoint_fallback: Literal["origin", "centroid"] = "centroid"
+    # [ours] overlap-aware sampling (bootstrap.overlap_region): "co_located": when one cloud reaches
+    # overlap_min_reach_ratio times farther from its view point than the other (a near-field sensor beside a
+    # long-range one, a corridor scan against a hall scan), the far cloud's keypoints and the radius estimate come
+    # from its points within overlap_margin x the near reach of its view point; a pair so treated whose pose is not
+    # judged a success is solved again on the whole clouds. "whole" (reference): keypoints and radii from the
+    # whole clouds. Why: farthest point sampling otherwise spreads the far cloud's keypoints where the near one has
+    # nothing (docs/ALGORITHM.md sections 1.4, 1.6; BENCHMARKS.md "Overlap region and view points")
     overlap_region: Literal["co_located", "whole"] = "co_located"
+    # the reach ratio (far / near; reach = the 99th percentile of a downsampled cloud's distances from its view
+    # point) from which the region applies; > 1. Why: it fires on the heterogeneous pairs only
+    # (docs/ALGORITHM.md section 1.4)
     overlap_min_reach_ratio: float = 2.0
+    # the region's radius, a multiple of the near cloud's reach; > 0. Why: if the sensors stood together nothing
+    # beyond the near reach can overlap; the margin leaves room (docs/ALGORITHM.md section 1.4)
     overlap_margin: float = 1.25
 
 
 @dataclass(frozen=True)
 class KeypointConfig:
+    # M, farthest-point-sampling keypoints per downsampled cloud; >= 1. Why: fewer lose pairs and exit early less
+    # often (docs/ALGORITHM.md section 2; BENCHMARKS.md "Lite design: first scale, tau_N, keypoints")
     num_keypoints: int = 1500
-    per_scale: bool = False  # reference: the same keypoints for all scales; paper: one FPS per scale
+    # False (reference code): the same keypoints for all scales; True (paper): one FPS per scale
+    # (docs/ALGORITHM.md section 2)
+    per_scale: bool = False
 
 
 @dataclass(frozen=True)
 class PatchConfig:
-    points_per_patch: int = 512  # 511 random neighbours + the keypoint in the last slot
+    # P, points per patch: P - 1 random neighbours strictly within the radius + the keypoint in the last slot
+    # (padding: the keypoint); >= 2 (docs/ALGORITHM.md section 3.1)
+    points_per_patch: int = 512
 
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    weights: str | None = None  # None: the weights shipped in the package
-    device: str = "auto"  # "auto" uses CUDA when present
-    batch_size: int = 128  # smaller batches are faster on CPU (measured: 2.4 s vs 4.2 s at 512 for 1,500 patches)
-    # "costnet" (reference): the learned yaw head; "correlation" [ours]: argmax of the circular
-    # cross-correlation of the equivariant maps. Measured (docs/TRAINING.md, BENCHMARKS.md): correlation
-    # is closer on simulated validation patches (63 % vs 33 % within one bin) but CostNet registers one
-    # more real pair (16/17 vs 15/17), so the default stays with the reference.
+    # Mini-SpinNet + CostNet checkpoint file, or a reference run's folder; None: the weights shipped in the package,
+    # trained on simulated scans only (docs/ALGORITHM.md section 9)
+    weights: str | None = None
+    # "auto" (CUDA when present, else CPU), "cpu", "cuda", "cuda:N"
+    device: str = "auto"
+    # patches per network call; >= 1. Why: smaller batches are faster on CPU (docs/ALGORITHM.md section 4.2)
+    batch_size: int = 128
+    # the yaw of each match: "costnet" (reference): the learned yaw head; [ours] "correlation": argmax of the
+    # circular cross-correlation of the equivariant maps. Why: correlation is closer on simulated patches but
+    # CostNet registers one more real pair, so the default stays with the reference (docs/ALGORITHM.md
+    # section 5.2; docs/TRAINING.md)
     yaw_method: Literal["costnet", "correlation"] = "costnet"
-    # "linear": the reference expectation sum p_w w; "circular" [ours]: circular mean (no 19/0 wrap error)
+    # how CostNet's scores give a yaw: "linear" (reference): the expectation sum p_w w; [ours] "circular": the
+    # circular mean. Why: the linear one puts scores split between bins 19 and 0 at the opposite yaw
+    # (docs/ALGORITHM.md section 5.2)
     yaw_expectation: Literal["linear", "circular"] = "circular"
-    num_threads: int | None = None  # None: 1 or all cores, whichever a short probe finds faster (threads.py)
-    # "auto": bfloat16 where the device runs it natively (CPUs with AVX512-BF16/AMX, recent GPUs), else
-    # float32. Measured (BENCHMARKS.md): same successes on the shared pairs, Mini-SpinNet ~3x faster here.
+    # threads of the network and the kernels; None: 1 or all cores, whichever a short probe finds faster
+    # (threads.py, checked again every few seconds); >= 1 pins it. Why: threads that wait for each other stall
+    # when another process shares the cores (BENCHMARKS.md "Threads")
+    num_threads: int | None = None
+    # network arithmetic: "auto": bfloat16 where the device runs it natively (CPUs with AVX512-BF16 / AMX,
+    # recent GPUs), else float32; "float32"; "bfloat16". Why: the same successes with a faster Mini-SpinNet;
+    # "float32" makes poses identical across CPUs (docs/ALGORITHM.md sections 4.2, 15)
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
-    # "spinnet" (reference): Mini-SpinNet from ``weights``; "compact" [ours]: CompactSpinNet (nn/compact.py,
-    # 1/8.8 of the multiply-adds, distilled from Mini-SpinNet) from ``compact_weights``; pair it with
-    # yaw_method="correlation". Measured (BENCHMARKS.md "Compact descriptor network", lite, correlation yaw):
-    # 17/18 shared and 15/18 simulated vs 18/18 and 14/18, fewer right poses flagged, descriptor stage
-    # ~3.5x faster. One seed, one pair either way, so the default preset stays with the reference network;
-    # the lite preset uses the compact one (PRESETS below).
+    # the descriptor network: "spinnet" (reference): Mini-SpinNet from ``weights``; [ours] "compact":
+    # CompactSpinNet (nn/compact.py, distilled from Mini-SpinNet) from ``compact_weights``, to be paired with
+    # yaw_method="correlation". Why: the compact one is several times faster but loses a pair the reference
+    # network registers, so only the lite preset uses it (PRESETS below; docs/ALGORITHM.md section 4.3;
+    # BENCHMARKS.md "Compact descriptor network")
     architecture: Literal["spinnet", "compact"] = "spinnet"
-    compact_weights: str | None = None  # None: the compact weights shipped in the package (weights/compact.pt)
+    # CompactSpinNet checkpoint file; None: the compact weights shipped in the package (weights/compact.pt)
+    compact_weights: str | None = None
 
 
 @dataclass(frozen=True)
 class ConsensusConfig:
-    # "range" (reference): eps_m = |p_m| * pi / W * range_lambda; "voxel" [ours]: eps = voxel_factor * v;
-    # "auto" [ours]: max of the two, the range measured from the source's estimated viewpoint, when the source
-    # has one (a scanner's cloud, bootstrap.estimate_viewpoint), else "voxel"
+    # per-match inlier threshold eps_m: "range" (reference): eps_m = |p_m - o| * pi / W * range_lambda, o the
+    # source's view point (bootstrap.viewpoint); [ours] "voxel": eps = voxel_factor * v; [ours] "auto": the
+    # larger of the two, the range measured from the source's estimated view point, when the source has one (a
+    # scanner's cloud, bootstrap.estimate_viewpoint), else "voxel". Why: a true match's position error grows
+    # with range on scans and stays a few voxels elsewhere (docs/ALGORITHM.md section 6.1; BENCHMARKS.md
+    # "Overlap region and view points")
     threshold_rule: Literal["range", "voxel", "auto"] = "auto"
+    # lambda of "range" (the share of a half-bin yaw error's displacement at the match's range); > 0.
+    # Why: the reference's indoor value (docs/ALGORITHM.md section 6.1)
     range_lambda: float = 1.0 / 3.0
+    # the "voxel" threshold, multiples of v; > 0 (docs/ALGORITHM.md section 6.1)
     voxel_factor: float = 5.0
-    chunk_size: int = 256  # hypotheses per block of the N x N check
-    # [ours] hypotheses from triples of mutually compatible matches besides the per-match ones
-    # (consensus.triple_hypotheses; BENCHMARKS.md "Triple hypotheses"): "lrf" in LRF mode, where a per-match
-    # hypothesis needs a whole local frame and its yaw; "all" also in gravity mode (yaw-only fits: measured
-    # worse, a loose range-scaled threshold lets 3-point yaws a few degrees off win); "off": the reference.
-    # triple_seeds matches seed them, triple_draws triples tried per seed
+    # hypotheses per block of the hypotheses x matches inlier check; >= 1; bounds memory, changes no result
+    # (docs/ALGORITHM.md sections 6.4, 17)
+    chunk_size: int = 256
+    # [ours] hypotheses also from triples of mutually compatible matches (consensus.triple_hypotheses), besides
+    # the per-match ones: "lrf": in LRF mode (mode A), where a per-match hypothesis needs a whole local frame and
+    # its yaw; "all": in gravity mode too (yaw-only fits); "off": the reference. Why: three right matches fix a
+    # pose from their positions alone where small smooth patches give wrong frames; "all" was measured worse
+    # (docs/ALGORITHM.md section 6.3; BENCHMARKS.md "Triple hypotheses")
     triple_hypotheses: Literal["lrf", "all", "off"] = "lrf"
+    # seed matches of the triples, drawn without replacement; >= 1. Why: on the plateau of the counts measured
+    # (docs/ALGORITHM.md section 6.3; BENCHMARKS.md "Triple hypotheses")
     triple_seeds: int = 512
+    # pairs of compatible matches tried per seed; >= 1 (docs/ALGORITHM.md section 6.3)
     triple_draws: int = 16
 
     def __post_init__(self) -> None:
@@ -172,21 +257,36 @@ class ConsensusConfig:
 
 @dataclass(frozen=True)
 class SolverConfig:
+    # the solver on the winning hypothesis's inliers: "ransac" (default preset) or "kiss" (KISS-Matcher, lite
+    # preset) (docs/ALGORITHM.md section 7)
     name: Literal["ransac", "kiss"] = "ransac"
+    # most RANSAC samples; >= 1. Why: the reference's figure (docs/ALGORITHM.md section 7.1)
     ransac_iterations: int = 50_000
+    # RANSAC stops once this confidence of an all-inlier sample is reached; (0, 1). Why: the reference's figure
+    # (docs/ALGORITHM.md section 7.1)
     ransac_confidence: float = 0.999
-    ransac_distance: float | None = None  # None: ransac_distance_voxels * v ([ours]; reference 0.10 / 0.30 m)
+    # RANSAC inlier distance, metres; None: ransac_distance_voxels * v ([ours]; the reference pins metres by
+    # domain); > 0 pins it (docs/ALGORITHM.md section 7.1)
+    ransac_distance: float | None = None
+    # the RANSAC distance, multiples of v; > 0. Why: the reference's indoor distance at the usual indoor voxel,
+    # scaling with the cloud (docs/ALGORITHM.md section 7.1)
     ransac_distance_voxels: float = 4.0
+    # a sample's edge lengths must agree within this ratio both ways; [0, 1]. Why: the reference's figure
+    # (docs/ALGORITHM.md section 7.1)
     ransac_edge_ratio: float = 0.9
-    kiss_noise_bound_voxels: float = 1.5  # beta = 1.5 v
+    # KISS-Matcher's noise bound beta, multiples of v; > 0 (docs/ALGORITHM.md section 7.2)
+    kiss_noise_bound_voxels: float = 1.5
     # [ours] "consensus": when KISS finds no valid solution at beta, it prunes and solves again at 2 beta,
-    # 4 beta, ... up to the median consensus threshold of its matches (LiDAR: ~50 v at range; RGB-D and
-    # objects: 5 v), and reports the inliers within beta under that pose; "none": the reference (a failure
-    # stands, the consensus winner's pose is returned unflagged). Measured (BENCHMARKS.md "KISS widening")
+    # 4 beta, ... while the bound stays at most the median consensus threshold of its matches, and reports the
+    # inliers within beta under that pose; "none": the reference (a failure stands: the consensus winner's pose
+    # is returned, never a success). Why: LiDAR keypoints at range rarely lie within beta of their partners even
+    # under the right pose (docs/ALGORITHM.md section 7.2; BENCHMARKS.md "KISS widening")
     kiss_widen: Literal["consensus", "none"] = "consensus"
-    # [ours] least-squares re-fit of the solver pose on the matches within its threshold (Kabsch,
-    # iterated); "refit" so it is not confused with config.refine (dense ICP) or the verification
+    # [ours] least-squares re-fit of the solver pose on the pooled matches (Cauchy-weighted Kabsch, iterated):
+    # "kabsch" or "none" (off). Named "refit" so it is not confused with config.refine (dense ICP) or the
+    # verification (docs/ALGORITHM.md section 7.4)
     refit: Literal["none", "kabsch"] = "none"
+    # at most this many re-fit iterations; >= 0 (docs/ALGORITHM.md section 7.4)
     refit_iterations: int = 20
 
 
@@ -195,22 +295,28 @@ class RefineConfig:
     """Dense refinement of the global pose on the two downsampled clouds (Open3D ICP, ``bufferx[open3d]``).
 
     Not to be confused with ``solver.refit`` ("kabsch"), which polishes the pose on the sparse
-    keypoint matches inside the solver. Distances are multiples of the voxel size v.
+    keypoint matches inside the solver. Distances are multiples of the voxel size v (docs/ALGORITHM.md section 14).
     """
 
+    # "none" (off) or "icp"
     method: Literal["none", "icp"] = "none"
-    # "generalized" (GICP): measured on the 17 shared pairs and simulated pairs (docs/API.md), it never
-    # diverged; point-to-plane diverged on simulated spinning-LiDAR scans (normals across sparse rings)
+    # "generalized" (GICP), "point_to_plane" or "point_to_point". Why: GICP never diverged on the shared and
+    # simulated pairs, point-to-plane did on simulated spinning-LiDAR scans (docs/ALGORITHM.md section 14)
     icp_variant: Literal["generalized", "point_to_plane", "point_to_point"] = "generalized"
-    # coarse-to-fine stages: (cloud voxel, max correspondence distance) as multiples of v; the first
-    # distance must cover the global pose's error (a few v: the solver's inlier threshold is 4 v)
+    # coarse-to-fine stages: (cloud voxel, max correspondence distance), multiples of v; non-empty, all > 0.
+    # Why: the first distance must cover the global pose's error (docs/ALGORITHM.md section 14)
     stages_voxels: tuple[tuple[float, float], ...] = ((2.0, 4.0), (1.0, 1.5))
-    # None: the last stage's distance from stages_voxels; a value (cloud units) scales all stage distances to it
+    # None: the stage distances of stages_voxels; a value (metres, > 0) rescales all stage distances so that the
+    # last equals it
     max_correspondence_distance: float | None = None
-    max_iterations: int = 30  # per stage
-    normal_radius_voxels: float = 3.0  # point_to_plane: target normals from neighbours within this radius (<= 30)
-    # keep the ICP pose only if its fitness is at least this share of the global pose's (a divergence guard:
-    # good refinements measured 0.93-3.0x, diverged point-to-plane runs 0.02-0.09x); 0 keeps every ICP pose
+    # ICP iterations per stage at most; >= 1
+    max_iterations: int = 30
+    # point_to_plane: target normals from at most 30 neighbours within this radius, multiples of the stage's
+    # cloud voxel; > 0
+    normal_radius_voxels: float = 3.0
+    # keep the ICP pose only if its fitness is at least this share of the initial pose's (a divergence guard);
+    # >= 0 (0 keeps every ICP pose). Why: good refinements and diverged runs lie far on either side of it
+    # (docs/ALGORITHM.md section 14)
     min_fitness_ratio: float = 0.8
 
     def __post_init__(self) -> None:
@@ -226,35 +332,39 @@ class RefineConfig:
 
 @dataclass(frozen=True)
 class EarlyExitConfig:
-    """Stop after the first scale when its pose is good enough (docs/ALGORITHM.md section 8, BUFFER-X-Lite), else run the rest.
+    """Stop after the first scale when its pose is good enough, else run the rest (docs/ALGORITHM.md section 8).
 
-    The reference runs every scale in the full pipeline (``enabled=False``) and exits in Lite on
-    ``rule="inliers"`` after the middle scale. [ours] The default preset exits too, after the global scale,
-    when the calibrated success flag says that scale's pose is right (``rule="confidence"``). Measured
-    (BENCHMARKS.md "Default early exit", seed 0): on 90 moved shared, tilted and simulated pairs the same
-    pairs right as with every scale, no wrong pose flagged; over the 18 shared pairs a median 4.3 s
-    against 10.5 s (AMD EPYC, AVX2, 2 cores). Pairs whose first scale is not flagged run all three
-    scales as before, with the same result.
+    The reference runs every scale in the full pipeline (``enabled=False``) and exits only in BUFFER-X-Lite,
+    on ``rule="inliers"``. [ours] The default preset exits too, after the global scale, when the calibrated
+    success flag says that scale's pose is right (``rule="confidence"``): the same pairs right as with every
+    scale, in less than half the time (BENCHMARKS.md "Default early exit"). A pair whose first scale is not
+    accepted runs every scale, with the same result as with the exit off.
     """
 
+    # True / False (False: every scale, the reference's full pipeline)
     enabled: bool = True
-    first_scale: Literal["global", "middle", "local"] = "global"  # not in config.scales: the first of those
-    # "inliers" (reference): stop when the first scale's solver inliers >= min_inliers (tau_N);
-    # "confidence" [ours]: stop when the calibrated success flag (confidence.py) says the first
-    # scale's pose is right (KISS's inlier count is near zero on sparse LiDAR keypoints even then);
-    # "support" [ours]: stop when the solver's inliers reach min_inliers or the winning hypothesis's
-    # consensus inliers reach min_consensus. KISS counts a match only when each residual component is
-    # under 1.5 v: LiDAR keypoints at range are rarely that close to their partner, so right first scales
-    # counted 0-14 (KITTI 10 -> 0: 3 solver, 333 consensus inliers) and lite ran all three scales. The
-    # consensus threshold is >= 5 v, over 3x looser per axis, so its bar is 5 x lite's tau_N. Measured
-    # (lite, first scale alone, 45 moved shared + simulated pairs, BENCHMARKS.md "Lite early exit"):
-    # wrong first-scale poses with under 20 solver inliers had at most 63 consensus inliers; right ones 9-652.
+    # the scale tried first: "global" (reference code), "middle" (paper) or "local"; when config.scales leaves it
+    # out, the first of config.scales. Why: the global scale alone registers more pairs than the middle
+    # (docs/ALGORITHM.md section 8; BENCHMARKS.md "Lite design: first scale, tau_N, keypoints")
+    first_scale: Literal["global", "middle", "local"] = "global"
+    # when to stop: "inliers" (reference): the first scale's solver inliers >= min_inliers (tau_N); [ours]
+    # "confidence": the calibrated success flag (confidence.py) says the first scale's pose is right; [ours]
+    # "support": the solver's inliers reach min_inliers or the winning hypothesis's consensus inliers reach
+    # min_consensus. Why: KISS counts a match only when each residual component is under beta, which LiDAR
+    # keypoints at range rarely are even under the right pose, and the consensus threshold is looser
+    # (docs/ALGORITHM.md section 8; BENCHMARKS.md "Default early exit", "Lite early exit")
     rule: Literal["inliers", "confidence", "support"] = "confidence"
-    min_inliers: int = 50  # tau_N
-    min_consensus: int = 100  # the "support" rule's bar on the consensus inliers
+    # tau_N, solver inliers; >= 0. Why: the reference's figure; lite's 20 (PRESETS) gives the same pairs as 10
+    # or 50 (docs/ALGORITHM.md section 8; BENCHMARKS.md "Lite design: first scale, tau_N, keypoints")
+    min_inliers: int = 50
+    # the "support" rule's bar on the winning hypothesis's consensus inliers; >= 0. Why: above every wrong first
+    # scale measured (docs/ALGORITHM.md section 8; BENCHMARKS.md "Lite early exit")
+    min_consensus: int = 100
     # [ours] a cheap first look: the first scale with the compact network and the correlation yaw, kept when
     # the calibrated success flag accepts its pose; otherwise the configured networks run as if it had not
-    # (the same pose). Off when the pipeline runs the compact network already or has an injected encoder.
+    # (the same pose). Off when the pipeline runs the compact network already or has an injected encoder;
+    # True / False. Why: a pair the flag does not accept goes as with the full networks, so only an accepted
+    # wrong compact pose is at risk (docs/ALGORITHM.md section 8)
     cascade: bool = True
 
 
@@ -262,18 +372,26 @@ class EarlyExitConfig:
 class VerificationConfig:
     """[ours] Local verification of the global pose (verification.py): a short robust point-to-plane ICP on
     a strided source sample, then the evidence the calibrated confidence reads (overlap, how far the ICP
-    moved the pose, how well the overlap pins it). Distances are multiples of the voxel size v."""
+    moved the pose, how well the overlap pins it). Distances are multiples of the voxel size v
+    (docs/ALGORITHM.md section 12)."""
 
+    # True / False (False: only the overlaps and the rival's advantage at the unverified poses are measured)
     enabled: bool = True
-    apply: bool = True  # return the verified (refined) pose; False: measure only, return the global pose
-    max_points: int = 3000  # source sample size (evenly strided, no randomness)
-    # coarse-to-fine pair cut-offs. Starting at 6 v turned more near-miss poses right (15 vs 11 of 376 simulated
-    # registrations) but worsened right ones by > 1 deg (2 of 176) and slid an exact pose 3.4 deg on a 23 %-overlap
-    # object (non-overlapping parts snap onto nearby surfaces); from 3 v: none worsened (BENCHMARKS.md "Verification")
+    # True: return the verified (refined) pose; False: measure only, return the global pose
+    apply: bool = True
+    # source sample size (evenly strided, no randomness); >= 10. Why: a smaller sample is faster but loses
+    # accuracy (docs/ALGORITHM.md section 12; BENCHMARKS.md "Verification and ICP refinement")
+    max_points: int = 3000
+    # coarse-to-fine pair cut-offs, multiples of v; non-empty, each > 0. Why: a wider first cut-off lets
+    # non-overlapping parts snap onto nearby surfaces and worsens right poses; from 3 v none worsened
+    # (docs/ALGORITHM.md section 12; BENCHMARKS.md "Verification and ICP refinement")
     distances_voxels: tuple[float, ...] = (3.0, 2.0, 1.5)
-    iterations: int = 5  # Gauss-Newton steps per cut-off at most
-    normal_neighbours: int = 10  # target normals from this many nearest target points
-    # keep the refined pose only when its overlap is at least this share of the global pose's (a divergence guard)
+    # Gauss-Newton steps per cut-off at most; >= 1
+    iterations: int = 5
+    # target normals from this many nearest target points; >= 3
+    normal_neighbours: int = 10
+    # keep the refined pose only when its overlap is at least this share of the global pose's (a divergence
+    # guard); >= 0 (docs/ALGORITHM.md section 12)
     min_overlap_ratio: float = 0.8
 
     def __post_init__(self) -> None:
@@ -298,7 +416,9 @@ class BufferXConfig:
     early_exit: EarlyExitConfig = field(default_factory=EarlyExitConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     verify: VerificationConfig = field(default_factory=VerificationConfig)
-    scales: tuple[str, ...] = SCALE_NAMES  # order in which scales are processed
+    # the scales run, in this order: a non-empty subset of SCALE_NAMES (the reference code's order); the early
+    # exit moves its first scale to the front (docs/ALGORITHM.md section 6.2)
+    scales: tuple[str, ...] = SCALE_NAMES
 
     def __post_init__(self) -> None:
         for name in self.scales:
@@ -424,16 +544,11 @@ def _coerce(hint: Any, value: Any, where: str):
 
 PRESETS: dict[str, BufferXConfig] = {
     "default": BufferXConfig(),
-    # BUFFER-X-Lite (docs/ALGORITHM.md section 8): one scale first, KISS solver, early exit on tau_N solver inliers.
-    # Chosen by figures (benchmarks/investigations/lite_design.py, BENCHMARKS.md "Lite design", 17 shared + 18
-    # simulated pairs): the global scale first (reference code) registers 23/35 alone, the middle
-    # (paper) 18/35; tau_N = 20 then gives 26/35 at 1,500 keypoints. 750 keypoints are 2x faster per
-    # scale but register 24/35, and exit early less often (3DMatch 4 -> 0: 16 inliers, not 75).
-    # Since (issue 14, BENCHMARKS.md "Overlap region and view points", lite table): CompactSpinNet with the
-    # correlation yaw registers what Mini-SpinNet with CostNet does (17/18 moved shared, 15/18 simulated, no wrong
-    # pose flagged; 14 vs 15 right poses flagged on the shared set) in 2.2-2.3x less time (median 2.5 vs 5.8 s
-    # and 6.2 vs 13.9 s, AMD EPYC AVX2). Then the early exit on the consensus support as well (EarlyExitConfig
-    # "support"; BENCHMARKS.md "Lite early exit"): LiDAR pairs stop after the first scale.
+    # BUFFER-X-Lite (docs/ALGORITHM.md section 8): the global scale first, CompactSpinNet with the correlation yaw,
+    # the KISS solver and the early exit on the solver's or the consensus support ("support", tau_N = 20); no
+    # cascade (the network is the compact one already). Why: each choice registers as many pairs as the one it
+    # replaces in less time (docs/ALGORITHM.md section 8; BENCHMARKS.md "Lite design: first scale, tau_N,
+    # keypoints", "Compact descriptor network", "Lite early exit")
     "lite": BufferXConfig(
         network=NetworkConfig(architecture="compact", yaw_method="correlation"),
         solver=SolverConfig(name="kiss"),
