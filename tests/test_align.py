@@ -115,6 +115,58 @@ def test_scan_without_edges_is_reported_not_guessed(scan_set):
     assert all(not e.used and "low confidence" in e.reason for e in result.edges if 2 in (e.source, e.target))
 
 
+def test_one_unit_for_the_set_and_the_voxel_found_in_metres(scan_set):
+    """--units cm on the scans in cm: the voxel and radii of the scans in metres, pinned in metres in every pair."""
+    from bufferx.config import get_preset
+    from bufferx.tools.align.scans import ScanStore, scan_refs
+    from bufferx.tools.align.settings import pair_config, set_settings
+
+    from bufferx.inputs import prepare_pair
+
+    cfg = get_preset("default")
+    metres = set_settings(ScanStore(scan_refs(scan_set.scans)), cfg, 0)
+    for units, factor in (("cm", 100.0), ("mm", 1000.0)):
+        unit_cfg = cfg.replace(input={"units": units})
+        scaled = set_settings(ScanStore(scan_refs([factor * s for s in scan_set.scans])), unit_cfg, 0)
+        assert scaled["units"] == units and scaled["scale"] == 1.0 / factor and scaled["mode"] == metres["mode"]
+        assert np.isclose(scaled["voxel_size"], factor * metres["voxel_size"], rtol=1e-9)
+        assert np.allclose(scaled["radii"], [factor * r for r in metres["radii"]], rtol=1e-9)
+        pinned, pinned_m = pair_config(unit_cfg, scaled), pair_config(cfg, metres)
+        assert pinned.input.units == units and pinned_m.input.units is None
+        assert np.isclose(pinned.bootstrap.voxel_size, pinned_m.bootstrap.voxel_size, rtol=1e-9)
+        assert np.allclose(pinned.bootstrap.radii, pinned_m.bootstrap.radii, rtol=1e-9)
+    # "auto": decided once for the set, by the rule a pair of these scans follows, and pinned in every pair
+    auto_cfg = cfg.replace(input={"units": "auto"})
+    in_mm = [1000.0 * s for s in scan_set.scans]
+    auto = set_settings(ScanStore(scan_refs(in_mm)), auto_cfg, 0)
+    pair_units = prepare_pair(in_mm[0], in_mm[1], auto_cfg.input, np.random.default_rng(0)).units
+    assert auto["units"] == pair_units and pair_config(auto_cfg, auto).input.units == pair_units
+    assert metres["units"] is None and metres["scale"] == 1.0 and pair_config(cfg, metres).bootstrap.voxel_size == \
+        metres["voxel_size"]
+
+
+def test_align_command_resolves_the_config_once_with_units(tmp_path, monkeypatch, capsys):
+    import bufferx.tools.align
+    from bufferx.tools.cli import main
+
+    seen = {}
+
+    def fake_align(scans, **kwargs):
+        seen.update(kwargs)
+        return SimpleNamespace(names=list(scans), to_dict=lambda: {"poses": {}, "aligned": 0})
+
+    monkeypatch.setattr(bufferx.tools.align, "align", fake_align)
+    assert main(["align", "a.ply", "b.ply", "--out", str(tmp_path), "--preset", "lite", "--units", "cm",
+                 "--refine", "icp", "--device", "cpu", "--workers", "2", "--ray", "local", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == {"aligned": 0}
+    assert "preset" not in seen and seen["config"].input.units == "cm"
+    assert seen["config"].early_exit == __import__("bufferx").get_preset("lite").early_exit
+    assert (seen["refine"], seen["device"], seen["workers"], seen["ray"]) == ("icp", "cpu", 2, "local")
+    for bad in (["--units", "km"], ["--preset", "nope"], ["--refine", "gicp"], ["--workers", "-1"]):
+        assert main(["align", "a.ply", "b.ply", "--out", str(tmp_path), *bad]) == 2
+        assert bad[0] in capsys.readouterr().err
+
+
 # --------------------------------------------------------------------------- outputs, resume, bags
 def test_outputs_exist_parse_and_resume_redoes_nothing(scan_set, tmp_path):
     out = tmp_path / "run"

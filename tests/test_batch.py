@@ -85,7 +85,7 @@ def shared_target_pairs(tmp_path_factory):
 
 
 def _oracle_pipeline(pair):
-    from test_pipeline import GroundTruthOracle
+    from oracles import GroundTruthOracle
 
     from bufferx.nn.encoders import CorrelationYaw
     from bufferx.pipeline import BufferX
@@ -184,3 +184,104 @@ def test_register_many_command_writes_two_rows_and_resumes(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["ran"] == 0
     assert main(["register-many", str(tmp_path / "nope.csv"), "--out", str(out)]) == 2
     assert "nope.csv" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- #
+# on the engine: worker processes and Ray, through the command
+# --------------------------------------------------------------------------- #
+def _three_pairs(folder: Path) -> list[str]:
+    """Three small box pairs (two share a target) and a small config; returns the command's arguments."""
+    from scenes import box_scene
+
+    T = make_transform(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), np.array([0.3, 0.2, 0.0]))
+    for name, seed in (("a", 1), ("b", 2), ("c", 3)):
+        moved = transform_points(np.linalg.inv(T), box_scene(np.random.default_rng(seed), n=3000))
+        np.savetxt(folder / f"src_{name}.xyz", moved)
+    for name, seed in (("t", 0), ("u", 4)):
+        np.savetxt(folder / f"{name}.xyz", box_scene(np.random.default_rng(seed), n=3000))
+    (folder / "pairs.csv").write_text("source,target\nsrc_a.xyz,t.xyz\nsrc_b.xyz,u.xyz\nsrc_c.xyz,t.xyz\n")
+    (folder / "small.json").write_text(json.dumps({"keypoints": {"num_keypoints": 64}, "scales": ["middle"]}))
+    return ["register-many", str(folder / "pairs.csv"), "--config", str(folder / "small.json"), "--no-progress",
+            "--json"]
+
+
+def _poses(path: Path) -> dict[str, np.ndarray]:
+    return {r["case_id"]: np.array([float(v) for v in r["T_target_source"].split()]).reshape(4, 4)
+            for r in _rows(path)}
+
+
+def _same_poses(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
+    assert list(a) == list(b) and len(a) == 3
+    for case in a:  # the same seed and config; only the thread count differs (torch reductions)
+        assert np.abs(a[case] - b[case]).max() < 1e-6, (case, a[case], b[case])  # the CSV keeps 9 digits
+
+
+@pytest.fixture(scope="module")
+def inline_run(tmp_path_factory):
+    """The three pairs registered in this process: (folder, command arguments, poses)."""
+    from bufferx.tools.cli import main
+
+    folder = tmp_path_factory.mktemp("engine")
+    args = _three_pairs(folder)
+    assert main([*args, "--out", str(folder / "inline.csv")]) == 0
+    return folder, args, _poses(folder / "inline.csv")
+
+
+@pytest.mark.slow
+def test_register_many_in_two_worker_processes_gives_the_poses_and_resumes(inline_run, capsys):
+    from bufferx.tools.cli import main
+
+    folder, args, inline = inline_run
+    capsys.readouterr()
+    out = folder / "workers.csv"
+    assert main([*args, "--out", str(out), "--workers", "2"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["ran"] == 3 and summary["errors"] == 0
+    assert summary["feature_cache"]["processes"] == 2  # one model per worker, both used
+    assert summary["cloud_reads"] <= 6
+    _same_poses(inline, _poses(out))
+    # resumable as ever: a row lost is the only pair run again
+    rows = _rows(out)
+    with out.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows[:2])
+    assert main([*args, "--out", str(out), "--workers", "2"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["ran"] == 1 and again["skipped"] == 2 and again["feature_cache"]["processes"] == 1
+    _same_poses(inline, _poses(out))
+    assert main([*args, "--out", str(out), "-j", "2"]) == 0 and json.loads(capsys.readouterr().out)["ran"] == 0
+
+
+@pytest.mark.slow
+def test_register_many_on_a_local_ray_cluster_gives_the_poses(inline_run, capsys):
+    ray = pytest.importorskip("ray")
+    import os
+
+    from bufferx.tools.cli import main
+
+    folder, args, inline = inline_run
+    src = Path(__file__).resolve().parents[1] / "src"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join([str(src), os.environ.get("PYTHONPATH", "")])}})
+    try:
+        capsys.readouterr()
+        out = folder / "ray.csv"
+        assert main([*args, "--out", str(out), "--ray", "auto", "--workers", "2"]) == 0
+        summary = json.loads(capsys.readouterr().out)
+        assert summary["ran"] == 3 and summary["errors"] == 0 and 1 <= summary["feature_cache"]["processes"] <= 2
+        _same_poses(inline, _poses(out))
+        assert ray.is_initialized()  # a cluster the caller started is left running
+    finally:
+        ray.shutdown()
+
+
+def test_register_many_refuses_a_given_pipeline_with_workers_and_bad_counts(shared_target_pairs, tmp_path, capsys):
+    from bufferx import ConfigError
+    from bufferx.tools.cli import main
+
+    folder, pair = shared_target_pairs
+    with pytest.raises(ConfigError, match="in this process only"):
+        register_many(folder / "pairs.csv", tmp_path / "r.csv", pipeline=_oracle_pipeline(pair), workers=2)
+    assert main(["register-many", str(folder / "pairs.csv"), "--out", str(tmp_path / "r.csv"), "--workers", "-1"]) == 2
+    assert "--workers" in capsys.readouterr().err

@@ -1,28 +1,23 @@
-"""How a benchmark task executes: its body (``run_task``) and where it runs.
+"""How a benchmark task executes: its body (``run_task``) and where it runs (``run_tasks``).
 
 ``run_task`` loads both clouds, then times only the method call with ``time.perf_counter``, and
-scores the estimate against the ground truth; it never raises for a method's failure. Tasks run in
-spawned worker processes (``run_local``: one single-process ``ProcessPoolExecutor`` per worker so
-that a task past the timeout can be abandoned by killing its process), on a Ray cluster
-(``run_ray``), or in this process (``run_inline``: no timeout, for debugging). Each hands every
-``TaskResult`` to an ``on_result`` callback as it finishes; what is kept of it is ``runner.py``'s job.
+scores the estimate against the ground truth; it never raises for a method's failure. ``run_tasks``
+runs the tasks on the one engine of the applications (``bufferx.tools.execution``): in spawned worker
+processes (one per worker, killed when a task runs past the timeout), on a Ray cluster, or in this
+process (``workers=0``: no timeout, for debugging). Every ``TaskResult`` goes to an ``on_result``
+callback as it finishes; what is kept of it is ``runner.py``'s job.
 """
 from __future__ import annotations
 
-import contextlib
 import importlib
 import json
-import os
-import signal
 import time
-from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
 from ..datasets import Pair, load_cloud
-from ..errors import BufferXError, ConfigError, require
 from .methods import Method, get_method, resolve_peer_voxel
 
 __all__ = [
@@ -30,17 +25,13 @@ __all__ = [
     "TaskResult",
     "failed_result",
     "import_plugins",
-    "run_inline",
-    "run_local",
-    "run_ray",
     "run_task",
+    "run_tasks",
     "scored_result",
 ]
 
-THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 # Meta fields of a pair copied into its details record (the RMSE recall needs scene, i, j).
 DETAIL_META_KEYS = ("scene", "i", "j", "sequence", "source_frame", "target_frame", "gt_kind")
-WORKER_STARTUP_TIMEOUT = 300.0
 MAX_ERROR_CHARS = 500  # one CSV cell; Ray errors carry whole tracebacks
 
 
@@ -153,163 +144,15 @@ def _jsonable(value: Any) -> Any:
 
 
 # --------------------------------------------------------------------------- #
-# worker processes
+# where the tasks run: the one engine (tools/execution.py)
 # --------------------------------------------------------------------------- #
-def _init_worker(threads: int, plugins: tuple[str, ...]) -> None:
-    """Worker initializer: thread limits before torch is imported, then the plug-ins."""
-    for var in THREAD_ENV_VARS:
-        os.environ[var] = str(threads)
-    import torch
+def run_tasks(tasks: Sequence[Task], *, workers: int, ray: str | None, threads: int, timeout: float,
+              plugins: tuple[str, ...], on_result: Callable[[TaskResult], None]) -> None:
+    """``run_task`` on every task: on a Ray cluster (``ray``; as many workers as its CPUs hold), in ``workers``
+    processes, or in this process (``workers=0``: no timeout); a lost worker or a timeout is a failed result."""
+    from ..tools.execution import Worker, run_tasks as run_on_engine
 
-    torch.set_num_threads(threads)
-    import_plugins(plugins)
-
-
-def _worker_ready() -> int:
-    return os.getpid()
-
-
-@contextlib.contextmanager
-def _thread_env(threads: int):
-    """Spawned children copy the parent's environment: set the thread limits while they start."""
-    saved = {var: os.environ.get(var) for var in THREAD_ENV_VARS}
-    os.environ.update({var: str(threads) for var in THREAD_ENV_VARS})
-    try:
-        yield
-    finally:
-        for var, value in saved.items():
-            if value is None:
-                os.environ.pop(var, None)
-            else:
-                os.environ[var] = value
-
-
-class _Slot:
-    """One worker: a single-process pool, so that a stuck task can be abandoned by killing that process."""
-
-    def __init__(self, threads: int, plugins: tuple[str, ...]) -> None:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        self.pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_init_worker, initargs=(threads, plugins))
-        self.ready = self.pool.submit(_worker_ready)
-        self.pid: int | None = None
-        self.future = None
-        self.task: Task | None = None
-        self.started = 0.0
-
-    def wait_ready(self) -> None:
-        try:
-            self.pid = self.ready.result(timeout=WORKER_STARTUP_TIMEOUT)
-        except Exception as exc:
-            self.close(kill=True)
-            raise BufferXError(f"a benchmark worker process failed to start: {type(exc).__name__}: {exc}") from None
-
-    def submit(self, task: Task) -> None:
-        self.task, self.started = task, time.monotonic()
-        self.future = self.pool.submit(run_task, task)
-
-    def close(self, kill: bool = False) -> None:
-        if kill and self.pid is not None:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.kill(self.pid, getattr(signal, "SIGKILL", signal.SIGTERM))
-        self.pool.shutdown(wait=not kill, cancel_futures=True)
-
-
-def _start_slots(count: int, threads: int, plugins: tuple[str, ...]) -> list[_Slot]:
-    slots = [_Slot(threads, plugins) for _ in range(count)]  # all start in parallel
-    for slot in slots:
-        slot.wait_ready()
-    return slots
-
-
-def run_local(tasks: Sequence[Task], workers: int, threads: int, timeout: float,
-               plugins: tuple[str, ...], on_result: Callable[[TaskResult], None]) -> None:
-    from concurrent.futures import FIRST_COMPLETED, wait
-
-    pending = deque(tasks)
-    with _thread_env(threads):
-        # None marks a worker killed after a timeout or a crash; it is restarted when work is left
-        slots: list[_Slot | None] = list(_start_slots(min(workers, len(pending)), threads, plugins))
-        try:
-            while pending or any(s is not None and s.future is not None for s in slots):
-                for k, slot in enumerate(slots):
-                    if pending and slot is None:
-                        slot = slots[k] = _start_slots(1, threads, plugins)[0]
-                    if slot is not None and slot.future is None and pending:
-                        slot.submit(pending.popleft())
-                busy = [s for s in slots if s is not None and s.future is not None]
-                next_deadline = min(s.started + timeout for s in busy) - time.monotonic()
-                wait([s.future for s in busy], timeout=min(max(next_deadline, 0.0), 1.0),
-                     return_when=FIRST_COMPLETED)
-                for k, slot in enumerate(slots):
-                    if slot is None or slot.future is None:
-                        continue
-                    if slot.future.done():
-                        try:
-                            result = slot.future.result()
-                            slot.future = None
-                        except Exception as exc:  # the worker process died (segfault, out of memory)
-                            result = failed_result(slot.task, f"worker process died: {type(exc).__name__}: {exc}")
-                            slot.close(kill=True)
-                            slots[k] = None
-                        on_result(result)
-                    elif time.monotonic() - slot.started > timeout:
-                        slot.close(kill=True)
-                        slots[k] = None
-                        on_result(failed_result(slot.task, f"timeout: no result after {timeout:g} s"))
-        finally:
-            for slot in slots:
-                if slot is not None:
-                    slot.close(kill=slot.future is not None)
-
-
-def _ray_task(task: Task, threads: int) -> TaskResult:
-    """Body of the Ray remote function: limit threads once per Ray worker, then the common task."""
-    if not os.environ.get("BUFFERX_BENCH_WORKER"):
-        _init_worker(threads, task.plugins)
-        os.environ["BUFFERX_BENCH_WORKER"] = "1"
-    return run_task(task)
-
-
-def run_ray(tasks: Sequence[Task], address: str, threads: int, timeout: float,
-             on_result: Callable[[TaskResult], None]) -> None:
-    ray = require("ray", "ray", "running the benchmark with --ray")
-    started_here = not ray.is_initialized()
-    if started_here:
-        try:
-            ray.init(address=None if address == "local" else address)
-        except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise ConfigError(f"--ray {address}: cannot start or reach a Ray cluster: {exc}") from None
-    try:
-        remote = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
-        capacity = max(1, int(ray.cluster_resources().get("CPU", 1) // threads))
-        pending = deque(tasks)
-        running: dict[Any, tuple[Task, float]] = {}
-        while pending or running:
-            while pending and len(running) < capacity:
-                task = pending.popleft()
-                running[remote.remote(task, threads)] = (task, time.monotonic())
-            next_deadline = min(start + timeout for _, start in running.values()) - time.monotonic()
-            ready, _ = ray.wait(list(running), num_returns=1, timeout=min(max(next_deadline, 0.0), 1.0))
-            for ref in ready:
-                task, _ = running.pop(ref)
-                try:
-                    result = ray.get(ref)
-                except Exception as exc:  # worker died or the task was cancelled
-                    result = failed_result(task, f"ray task failed: {type(exc).__name__}: {exc}")
-                on_result(result)
-            for ref, (task, start) in list(running.items()):
-                if time.monotonic() - start > timeout:
-                    ray.cancel(ref, force=True)
-                    running.pop(ref)
-                    on_result(failed_result(task, f"timeout: no result after {timeout:g} s"))
-    finally:
-        if started_here:
-            ray.shutdown()
-
-
-def run_inline(tasks: Sequence[Task], on_result: Callable[[TaskResult], None]) -> None:
-    for task in tasks:
-        on_result(run_task(task))
+    run_on_engine(tasks, Worker(run_task, import_plugins, (plugins,), threads), workers=0 if ray else workers,
+                  ray=ray, timeout=timeout,
+                  on_result=lambda task, result: on_result(result),
+                  on_failure=lambda task, error: on_result(failed_result(task, error)))

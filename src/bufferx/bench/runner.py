@@ -23,7 +23,7 @@ from typing import Any, Sequence
 from ..datasets import ResultsCsv
 from ..errors import ConfigError
 from ..io import atomic_write
-from .execution import Task, TaskResult, import_plugins, run_inline, run_local, run_ray
+from .execution import Task, TaskResult, import_plugins, run_tasks
 from .methods import PEER_VOXEL_BY_DOMAIN, get_method, method_names
 
 __all__ = [
@@ -201,14 +201,8 @@ def run_benchmark(
         progress.update(result.row)
 
     try:
-        if not tasks:
-            pass
-        elif ray:
-            run_ray(tasks, ray, threads, timeout, on_result)
-        elif workers == 0:
-            run_inline(tasks, on_result)
-        else:
-            run_local(tasks, workers, threads, timeout, plugins, on_result)
+        run_tasks(tasks, workers=workers, ray=ray, threads=threads, timeout=timeout, plugins=plugins,
+                  on_result=on_result)
     finally:
         writer.close()
 

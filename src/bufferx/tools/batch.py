@@ -14,7 +14,10 @@ shared ``pairs.csv`` format. A CSV without a header of exactly two columns is re
 source, target. Read by ``bufferx.datasets.read_pairs_csv``, the reader the benchmark uses too;
 the results file by ``bufferx.datasets.ResultsCsv``.
 
-Pairs that share a target run one after the other and the target file is read once.
+Pairs that share a target run one after the other and the target file is read once (per worker).
+``workers`` / ``ray`` run the pairs on the applications' one engine (``bufferx.tools.execution``):
+worker processes or Ray actors, each loading the model once; every finished pair's row is written
+as it arrives, so resuming works the same.
 """
 from __future__ import annotations
 
@@ -33,6 +36,8 @@ from ..datasets.thresholds import is_success
 from ..errors import BufferXError, ConfigError
 from ..geometry import transform_errors
 from ..io import read_points
+from .execution import Worker, run_tasks, sum_per_process
+from .progress import ProgressBar
 
 __all__ = ["RESULT_COLUMNS", "BatchPair", "BatchSummary", "CloudCache", "read_pairs_csv", "read_results_csv",
            "register_many"]
@@ -140,6 +145,8 @@ def register_many(
     refine: str | None = None,
     pipeline: Any = None,
     retry_errors: bool = False,
+    workers: int = 0,
+    ray: str | None = None,
     progress: bool = False,
     console: Any = None,
 ) -> BatchSummary:
@@ -150,9 +157,15 @@ def register_many(
     Rows already in ``out_csv`` are skipped (``retry_errors`` redoes the error rows). The file is
     rewritten atomically after every pair. ``pipeline``: a ready ``BufferX`` (or anything with
     ``register(source, target, seed=)``) instead of one built from preset/config/weights/device/refine.
+    ``workers``: that many worker processes, each with one loaded model (0: this process); ``ray``: on a
+    Ray cluster instead (an address, "auto", or "local" for a fresh local one; ``workers`` caps its actors).
     ``progress``: a rich progress bar on ``console`` (default: stderr).
     """
     pairs_csv, out_csv = Path(pairs_csv), Path(out_csv)
+    if workers < 0:
+        raise ConfigError(f"--workers must be >= 0, got {workers}")
+    if pipeline is not None and (workers > 0 or ray):
+        raise ConfigError("register-many: a given pipeline runs in this process only; leave workers / ray unset")
     pairs = read_pairs_csv(pairs_csv)
     _refuse_overwriting_inputs(out_csv, pairs_csv, pairs)
     previous = {row["case_id"]: row for row in read_results_csv(out_csv)}
@@ -161,9 +174,6 @@ def register_many(
     # pairs sharing a target run back to back, so its file is read once (stable: CSV order within a target)
     todo.sort(key=lambda pair: str(pair.target.resolve()))
 
-    if pipeline is None and todo:
-        pipeline = _build_pipeline(preset, config, weights, device, refine)
-    clouds = CloudCache(max_entries=2)
     order = {pair.case_id: k for k, pair in enumerate(pairs)}
     results = dict(done)
 
@@ -172,16 +182,40 @@ def register_many(
         others = [case for case in results if case not in order]  # rows of pairs no longer in the CSV: kept
         return [results[case] for case in known + others]
 
-    with _ProgressBar(progress, len(todo), console) as advance:
-        for pair in todo:
-            results[pair.case_id] = _run_one(pipeline, pair, clouds, seed)
+    cfg = resolve_config(preset, config, weights=weights, device=device, refine=refine) if pipeline is None else None
+    counters: dict[int, dict] = {}  # {pid: cloud reads and feature-cache counters}; pid 0 = this process
+    with ProgressBar("register-many", progress and bool(todo), total=len(todo), console=console) as bar:
+
+        def record(pair: BatchPair, row: dict[str, str]) -> None:
+            results[pair.case_id] = row
             RESULTS.write(out_csv, rows_in_order())
-            advance(pair.case_id)
+            bar.advance(pair.case_id)
+
+        if todo and (workers > 0 or ray):
+            threads = max(1, (os.cpu_count() or 1) // max(1, workers))
+
+            def on_result(pair: BatchPair, result: tuple[int, dict[str, str], dict]) -> None:
+                pid, row, counters[pid] = result
+                record(pair, row)
+
+            run_tasks(todo, Worker(_worker_pair, _init_worker, (cfg.to_dict(), seed), threads), workers=workers,
+                      ray=ray, on_result=on_result,
+                      on_failure=lambda pair, error: record(pair, _error_row(pair, " ".join(error.split()))))
+        elif todo:
+            if pipeline is None:
+                pipeline = _build_pipeline(cfg)
+            clouds = CloudCache(max_entries=2)
+            for pair in todo:
+                record(pair, _run_one(pipeline, pair, clouds, seed))
+            counters[0] = _counters(pipeline, clouds)
 
     rows = rows_in_order()
     current = [results[pair.case_id] for pair in pairs]
     gt_rows = [row for row in current if row.get("gt_success") in ("0", "1")]
-    cache = getattr(pipeline, "feature_cache", None)
+    total = sum_per_process(counters)
+    cloud_reads = total.pop("cloud_reads", 0)
+    if 0 in counters:
+        total.pop("processes")  # this process: its feature-cache counters as they are
     return BatchSummary(
         out=out_csv,
         total=len(pairs),
@@ -190,19 +224,42 @@ def register_many(
         errors=sum(row.get("status") == "error" for row in current),
         successes=sum(row.get("success") == "1" for row in current),
         gt_successes=sum(row["gt_success"] == "1" for row in gt_rows) if gt_rows else None,
-        cloud_reads=clouds.reads,
-        feature_cache=cache.stats() if cache is not None else {},
+        cloud_reads=cloud_reads,
+        feature_cache=total,
         rows=rows,
     )
 
 
-def _build_pipeline(preset: str, config: BufferXConfig | None, weights: str | None, device: str, refine: str | None):
+def _build_pipeline(cfg: BufferXConfig):
     """One ``BufferX`` with its networks loaded now: a weights problem stops the run before the first pair."""
     from ..feature_cache import FeatureCache
     from ..pipeline import BufferX
 
-    cfg = resolve_config(preset, config, weights=weights, device=device, refine=refine)
     return BufferX(cfg, feature_cache=FeatureCache()).load()
+
+
+def _counters(pipeline: Any, clouds: CloudCache) -> dict[str, int]:
+    cache = getattr(pipeline, "feature_cache", None)
+    return {"cloud_reads": clouds.reads, **(cache.stats() if cache is not None else {})}
+
+
+# one worker of the engine (a spawned process or a Ray actor): one model, one cloud cache
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(cfg_dict: dict, seed: int) -> None:
+    _WORKER.update(pipeline=_build_pipeline(BufferXConfig.from_dict(cfg_dict)), clouds=CloudCache(max_entries=2),
+                   seed=seed)
+
+
+def _worker_pair(pair: BatchPair) -> tuple[int, dict[str, str], dict[str, int]]:
+    row = _run_one(_WORKER["pipeline"], pair, _WORKER["clouds"], _WORKER["seed"])
+    return os.getpid(), row, _counters(_WORKER["pipeline"], _WORKER["clouds"])
+
+
+def _error_row(pair: BatchPair, message: str, seconds: str = "") -> dict[str, str]:
+    return {"case_id": pair.case_id, "source": pair.source_text, "target": pair.target_text, "status": "error",
+            "seconds": seconds, "error": message}
 
 
 def _run_one(pipeline: Any, pair: BatchPair, clouds: CloudCache, seed: int) -> dict[str, str]:
@@ -217,8 +274,7 @@ def _run_one(pipeline: Any, pair: BatchPair, clouds: CloudCache, seed: int) -> d
         raise
     except Exception as exc:  # noqa: BLE001 - a failed pair is a row, never the end of the run
         message = str(exc) if isinstance(exc, BufferXError) else f"{type(exc).__name__}: {exc}"
-        row.update(status="error", seconds=f"{time.perf_counter() - start:.3f}", error=" ".join(message.split()))
-        return row
+        return _error_row(pair, " ".join(message.split()), f"{time.perf_counter() - start:.3f}")
     T = np.asarray(result.T_target_source, dtype=np.float64)
     row.update(
         status="ok",
@@ -248,27 +304,3 @@ def _refuse_overwriting_inputs(out_csv: Path, pairs_csv: Path, pairs: list[Batch
     if out_csv.resolve() in inputs:
         raise ConfigError(f"--out {out_csv}: refusing to overwrite an input (the pairs CSV or a cloud)")
 
-
-class _ProgressBar:
-    """Context manager yielding ``advance(label)``; a rich bar on stderr when enabled, else a no-op."""
-
-    def __init__(self, enabled: bool, total: int, console: Any) -> None:
-        self.enabled, self.total, self.console = enabled and total > 0, total, console
-
-    def __enter__(self) -> Callable[[str], None]:
-        if not self.enabled:
-            return lambda label: None
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
-            TimeRemainingColumn
-
-        self._progress = Progress(TextColumn("register-many"), BarColumn(), MofNCompleteColumn(),
-                                  TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.description}"),
-                                  console=self.console or Console(stderr=True))
-        self._progress.__enter__()
-        task = self._progress.add_task("", total=self.total)
-        return lambda label: self._progress.update(task, advance=1, description=label)
-
-    def __exit__(self, *exc_info: Any) -> None:
-        if self.enabled:
-            self._progress.__exit__(*exc_info)

@@ -35,7 +35,9 @@ from ...geometry import invert_transform, transform_points
 from . import candidates as cand
 from .edge_rows import EdgeRows, final_rows, given_edges
 from .graph import Edge, GraphSettings, solve_graph
-from .registration import run_pairs, sum_cache_stats
+from ..execution import sum_per_process
+from ..progress import ProgressBar
+from .registration import run_pairs
 from .scans import ScanRef, ScanStore, scan_refs
 from .settings import load_or_make_settings, pair_config
 
@@ -152,7 +154,7 @@ def align(
         _refuse_inputs_inside(out_dir, refs)
 
     base_cfg = resolve_config(preset, config, weights=weights, device=device)
-    settings = load_or_make_settings(out_dir, store, base_cfg, seed, name_list, preset)
+    settings = load_or_make_settings(out_dir, store, base_cfg, seed, name_list, preset if config is None else None)
     timings["settings"] = time.perf_counter() - t0
     cfg = pair_config(base_cfg, settings)
     num_scales = len(cfg.scales)
@@ -163,7 +165,7 @@ def align(
     book = EdgeRows(name_list, out_dir / "edges.csv" if out_dir else None)
     holder: dict[str, Any] = {} if pipeline is None else {"pipeline": pipeline}
     cache_stats: dict[int, dict] = {}
-    bar = _Progress(progress)
+    bar = ProgressBar("align", progress)
 
     def on_row(s: int, t: int, row: dict) -> None:
         book.add(s, t, row)
@@ -202,7 +204,7 @@ def align(
         names=name_list, poses=solution.poses, edges=solution.edges, reference=ref_index,
         unaligned=solution.unaligned, settings={k: v for k, v in settings.items() if k not in ("centres",)},
         out=out_dir, registrations={"pairs": len(book), "ran": book.ran, "resumed": book.resumed, "workers": workers},
-        feature_cache=sum_cache_stats(cache_stats), backend=solution.backend, triangles=solution.triangles)
+        feature_cache=sum_per_process(cache_stats), backend=solution.backend, triangles=solution.triangles)
     if out_dir is not None:
         t4 = time.perf_counter()
         _write_outputs(result, store, out_dir, book.rows, map_voxel or settings["voxel_size"], write_map, write_html,
@@ -308,36 +310,3 @@ def _write_outputs(result: AlignmentResult, store: ScanStore, out_dir: Path, row
             write_clouds_viewer(out_dir / "align.html", per_scan, title=title, max_points_per_cloud=HTML_POINTS_PER_SCAN,
                                 frame=f"the reference scan {names[result.reference]}'s frame")
 
-
-class _Progress:
-    """A rich progress bar on stderr whose total grows as candidate pairs are added; a no-op when off."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-        self._progress = None
-
-    def __enter__(self) -> "_Progress":
-        if self.enabled:
-            from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
-                TimeRemainingColumn
-
-            self._progress = Progress(TextColumn("align"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                                      TimeRemainingColumn(), TextColumn("{task.description}"),
-                                      console=Console(stderr=True))
-            self._progress.__enter__()
-            self._task = self._progress.add_task("", total=0)
-        return self
-
-    def add(self, count: int) -> None:
-        if self._progress is not None:
-            total = self._progress.tasks[0].total or 0
-            self._progress.update(self._task, total=total + count)
-
-    def advance(self, label: str) -> None:
-        if self._progress is not None:
-            self._progress.update(self._task, advance=1, description=label)
-
-    def __exit__(self, *exc: Any) -> None:
-        if self._progress is not None:
-            self._progress.__exit__(*exc)

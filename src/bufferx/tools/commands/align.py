@@ -8,6 +8,9 @@ from typing import List, Optional
 
 import typer
 
+from ..options import (ConfigFileOption, DeviceOption, PresetOption, RayOption, RefineOption, UnitsOption,
+                       WeightsOption, WorkersOption)
+
 
 def align_command(
     scans: List[str] = typer.Argument(..., metavar="SCAN...", help="two or more clouds (any format register reads), "
@@ -17,15 +20,15 @@ def align_command(
     topic: Optional[str] = typer.Option(None, "--topic", help="the sensor_msgs/PointCloud2 topic of a bag"),
     every: int = typer.Option(1, "--every", help="a bag: take every N-th message of the topic"),
     reference: str = typer.Option("0", "--reference", help="the scan whose frame is the world (index or name)"),
-    preset: str = typer.Option("default", "--preset", help="default or lite"),
-    config_file: Optional[Path] = typer.Option(None, "--config", help="JSON/YAML config file (overrides --preset)"),
-    seed: int = typer.Option(0, "--seed"),
-    weights: Optional[str] = typer.Option(None, "--weights", help="weights file"),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda"),
-    refine: Optional[str] = typer.Option(None, "--refine", help="icp: GICP on the graph's edges, then the graph "
-                                                                "again (needs the open3d extra)"),
-    workers: int = typer.Option(0, "--workers", help="register pairs in N processes (features then per process)"),
-    ray: Optional[str] = typer.Option(None, "--ray", help="register pairs on a Ray cluster: ADDRESS, auto or local"),
+    preset: PresetOption = "default",
+    config_file: ConfigFileOption = None,
+    seed: int = typer.Option(0, "--seed", help="random seed; the same seed gives the same poses"),
+    weights: WeightsOption = None,
+    device: DeviceOption = "auto",
+    refine: RefineOption = None,
+    units: UnitsOption = None,
+    workers: WorkersOption = 0,
+    ray: RayOption = None,
     neighbours: int = typer.Option(2, "--neighbours", help="sequences (> 12 scans): pair each scan with its next K"),
     min_confidence: float = typer.Option(0.3, "--min-confidence", help="edges below this confidence are not used"),
     map_voxel: Optional[float] = typer.Option(None, "--map-voxel", help="voxel of map.ply (default: the set's voxel)"),
@@ -38,8 +41,9 @@ def align_command(
     from ...config import load_config
     from ..align import GraphSettings, align
 
-    result = align(scans, out=out, config=load_config(preset, config_file), preset=preset, seed=seed,
-                   weights=weights, device=device, reference=reference, topic=topic, every=every, refine=refine,
+    cfg = load_config(preset, config_file, units=units)
+    result = align(scans, out=out, config=cfg, seed=seed, weights=weights, device=device, reference=reference,
+                   topic=topic, every=every, refine=refine,
                    workers=workers, ray=ray, neighbours=neighbours, graph=GraphSettings(min_confidence=min_confidence),
                    map_voxel=map_voxel, kitti=kitti, tum=tum, progress=not no_progress)
     summary = result.to_dict()

@@ -12,6 +12,8 @@ from typing import Any, List, Optional
 
 import typer
 
+from ..options import RayOption, WorkersOption
+
 DEFAULT_METHODS = "bufferx,bufferx-lite,fpfh-ransac,kiss-matcher"
 
 
@@ -38,9 +40,10 @@ def benchmark_command(
     methods: str = typer.Option(DEFAULT_METHODS, "--methods", "-m",
                                 help="comma-separated: bufferx, bufferx-lite, bufferx-icp, fpfh-ransac, fpfh-fgr, kiss-matcher, teaser"),
     out: Path = typer.Option(..., "--out", "-o", help="results folder (created; a rerun resumes it)"),
-    workers: int = typer.Option(1, "--workers", "-j", help="local worker processes (0 = in this process, no timeout)"),
-    ray: Optional[str] = typer.Option(None, "--ray", help="run the tasks on a Ray cluster: ADDRESS, 'auto' or 'local'"),
-    timeout: float = typer.Option(600.0, "--timeout", help="seconds a pair may take before it is recorded as a timeout"),
+    workers: WorkersOption = 1,
+    ray: RayOption = None,
+    timeout: float = typer.Option(600.0, "--timeout", help="seconds a pair may take before it is recorded as a timeout "
+                                                           "(with --workers 0: not enforced)"),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N pairs"),
     json_output: bool = typer.Option(False, "--json", help="print the summary as one JSON object on stdout"),
     peer_voxel: Optional[float] = typer.Option(None, "--peer-voxel",

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from ..options import UNITS_HELP, PresetName, RefineMethod, UnitsName
+from ..options import ConfigFileOption, DeviceOption, PresetOption, RefineOption, UnitsOption, WeightsOption
 from ..outputs import Output, check_outputs, write_together
 
 
@@ -17,18 +17,14 @@ def register_command(
     target: str = typer.Argument(..., help="target cloud; the result maps source points into this cloud's frame"),
     json_output: bool = typer.Option(False, "--json", help="print one JSON object on stdout (logs go to stderr)"),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="write the 4x4 T_target_source as text"),
-    preset: PresetName = typer.Option("default", "--preset", help="default, or lite: faster, stops after one "
-                                                                  "scale when that scale is convincing"),
-    config_file: Optional[Path] = typer.Option(None, "--config", help="JSON/YAML config file (overrides --preset)"),
+    preset: PresetOption = "default",
+    config_file: ConfigFileOption = None,
     seed: int = typer.Option(0, "--seed", help="random seed; the same seed gives the same transform"),
-    weights: Optional[str] = typer.Option(None, "--weights", help="weights file (own format or reference layout)"),
-    device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu, cuda or cuda:N"),
+    weights: WeightsOption = None,
+    device: DeviceOption = "auto",
     strict: bool = typer.Option(False, "--strict", help="exit 1 when the registration is judged unsuccessful"),
-    refine: Optional[RefineMethod] = typer.Option(
-        None, "--refine", help="icp: refine the global pose with Open3D GICP on the downsampled clouds (needs the "
-                               "open3d extra); none: off (default: the config's; off in both presets)",
-        show_default=False),
-    units: Optional[UnitsName] = typer.Option(None, "--units", help=UNITS_HELP, show_default=False),
+    refine: RefineOption = None,
+    units: UnitsOption = None,
     plot: Optional[Path] = typer.Option(None, "--plot", help="write a before/after PNG (.png): two views chosen "
                                                              "from the target's shape, source coloured by its "
                                                              "distance to the target"),
@@ -122,8 +118,8 @@ def _print_result(result) -> None:
     if result.verification is not None:
         ver = result.verification
         console.print(
-            f"verified: ICP moved the pose {ver['rotation_deg']:.2f} deg, "
-            f"overlap {ver['overlap']:.2f}{'' if ver['accepted'] else '  (rejected: global pose kept)'}"
+            f"verified: ICP moved the pose {ver.rotation_deg:.2f} deg, "
+            f"overlap {ver.overlap:.2f}{'' if ver.accepted else '  (rejected: global pose kept)'}"
         )
     if result.refinement is not None:
         ref = result.refinement

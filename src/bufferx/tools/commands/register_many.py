@@ -4,11 +4,11 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
-from ..options import UNITS_HELP, PresetName, RefineMethod, UnitsName
+from ..options import (ConfigFileOption, DeviceOption, PresetOption, RayOption, RefineOption, UnitsOption,
+                       WeightsOption, WorkersOption)
 from ..outputs import Output, check_outputs
 
 
@@ -18,15 +18,15 @@ def register_many_command(
                                            "pairs.csv format - or two columns per line without a header"),
     out: Path = typer.Option(..., "--out", "-o", help="results CSV (one row per pair, rewritten atomically after "
                                                       "each; a rerun skips the rows already there)"),
-    preset: PresetName = typer.Option("default", "--preset", help="default or lite"),
-    config_file: Optional[Path] = typer.Option(None, "--config", help="JSON/YAML config file (overrides --preset)"),
+    preset: PresetOption = "default",
+    config_file: ConfigFileOption = None,
     seed: int = typer.Option(0, "--seed", help="random seed for every pair"),
-    weights: Optional[str] = typer.Option(None, "--weights", help="weights file (own format or reference layout)"),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda"),
-    refine: Optional[RefineMethod] = typer.Option(None, "--refine", help="icp: refine each pose with Open3D GICP "
-                                                                "(needs the open3d extra); none: off"),
-    units: Optional[UnitsName] = typer.Option(None, "--units", help="every pair's unit: " + UNITS_HELP,
-                                              show_default=False),
+    weights: WeightsOption = None,
+    device: DeviceOption = "auto",
+    refine: RefineOption = None,
+    units: UnitsOption = None,
+    workers: WorkersOption = 0,
+    ray: RayOption = None,
     retry_errors: bool = typer.Option(False, "--retry-errors", help="redo the rows that ended in an error"),
     json_output: bool = typer.Option(False, "--json", help="print the summary as one JSON object on stdout"),
     strict: bool = typer.Option(False, "--strict", help="exit 1 when any pair failed or was judged unsuccessful"),
@@ -41,7 +41,8 @@ def register_many_command(
     check_outputs([Output("--out", out)], inputs=(pairs,))  # the folder, before the model loads
     cfg = load_config(preset, config_file, units=units)
     summary = register_many(pairs, out, config=cfg, seed=seed, weights=weights, device=device, refine=refine,
-                            retry_errors=retry_errors, progress=not no_progress, console=Console(stderr=True))
+                            retry_errors=retry_errors, workers=workers, ray=ray, progress=not no_progress,
+                            console=Console(stderr=True))
     if json_output:
         sys.stdout.write(json.dumps(summary.to_dict()) + "\n")
     else:
