@@ -235,6 +235,20 @@ def test_n_cloud_page_places_every_cloud_and_is_the_same_page():
     assert [(c["shown"], c["total"]) for c in thinned["clouds"]] == [(1000, 3000)] * 3 and thinned["cap"] == 1000
 
 
+def test_n_cloud_page_labels_paths_by_their_shortest_distinct_suffix():
+    from bufferx.tools.viewer import clouds_html, short_labels
+
+    names = ["/data/run1/scan_0.ply", "/data/run2/scan_0.ply", "/data/run1/scan_1.ply"]
+    assert short_labels(names) == ["run1/scan_0.ply", "run2/scan_0.ply", "scan_1.ply"]
+    assert short_labels(["scan_000", "scan_001"]) == ["scan_000", "scan_001"]  # no path: as given
+    assert short_labels(["c.ply", "/x/c.ply", r"C:\\d\\e.pcd"]) == ["c.ply", "x/c.ply", "e.pcd"]
+    rng = np.random.default_rng(0)
+    meta, _ = _embedded(clouds_html([(name, rng.uniform(-1, 1, (50, 3))) for name in names]))
+    assert [c["role"] for c in meta["clouds"]] == short_labels(names)  # also the names #show= takes
+    assert [c["label"].split(" (")[0] for c in meta["clouds"]] == short_labels(names)
+    assert [c["name"] for c in meta["clouds"]] == names  # the tooltip
+
+
 def _colour_pixels(rgb: np.ndarray, colour) -> int:
     pixels = rgb.astype(np.float64)
     brightness = pixels.sum(axis=2)

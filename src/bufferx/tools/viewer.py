@@ -18,12 +18,15 @@ target's bounding-box centre (stated on the page).
 ``clouds_html(clouds)`` / ``write_clouds_viewer(path, clouds)``: the same page for N clouds already in one
 frame (``bufferx align``'s ``align.html``), one colour and one checkbox each, ``#show=NAME,NAME`` in the URL
 fragment. Both kinds of page are one template and one script (``_page``), so there is one HTML writer.
+A cloud named by a path is labelled by its file name, or by as many trailing parts of the path as tell it from
+the others (``short_labels``); the full name is the label's tooltip.
 """
 from __future__ import annotations
 
 import base64
 import html
 import json
+import re
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -137,6 +140,18 @@ def distinct_colours(n: int) -> list[list[int]]:
     return [[int(255 * c) for c in colorsys.hsv_to_rgb((k * 0.618034) % 1.0, 0.75, 0.95)] for k in range(n)]
 
 
+def short_labels(names: Sequence[str]) -> list[str]:
+    """Each name cut to its shortest run of trailing path parts that no other name ends with: the file name, or
+    ``run2/scan.ply`` beside ``run1/scan.ply``; a name without a path, or one no suffix tells apart, as it is."""
+    parts = [[p for p in re.split(r"[\\/]", str(name)) if p] for name in names]
+    labels = []
+    for k, (name, own) in enumerate(zip(names, parts)):
+        others = [p for j, p in enumerate(parts) if j != k]
+        m = next((m for m in range(1, len(own) + 1) if all(p[-m:] != own[-m:] for p in others)), None)
+        labels.append(str(name) if m is None else "/".join(own[-m:]))
+    return labels
+
+
 def clouds_html(
     clouds: Sequence[tuple[str, Any]],
     *,
@@ -149,7 +164,8 @@ def clouds_html(
 
     Each cloud is thinned to ``max_points_per_cloud`` (uniform random, ``seed``) and stored relative to its
     own bounding-box centre; the page shows the frame shifted by the bounding-box centre of all clouds.
-    ``frame`` names that frame on the page. The URL fragment ``#show=NAME,NAME`` starts with those shown.
+    ``frame`` names that frame on the page. Clouds are labelled by ``short_labels`` of their names (the full name
+    is the tooltip); the URL fragment ``#show=LABEL,LABEL`` starts with those shown.
     """
     if max_points_per_cloud < 1:
         raise PointCloudError(f"max_points_per_cloud must be >= 1, got {max_points_per_cloud}")
@@ -162,14 +178,15 @@ def clouds_html(
         view_offset = np.zeros(3)
     rng = np.random.default_rng(seed)
     meta_clouds, blobs = [], {}
-    for k, ((name, points), rgb) in enumerate(zip(arrays, distinct_colours(len(arrays)))):
+    labels = short_labels([name for name, _ in arrays])
+    for k, ((name, points), label, rgb) in enumerate(zip(arrays, labels, distinct_colours(len(arrays)))):
         shown = thin_points(points, max_points_per_cloud, rng)
         offset = _bbox_centre(points)
         blobs[f"b{k}"] = _encode(shown - offset)
         affine = np.hstack([np.eye(3), (offset - view_offset)[:, None]]).ravel().tolist()
-        meta_clouds.append({"role": name, "label": f"{name} ({len(shown):,} of {len(points):,} points)", "rgb": rgb,
-                            "affine": affine, "shown": int(len(shown)), "total": int(len(points)), "blob": f"b{k}",
-                            "visible": True})
+        meta_clouds.append({"role": label, "label": f"{label} ({len(shown):,} of {len(points):,} points)",
+                            "name": name, "rgb": rgb, "affine": affine, "shown": int(len(shown)),
+                            "total": int(len(points)), "blob": f"b{k}", "visible": True})
     shown_total = sum(c["shown"] for c in meta_clouds)
     counts = (f"{len(arrays)} clouds, showing {shown_total:,} of {sum(c['total'] for c in meta_clouds):,} points "
               f"(random subsample, cap {max_points_per_cloud:,} points per cloud)")
@@ -429,6 +446,7 @@ for (const c of clouds) {
   swatch.className = "swatch";
   swatch.style.background = "rgb(" + c.rgb.join(",") + ")";
   label.append(box, swatch, c.label);
+  if (c.name) label.title = c.name;  // the full name (a path) behind a short label
   toggles.append(label, document.createElement("br"));
 }
 document.getElementById("counts").textContent = meta.counts;

@@ -304,9 +304,10 @@ def _write_outputs(result: AlignmentResult, store: ScanStore, out_dir: Path, row
             merged, merged_label = voxel_first(points, label, map_voxel)
             write_map_ply(out_dir / "map.ply", merged, merged_label)
         if write_html:
-            from ..viewer import write_clouds_viewer
+            from ..viewer import short_labels, write_clouds_viewer
 
-            title = f"bufferx align: {len(result.poses)} of {len(names)} scans in {names[result.reference]}'s frame"
+            reference = short_labels(names)[result.reference]  # the page labels scans by file name, as this
+            title = f"bufferx align: {len(result.poses)} of {len(names)} scans in {reference}'s frame"
             write_clouds_viewer(out_dir / "align.html", per_scan, title=title, max_points_per_cloud=HTML_POINTS_PER_SCAN,
                                 frame=f"the reference scan {names[result.reference]}'s frame")
 
