@@ -56,6 +56,7 @@ def _bad_inputs(tmp: Path) -> dict[str, tuple[Path, str]]:
     return cases
 
 
+@pytest.mark.slow  # ~20-30 s: one subprocess per bad file and command
 def test_bad_inputs_exit_2_with_one_line(tmp_path):
     good = _write_txt(tmp_path / "good.xyz", _cloud(2000))
     for name, (path, expected) in _bad_inputs(tmp_path).items():
@@ -179,6 +180,22 @@ def test_inspect_of_one_cloud_names_no_reference(tmp_path, capsys):
     assert "voxel" in out and "reference cloud" not in out
     code, out, err = _main(capsys, "inspect", str(cloud), str(cloud))
     assert code == 0 and "reference cloud" in out, err
+
+
+def test_inspect_reads_a_config_file_as_register_does(tmp_path, capsys):
+    """--config FILE: the file's settings (over --preset) give the estimates; a bad file is one line, exit 2."""
+    cloud = _write_txt(tmp_path / "cloud.xyz", _cloud(3000))
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"bootstrap": {"voxel_size": 0.125, "gravity_aligned": False}}))
+    code, out, err = _main(capsys, "inspect", str(cloud), "--config", str(config), "--preset", "lite", "--json")
+    assert code == 0, err
+    report = json.loads(out)
+    assert report["voxel_size"] == pytest.approx(0.125) and report["mode"] == "lrf"
+    code, out, err = _main(capsys, "inspect", str(cloud), "--json")
+    assert code == 0 and json.loads(out)["voxel_size"] != pytest.approx(0.125), err
+    config.write_text(json.dumps({"bootstrap": {"voxel_sise": 0.125}}))
+    code, out, err = _main(capsys, "inspect", str(cloud), "--config", str(config))
+    assert code == 2 and out == "" and "voxel_sise" in err and len(err.strip().splitlines()) == 1
 
 
 def test_register_many_counts_one_good_and_one_bad_pair(tmp_path, capsys, monkeypatch):

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from ..options import UNITS_HELP, PresetName, UnitsName
+from ..options import ConfigFileOption, PresetOption, UnitsOption
 
 
 def inspect_command(
@@ -17,15 +17,18 @@ def inspect_command(
     json_output: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
     seed: int = typer.Option(0, "--seed", help="random seed of the subsampling; the same seed gives the same "
                                                 "estimates as 'bufferx register' with that seed"),
-    preset: PresetName = typer.Option("default", "--preset", help="the configuration whose estimates to show: "
-                                                                  "default or lite"),
-    units: Optional[UnitsName] = typer.Option(None, "--units", help=UNITS_HELP, show_default=False),
+    preset: PresetOption = "default",
+    config_file: ConfigFileOption = None,
+    units: UnitsOption = None,
 ) -> None:
-    """Print the geometric bootstrap estimates: points, sphericity, voxel size, radii, mode."""
+    """Print the geometric bootstrap estimates: points, sphericity, voxel size, radii, mode.
+
+    They are the estimates 'bufferx register' makes with the same --preset, --config, --units and --seed.
+    """
     from ...config import load_config
     from ..inspection import inspect_pair
 
-    report = inspect_pair(source, target, config=load_config(preset, None, units=units), seed=seed)
+    report = inspect_pair(source, target, config=load_config(preset, config_file, units=units), seed=seed)
     if json_output:
         sys.stdout.write(json.dumps(report) + "\n")
         return

@@ -8,7 +8,8 @@ from typing import Optional
 
 import typer
 
-from ..options import UNITS_HELP, PresetName, RefineMethod, UnitsName
+from ..options import (UNITS_HELP, ConfigFileOption, DeviceOption, PresetOption, RefineMethod, UnitsName,
+                       WeightsOption)
 from ..outputs import Output, check_outputs
 
 
@@ -17,11 +18,11 @@ def localize_command(
     map_path: str = typer.Argument(..., metavar="MAP", help="the large map (z up); the result maps submap into it"),
     json_output: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="write the 4x4 T_map_submap as text (atomic)"),
-    preset: PresetName = typer.Option("default", "--preset", help="default or lite"),
-    config_file: Optional[Path] = typer.Option(None, "--config", help="JSON/YAML config file (overrides --preset)"),
+    preset: PresetOption = "default",
+    config_file: ConfigFileOption = None,
     seed: int = typer.Option(0, "--seed", help="random seed"),
-    weights: Optional[str] = typer.Option(None, "--weights", help="weights file (own format or reference layout)"),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda"),
+    weights: WeightsOption = None,
+    device: DeviceOption = "auto",
     tile_factor: float = typer.Option(1.5, "--tile-factor", help="tile side = this x the submap's horizontal diameter"),
     overlap: float = typer.Option(0.5, "--overlap", help="share of a tile its neighbour covers, in [0, 1)"),
     refine: Optional[RefineMethod] = typer.Option(None, "--refine", help="icp: refine the winning pose with Open3D GICP "

@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from ..options import DeviceOption
+
 
 def _parse_kinds(text: str | None) -> tuple[str, ...] | None:
     """"object,cad,rgbd" -> ("object", "cad", "rgbd"); unknown names are an error naming the known ones."""
@@ -37,7 +39,7 @@ def train_command(
     lr_halve_every: int = typer.Option(2500, "--lr-halve-every", help="steps between learning-rate halvings"),
     workers: int = typer.Option(2, "--workers", help="processes that simulate pairs"),
     seed: int = typer.Option(0, "--seed", help="random seed of the simulation and the training"),
-    device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu, cuda or cuda:N"),
+    device: DeviceOption = "auto",
     bf16: bool = typer.Option(False, "--bf16/--no-bf16", help="bfloat16 autocast on CPU"),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop (with a checkpoint) after this long"),
     resume: bool = typer.Option(True, "--resume/--restart", help="continue from the checkpoint in --workdir"),
