@@ -80,8 +80,8 @@ def main() -> None:
                              "rte": rte, "rre": rre, "good": bool(is_success(rte, rre, pair.thresholds)),
                              "success": bool(result.success), "inliers": result.num_inliers,
                              "confidence": result.confidence, "seconds": time.perf_counter() - start,
-                             "overlap": result.evidence.get("overlap"),
-                             "rival_overlap": result.evidence.get("rival_overlap")}
+                             "overlap": result.evidence.overlap,
+                             "rival_overlap": result.evidence.rival_overlap}
                 if args.out is not None:
                     with args.out.open("a") as f:
                         f.write(json.dumps(done[key]) + "\n")

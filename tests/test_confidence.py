@@ -19,8 +19,10 @@ from bufferx.confidence import (
     judge,
     load_model,
 )
-from bufferx.evidence import RIVAL_ADVANTAGE_Z, Evidence, ScaleMatches, scale_agreement_evidence
+from bufferx.consensus import scale_agreement_evidence
+from bufferx.evidence import RIVAL_ADVANTAGE_Z, Evidence, ScaleMatches
 from bufferx.geometry import make_transform, rotation_z
+from bufferx.result import EvidenceReport
 from bufferx.verification import aligned_overlap
 
 
@@ -181,7 +183,7 @@ def test_scale_agreement_evidence_finds_the_scales_that_agree():
 
 
 def test_distinct_rival_is_the_best_supported_different_pose():
-    from bufferx.evidence import distinct_rival
+    from bufferx.consensus import distinct_rival
 
     rng = np.random.default_rng(2)
     T = make_transform(rotation_z(0.2), [0.5, 0.0, 0.0])
@@ -241,10 +243,11 @@ def test_pair_without_overlap_is_flagged_unsuccessful(model):
     assert not result.success
     assert 0.0 <= result.confidence < model.threshold
     assert isinstance(result.failure_reason, str) and result.failure_reason
-    assert set(result.evidence) >= {"num_inliers", "num_consensus", "margin", "overlap", "scale_agreement",
-                                    "rival_support", "rival_overlap"}
+    assert isinstance(result.evidence, EvidenceReport)
+    assert set(result.evidence.to_dict()) >= {"num_inliers", "num_consensus", "margin", "overlap", "scale_agreement",
+                                              "rival_support", "rival_overlap"}
     json.dumps(result.to_dict(), allow_nan=False)
-    assert result.to_dict()["evidence"] == result.evidence
+    assert result.to_dict()["evidence"] == result.evidence.to_dict()
 
 
 def test_correct_oracle_registration_is_flagged_successful(model):
@@ -261,4 +264,4 @@ def test_correct_oracle_registration_is_flagged_successful(model):
     assert rte < tau_t and rre < tau_r
     assert result.success, (result.confidence, result.failure_reason, result.evidence)
     assert result.confidence >= model.threshold and result.failure_reason is None
-    assert result.evidence["overlap"] > 0.2
+    assert result.evidence.overlap > 0.2

@@ -1,6 +1,7 @@
 """``bufferx.tools.explain.plain_reason``: the verdict in plain words, and the CLI printing it."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from types import SimpleNamespace
 
@@ -8,22 +9,24 @@ import numpy as np
 import pytest
 
 import bufferx.api
-from bufferx.result import RegistrationResult
+from bufferx.result import EvidenceReport, RegistrationResult
 from bufferx.tools.cli import main
 from bufferx.tools.explain import plain_reason
 
-GOOD = {"valid": True, "num_inliers": 120, "num_correspondences": 900, "num_consensus": 150, "margin": 0.3,
-        "num_scales": 3, "scale_agreement": 1.0, "overlap": 0.55, "rival_support": 0.2, "rival_overlap": 0.1,
-        "verify_rotation_deg": 0.4, "constraint": 0.02, "mode": "gravity"}
+GOOD = EvidenceReport(
+    valid=True, num_inliers=120, inlier_ratio=120 / 900, num_correspondences=900, num_consensus=150,
+    consensus_ratio=150 / 900, margin=0.3, num_scales=3, scale_agreement=1.0, scale_rotation_deg=(1.0, 1.0, 1.0),
+    scale_shift_voxels=(0.5, 0.5, 0.5), overlap=0.55, rival_support=0.2, rival_overlap=0.1, verify_rotation_deg=0.4,
+    verify_shift_voxels=None, constraint=0.02, mode="gravity", rival_distinct=None, rival_advantage=None)
 
 
 def _failed(reason: str | None, scales=("global", "middle", "local"), **evidence) -> SimpleNamespace:
-    return SimpleNamespace(success=False, confidence=0.31, failure_reason=reason, evidence={**GOOD, **evidence},
-                           scales_used=scales)
+    return SimpleNamespace(success=False, confidence=0.31, failure_reason=reason,
+                           evidence=dataclasses.replace(GOOD, **evidence), scales_used=scales)
 
 
 def test_a_success_needs_no_reason():
-    assert plain_reason(SimpleNamespace(success=True, evidence={}, failure_reason=None)) == ""
+    assert plain_reason(SimpleNamespace(success=True, evidence=None, failure_reason=None)) == ""
 
 
 def test_low_overlap_says_so_in_percent_with_what_to_try():
@@ -69,7 +72,7 @@ def test_register_prints_the_plain_reason_and_keeps_the_technical_one(tmp_path, 
         return RegistrationResult(
             T_target_source=np.eye(4), success=False, num_inliers=9, inlier_ratio=0.01, num_correspondences=900,
             voxel_size=0.05, radii={}, mode="lrf", scales_used=("middle",), solver="ransac", timings={"total": 1.0},
-            confidence=0.2, failure_reason=reason, evidence={**GOOD, "overlap": 0.08})
+            confidence=0.2, failure_reason=reason, evidence=dataclasses.replace(GOOD, overlap=0.08))
 
     monkeypatch.setattr(bufferx.api, "register", failed_register)
     assert main(["register", str(cloud), str(cloud)]) == 0
@@ -82,5 +85,6 @@ def test_register_prints_the_plain_reason_and_keeps_the_technical_one(tmp_path, 
 
 @pytest.mark.parametrize("evidence", [{}, {"overlap": None, "num_scales": "3"}])
 def test_missing_or_odd_evidence_never_raises(evidence):
-    result = SimpleNamespace(success=False, confidence=None, failure_reason="low overlap", evidence=evidence)
+    result = SimpleNamespace(success=False, confidence=None, failure_reason="low overlap",
+                             evidence=SimpleNamespace(**evidence))
     assert "overlap" in plain_reason(result)

@@ -116,8 +116,8 @@ def test_lite_early_exit_stops_after_one_scale(small_config):
     assert step.radius == result.radii["middle"] and step.source_keypoints == step.target_keypoints == 300
     assert step.num_matches == result.num_correspondences
     # the trace counts the scale's best per-match hypothesis; the winner may be a triple hypothesis (LRF mode) with more
-    assert 0 < step.num_consensus <= result.evidence["num_consensus"]
-    np.testing.assert_array_equal(step.T_target_source, result.verification["T_target_source_global"])
+    assert 0 < step.num_consensus <= result.evidence.num_consensus
+    np.testing.assert_array_equal(step.T_target_source, result.verification.T_target_source_global)
 
 
 def test_support_exit_stops_on_consensus_inliers_when_the_solver_counts_few(small_config):
@@ -409,7 +409,7 @@ def test_a_tilted_lidar_pair_is_solved_levelled_and_its_pose_composed_back(small
     rte, rre = transform_errors(result.T_target_source, T_gt)
     assert rre < 1.0 and rte < 0.5
     # the per-scale trace and the verification's global pose are in the input frames too
-    _, rre_global = transform_errors(np.asarray(result.verification["T_target_source_global"]), T_gt)
+    _, rre_global = transform_errors(result.verification.T_target_source_global, T_gt)
     assert rre_global < 2.0
 
 

@@ -1,12 +1,15 @@
 """The local verification of a global pose (bufferx.verification)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from bufferx.config import BufferXConfig, VerificationConfig
 from bufferx.errors import ConfigError
 from bufferx.geometry import make_transform, rotation_z, transform_errors
+from bufferx.result import EvidenceReport, VerificationReport
 from bufferx.verification import TargetSurface, aligned_overlap, strided_sample, verify_pose
 
 
@@ -121,20 +124,21 @@ def test_the_pipeline_returns_the_verified_pose_and_reports_the_verification():
     runs = {name: _oracle_pipeline(pair, base.replace(verify=v)).register(pair.source, pair.target, seed=0)
             for name, v in (("on", {}), ("measure", {"apply": False}), ("off", {"enabled": False}))}
     on, measure, off = runs["on"], runs["measure"], runs["off"]
-    assert set(on.verification) == {"accepted", "rotation_deg", "shift_voxels", "overlap", "constraint", "iterations",
-                                    "T_target_source_global"}
-    np.testing.assert_allclose(on.verification["T_target_source_global"], off.T_target_source, atol=1e-12)
-    assert "verify" in on.timings and on.evidence["constraint"] is not None and on.evidence["mode"] == "gravity"
+    assert isinstance(on.verification, VerificationReport) and isinstance(on.evidence, EvidenceReport)
+    names = {"accepted", "rotation_deg", "shift_voxels", "overlap", "constraint", "iterations", "T_target_source_global"}
+    assert {f.name for f in dataclasses.fields(on.verification)} == names == set(on.verification.to_dict())
+    np.testing.assert_allclose(on.verification.T_target_source_global, off.T_target_source, atol=1e-12)
+    assert "verify" in on.timings and on.evidence.constraint is not None and on.evidence.mode == "gravity"
     # measuring only returns the global pose, which is what the disabled stage returns too
     np.testing.assert_array_equal(measure.T_target_source, off.T_target_source)
-    assert measure.verification == on.verification and off.verification is None
-    assert off.evidence["verify_rotation_deg"] is None and off.evidence["overlap"] is not None
+    assert measure.verification.to_dict() == on.verification.to_dict() and off.verification is None
+    assert off.evidence.verify_rotation_deg is None and off.evidence.overlap is not None
     # the oracle's global pose is near exact (0.2 deg); the verified one stays within the ICP's accuracy on
     # ring-structured LiDAR scans (its effect from real global poses: benchmarks/verification.py)
     _, rre_on = transform_errors(on.T_target_source, pair.T_target_source)
     assert rre_on < 1.0
     assert not np.array_equal(on.T_target_source, off.T_target_source)
-    assert on.to_dict()["verification"] == on.verification
+    assert on.to_dict()["verification"] == on.verification.to_dict()
 
 
 def test_translate_frames_and_median_displacement():

@@ -34,11 +34,11 @@ def run_one(pair, keypoints: int, first: str) -> dict:
     source, target = load_cloud(pair.source), load_cloud(pair.target)
     result = bx.register(source, target)
     alone, last = result.trace[0], result.trace[-1]
-    pooled_pose = result.verification["T_target_source_global"] if result.verification else result.T_target_source
+    pooled_pose = result.verification.T_target_source_global if result.verification else result.T_target_source
     stages = [
         {"T": alone.T_target_source, "inliers": alone.num_solver_inliers, "consensus": alone.num_consensus,
          "correspondences": alone.num_matches, "seconds": alone.elapsed_s},
-        {"T": np.asarray(pooled_pose), "inliers": result.num_inliers, "consensus": result.evidence["num_consensus"],
+        {"T": np.asarray(pooled_pose), "inliers": result.num_inliers, "consensus": result.evidence.num_consensus,
          "correspondences": result.num_correspondences, "seconds": last.elapsed_s},
     ]
     record = {"case_id": pair.case_id, "domain": pair.domain, "keypoints": keypoints, "first": first, "stages": []}

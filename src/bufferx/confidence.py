@@ -25,6 +25,7 @@ import numpy as np
 
 from .errors import BufferXError
 from .evidence import AGREEMENT_MAX_ROTATION_DEG, AGREEMENT_MAX_SHIFT_VOXELS, Evidence
+from .result import EvidenceReport
 
 __all__ = [
     "FEATURES",
@@ -32,6 +33,7 @@ __all__ = [
     "ConfidenceModel",
     "ConfidenceModelError",
     "agreement_thresholds",
+    "evidence_report",
     "evidence_to_dict",
     "judge",
     "load_model",
@@ -286,9 +288,15 @@ def load_model(path: str | Path | None = None) -> ConfidenceModel:
     return _load_cached(str(path), mtime)
 
 
+def evidence_report(evidence: Evidence) -> EvidenceReport:
+    """The evidence as the result reports it (``RegistrationResult.evidence``): its scale agreement at the shipped
+    model's thresholds."""
+    return EvidenceReport.of(evidence, *agreement_thresholds(load_model().params))
+
+
 def evidence_to_dict(evidence: Evidence) -> dict[str, Any]:
-    """``evidence.to_dict`` with the shipped model's agreement thresholds (``RegistrationResult.evidence``)."""
-    return evidence.to_dict(*agreement_thresholds(load_model().params))
+    """``evidence_report(evidence).to_dict()``: the ``evidence`` object of ``RegistrationResult.to_dict``."""
+    return evidence_report(evidence).to_dict()
 
 
 def judge(evidence: Evidence, failure_reason: str | None = None) -> tuple[bool, float, str | None]:

@@ -6,6 +6,10 @@ give more, from the matched positions alone (``triple_hypotheses``), for
 surfaces whose local frames or yaws are unreliable. Match m is an inlier of hypothesis n when
 ``|R_n p_m + t_n - q_m| < eps_m``; the hypothesis with the most inliers wins.
 
+What the hypotheses say about the final pose, for the confidence (``evidence.Evidence``):
+``scale_agreement_evidence`` compares each scale's own best hypothesis with it, ``distinct_rival``
+finds the best-supported *different* pose (refined on its own inliers).
+
 The H x L check is done in blocks of hypotheses, so memory is O(chunk * L). The
 squared residual of a block is one matrix product: with centred coordinates
 |R p + t - q|^2 = |p|^2 + |q|^2 + |t|^2 + 2 (R^T t).p - 2 t.q - 2 <R, q p^T>,
@@ -13,13 +17,18 @@ evaluated in float64 (float32 loses too much to cancellation at 100 m ranges).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Sequence
+
 import numpy as np
 import torch
 from scipy.spatial.distance import cdist
 
 from .errors import ConfigError, PointCloudError
-from .geometry import batched_kabsch, rotation_z
+from .evidence import AGREEMENT_MAX_ROTATION_DEG, AGREEMENT_MAX_SHIFT_VOXELS, ScaleMatches
+from .geometry import batched_kabsch, make_transform, median_displacement, rotation_error_deg, rotation_z
 from .patches import NUM_AZIMUTH
+from .solvers.refit import kabsch_refit
 
 
 def hypotheses_from_matches(
@@ -250,6 +259,114 @@ def consensus_margin(counts: np.ndarray, inlier_mask: np.ndarray | None = None,
         others = counts[~copies]
         rival = int(others.max()) if len(others) else 0
     return rival / best
+
+
+@dataclass(frozen=True)
+class ScaleAgreement:
+    """Per scale that ran (in run order): its own best hypothesis against the final pose, None for a
+    scale without matches. rotation_deg: rotation angle to the final pose; shift_voxels: median
+    displacement |T_k p - T p| / voxel over that hypothesis' inlier matches; consensus: its inliers."""
+
+    rotation_deg: tuple[float | None, ...]
+    shift_voxels: tuple[float | None, ...]
+    consensus: tuple[int | None, ...]
+
+
+def scale_agreement_evidence(
+    scales: Sequence[ScaleMatches],
+    eps: np.ndarray,
+    T: np.ndarray,
+    voxel: float,
+    chunk_size: int = 256,
+) -> ScaleAgreement:
+    """Per scale: how far its own best hypothesis is from the final pose T (4, 4).
+
+    scales: each scale's matches as the pipeline pools them (``ScaleMatches.pool``); eps: the pooled
+    per-match inlier thresholds (sum L_k,). Each scale's best hypothesis is chosen on that scale's
+    own matches (independent of the other scales).
+    """
+    rotations: list[float | None] = []
+    shifts: list[float | None] = []
+    consensus: list[int | None] = []
+    start = 0
+    for scale in scales:
+        p, q, R, t = scale.p, scale.q, scale.R, scale.t
+        n = len(p)
+        eps_k = eps[start : start + n]
+        start += n
+        if n == 0:
+            rotations.append(None)
+            shifts.append(None)
+            consensus.append(None)
+            continue
+        best, mask, _ = best_hypothesis(R, t, p, q, eps_k, chunk_size)
+        T_k = make_transform(R[best], t[best])
+        rotations.append(rotation_error_deg(T_k[:3, :3], T[:3, :3]))
+        support = p[mask] if mask.any() else p[best : best + 1]
+        shifts.append(median_displacement(support, T_k, T) / voxel)
+        consensus.append(int(mask.sum()))
+    return ScaleAgreement(tuple(rotations), tuple(shifts), tuple(consensus))
+
+
+def distinct_rival(
+    R: np.ndarray,
+    t: np.ndarray,
+    p: np.ndarray,
+    q: np.ndarray,
+    eps: np.ndarray,
+    counts: np.ndarray,
+    T: np.ndarray,
+    voxel: float,
+    max_rotation_deg: float = AGREEMENT_MAX_ROTATION_DEG,
+    max_shift_voxels: float = 2.0 * AGREEMENT_MAX_SHIFT_VOXELS,
+    candidates: int = 256,
+    triples: np.ndarray | None = None,
+) -> tuple[np.ndarray | None, float]:
+    """The best-supported hypothesis that is a *different* answer from T (4, 4), refined on its own inliers.
+
+    R (H, 3, 3), t (H, 3): the hypotheses (one per match, then any triples'); p, q (L, 3), eps (L,): the matches
+    and their thresholds; counts (H,): each hypothesis' inliers. A rival must be a different pose
+    (rotation to T above ``max_rotation_deg`` or, at the centroid of p, a displacement above
+    ``max_shift_voxels`` voxels), before and after its refinement, and be supported by other matches
+    than T (at most half of its inliers are inliers of T): a noisy copy of the winner is no rival.
+    The ``candidates`` best-supported different poses are tried in order. ``triples`` (K, 3): the matches
+    the last K hypotheses were fitted to (``consensus.triple_hypotheses``); one fitted to an inlier of T is
+    left out before the candidates are chosen (thousands of such near copies would fill the list).
+    Returns (T_rival (4, 4) or None when there is none, its support / the best support).
+    """
+    if len(counts) == 0 or counts.max() <= 0:
+        return None, 0.0
+    centre = p.mean(axis=0)
+
+    def different(R_h: np.ndarray, t_h: np.ndarray) -> np.ndarray:
+        """(H,) bool for poses R_h (H, 3, 3), t_h (H, 3)."""
+        cos = (np.einsum("ij,hij->h", T[:3, :3], R_h) - 1.0) / 2.0
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        shift = np.linalg.norm(R_h @ centre + t_h - (T[:3, :3] @ centre + T[:3, 3]), axis=1) / voxel
+        return (angle > max_rotation_deg) | (shift > max_shift_voxels)
+
+    final_inliers = np.linalg.norm(p @ T[:3, :3].T + T[:3, 3] - q, axis=1) < eps
+    candidate = different(R, t)
+    if triples is not None and len(triples):
+        triples = np.asarray(triples).reshape(-1, 3)
+        candidate[len(R) - len(triples):] &= ~final_inliers[triples].any(axis=1)
+    order = np.flatnonzero(candidate)
+    order = order[np.argsort(-counts[order], kind="stable")][:candidates]
+    if len(order) == 0:
+        return None, 0.0
+    # inlier masks of the candidates (C, L) in one go
+    residual = p[None] @ R[order].transpose(0, 2, 1) + (t[order][:, None, :] - q[None])
+    owns = np.einsum("cli,cli->cl", residual, residual) < (eps * eps)[None]
+    for index, own in zip(order, owns):
+        if not own.any() or (own & final_inliers).sum() > 0.5 * own.sum():
+            continue
+        T_rival = make_transform(R[index], t[index])
+        if own.sum() >= 3:
+            T_rival, _ = kabsch_refit(T_rival, p[own], q[own], tau=float(np.median(eps)), iterations=10, inliers_only=True)
+            if not different(T_rival[None, :3, :3], T_rival[None, :3, 3])[0]:
+                continue
+        return T_rival, float(counts[index] / counts.max())
+    return None, 0.0
 
 
 def _inlier_blocks(R, t, p, q, eps, chunk_size: int, device):

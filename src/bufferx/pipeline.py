@@ -22,15 +22,15 @@ from . import bootstrap as bootstrap_stage
 from . import consensus, matching
 from .bootstrap import BootstrapEstimate
 from .config import BufferXConfig
-from .confidence import evidence_to_dict, judge
+from .confidence import evidence_report, judge
 from .errors import ConfigError
-from .evidence import Evidence, ScaleMatches, distinct_rival, scale_agreement_evidence
+from .evidence import Evidence, ScaleMatches
 from .feature_cache import CloudFeatures, FeatureCache, FeatureSettings, stream_rng
 from .geometry import make_transform
 from .inputs import PreparedPair, prepare_pair
 from .nn.encoders import Models, PatchEncoder, YawEstimator, load_models, thread_probe
 from .nn.yaw import yaw_radians
-from .result import Refinement, RegistrationResult, ScaleTrace
+from .result import Refinement, RegistrationResult, ScaleTrace, VerificationReport
 from .run_log import Progress, RunLog
 from .solvers import make_solver, solver_threshold
 from .solvers.refit import kabsch_refit
@@ -43,7 +43,7 @@ class _Solution:
 
     evidence: what the solve knows (the overlaps and the verification come from ``check_pose``);
     failure_reason: set when there were no matches or no valid solver result; T_rival (4, 4): the
-    best distinct rival pose (evidence.distinct_rival) or None; scale_consensus: per pooled scale,
+    best distinct rival pose (consensus.distinct_rival) or None; scale_consensus: per pooled scale,
     the inliers of its own best hypothesis (None without matches).
     """
 
@@ -216,10 +216,9 @@ class BufferX:
                         "source_downsampled": len(boot.source_down), "target_downsampled": len(boot.target_down)},
             config=cfg.to_dict(),
             refinement=refinement,
-            evidence=evidence_to_dict(evidence),
-            verification=None if verified is None else {
-                **verified.to_dict(),
-                "T_target_source_global": _to_input(prepared, boot, solution.T_target_source).tolist()},
+            evidence=evidence_report(evidence),
+            verification=None if verified is None else VerificationReport.of(
+                verified, _to_input(prepared, boot, solution.T_target_source)),
             trace=trace,
             notes=prepared.notes + boot.notes,
         )
@@ -330,8 +329,9 @@ class BufferX:
         reason = None if out.valid else (
             f"the {solver.name} solver found no valid solution on {int(mask.sum())} consensus inliers")
         with run.timed("confidence"):  # do the scales agree on the pose; is there a distinct rival pose?
-            agreement = scale_agreement_evidence(scales, eps, T, voxel, cfg.consensus.chunk_size)
-            T_rival, rival_support = distinct_rival(R, t, pooled.p, pooled.q, eps, counts, T, voxel, triples=triples)
+            agreement = consensus.scale_agreement_evidence(scales, eps, T, voxel, cfg.consensus.chunk_size)
+            T_rival, rival_support = consensus.distinct_rival(R, t, pooled.p, pooled.q, eps, counts, T, voxel,
+                                                              triples=triples)
         evidence = Evidence(bool(out.valid), int(out.num_inliers if out.valid else 0), len(pooled), int(mask.sum()),
                             float(margin), agreement.rotation_deg, agreement.shift_voxels, rival_support=rival_support,
                             mode=boot.mode)

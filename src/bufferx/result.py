@@ -1,10 +1,20 @@
-"""The frozen result of one registration."""
+"""The frozen result of one registration and its typed parts.
+
+Frames and units: every pose ``T_target_source`` (4, 4) maps source points into the target frame
+(``q = R p + t``), between the input frames; lengths are in the input units; angles in degrees;
+``_voxels`` values are multiples of the estimated voxel size (``RegistrationResult.voxel_size``).
+"""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .evidence import Evidence
+    from .verification import Verification
 
 
 @dataclass(frozen=True)
@@ -108,6 +118,155 @@ def _matrix(T: np.ndarray) -> list[list[float]]:
 
 
 @dataclass(frozen=True)
+class EvidenceReport:
+    """What ``success`` and ``confidence`` were judged on (``RegistrationResult.evidence``): an ``evidence.Evidence``
+    with its derived ratios and its scale agreement at the judging model's thresholds (``EvidenceReport.of``;
+    ``confidence.evidence_report``). Values as the JSON shows them: a non-finite number is None.
+
+    valid: the solver found a valid solution. num_inliers: its inliers among the matches (0 when not valid);
+    num_correspondences: the pooled mutual matches of the scales that ran; inlier_ratio: num_inliers /
+    num_correspondences (0 without matches). num_consensus: inliers of the winning hypothesis (per match or
+    triple); consensus_ratio: num_consensus / num_correspondences. margin: the best rival hypothesis' support /
+    the winner's, in [0, 1] (lower is clearer; ``consensus.consensus_margin``). num_scales: the scales pooled;
+    scale_agreement: share of them whose own best hypothesis is within the model's rotation / shift thresholds of
+    the final pose (None with one scale); scale_rotation_deg / scale_shift_voxels: per scale, in run order, that
+    hypothesis' rotation to the final pose (degrees) and median displacement over its inlier matches (voxels;
+    None for a scale without matches). overlap: share of up to 3,000 strided downsampled source points with a
+    downsampled target point within 2.5 voxels under the verified pose. rival_support / rival_overlap: the best
+    *distinct* pose the matches support (``consensus.distinct_rival``): its support as a share of the winner's
+    and its overlap (0 without a rival); rival_distinct: the verified rival is still a different pose (None until
+    measured); rival_advantage: how significantly it overlaps more (McNemar's paired z statistic, ~N(0, 1) when
+    the two fit alike). verify_rotation_deg / verify_shift_voxels: how far the local verification's ICP moved the
+    global pose (degrees, voxels); constraint: how well the overlapping surfaces pin the pose (unit-free, near 0
+    for one plane); all three None when the verification did not run. mode: "gravity" or "lrf".
+    """
+
+    valid: bool
+    num_inliers: int
+    inlier_ratio: float
+    num_correspondences: int
+    num_consensus: int
+    consensus_ratio: float
+    margin: float | None
+    num_scales: int
+    scale_agreement: float | None
+    scale_rotation_deg: tuple[float | None, ...]
+    scale_shift_voxels: tuple[float | None, ...]
+    overlap: float | None
+    rival_support: float | None
+    rival_overlap: float | None
+    verify_rotation_deg: float | None
+    verify_shift_voxels: float | None
+    constraint: float | None
+    mode: str | None
+    rival_distinct: bool | None
+    rival_advantage: float | None
+
+    @classmethod
+    def of(cls, evidence: "Evidence", max_rotation_deg: float, max_shift_voxels: float) -> "EvidenceReport":
+        """The report of ``evidence``, its ``scale_agreement`` at the given thresholds (degrees, voxels)."""
+        return cls(
+            valid=bool(evidence.valid),
+            num_inliers=int(evidence.num_inliers),
+            inlier_ratio=_finite(evidence.inlier_ratio),
+            num_correspondences=int(evidence.num_correspondences),
+            num_consensus=int(evidence.num_consensus),
+            consensus_ratio=_finite(evidence.consensus_ratio),
+            margin=_finite(evidence.margin),
+            num_scales=evidence.num_scales,
+            scale_agreement=evidence.scale_agreement(max_rotation_deg, max_shift_voxels),
+            scale_rotation_deg=tuple(_finite(v) for v in evidence.scale_rotation_deg),
+            scale_shift_voxels=tuple(_finite(v) for v in evidence.scale_shift_voxels),
+            overlap=_finite(evidence.overlap),
+            rival_support=_finite(evidence.rival_support),
+            rival_overlap=_finite(evidence.rival_overlap),
+            verify_rotation_deg=_finite(evidence.verify_rotation_deg),
+            verify_shift_voxels=_finite(evidence.verify_shift_voxels),
+            constraint=_finite(evidence.constraint),
+            mode=evidence.mode,
+            rival_distinct=evidence.rival_distinct,
+            rival_advantage=_finite(evidence.rival_advantage),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (strict JSON: no NaN / inf): the ``evidence`` object of ``bufferx register --json``."""
+        return {
+            "valid": bool(self.valid),
+            "num_inliers": int(self.num_inliers),
+            "inlier_ratio": _finite(self.inlier_ratio),
+            "num_correspondences": int(self.num_correspondences),
+            "num_consensus": int(self.num_consensus),
+            "consensus_ratio": _finite(self.consensus_ratio),
+            "margin": _finite(self.margin),
+            "num_scales": self.num_scales,
+            "scale_agreement": self.scale_agreement,
+            "scale_rotation_deg": [_finite(v) for v in self.scale_rotation_deg],
+            "scale_shift_voxels": [_finite(v) for v in self.scale_shift_voxels],
+            "overlap": _finite(self.overlap),
+            "rival_support": _finite(self.rival_support),
+            "rival_overlap": _finite(self.rival_overlap),
+            "verify_rotation_deg": _finite(self.verify_rotation_deg),
+            "verify_shift_voxels": _finite(self.verify_shift_voxels),
+            "constraint": _finite(self.constraint),
+            "mode": self.mode,
+            "rival_distinct": self.rival_distinct,
+            "rival_advantage": _finite(self.rival_advantage),
+        }
+
+
+@dataclass(frozen=True)
+class VerificationReport:
+    """What the local verification of the global pose did (``RegistrationResult.verification``; see
+    ``verification.verify_pose``): accepted: its refined pose was kept (else the global pose stayed: it lost
+    overlap); rotation_deg / shift_voxels: how far its ICP moved the global pose (degrees; median displacement of
+    the source sample in voxels), reported even when not accepted; overlap: share of the source sample within
+    2.5 voxels of the target at the kept pose; constraint: how well the overlapping surfaces pin that pose
+    (unit-free; near 0 when one plane is all that overlaps); iterations: ICP steps run; T_target_source_global
+    (4, 4): the pose before the verification, between the input frames (input units).
+    """
+
+    accepted: bool
+    rotation_deg: float
+    shift_voxels: float
+    overlap: float
+    constraint: float
+    iterations: int
+    T_target_source_global: np.ndarray
+
+    @classmethod
+    def of(cls, verification: "Verification", T_target_source_global: np.ndarray) -> "VerificationReport":
+        """The report of one ``verification.Verification`` with the global pose (4, 4) in the input frames."""
+        return cls(
+            accepted=bool(verification.accepted),
+            rotation_deg=float(verification.rotation_deg),
+            shift_voxels=float(verification.shift_voxels),
+            overlap=float(verification.overlap),
+            constraint=float(verification.constraint),
+            iterations=int(verification.iterations),
+            T_target_source_global=np.asarray(T_target_source_global, dtype=np.float64),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: the ``verification`` object of ``bufferx register --json``."""
+        return {
+            "accepted": bool(self.accepted),
+            "rotation_deg": float(self.rotation_deg),
+            "shift_voxels": float(self.shift_voxels),
+            "overlap": float(self.overlap),
+            "constraint": float(self.constraint),
+            "iterations": int(self.iterations),
+            "T_target_source_global": _matrix(self.T_target_source_global),
+        }
+
+
+def _finite(value: float | None) -> float | None:
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+@dataclass(frozen=True)
 class RegistrationResult:
     """What ``BufferX.register`` returns.
 
@@ -133,13 +292,13 @@ class RegistrationResult:
     num_points: dict[str, int] = field(default_factory=dict)
     config: dict[str, Any] = field(default_factory=dict)
     refinement: Refinement | None = None  # set when config.refine.method is not "none"
-    # what success / confidence were judged on (bufferx.confidence.evidence_to_dict of an evidence.Evidence):
-    # inlier counts and ratios, consensus margin, agreement across scales, overlap of the aligned clouds
-    evidence: dict[str, Any] = field(default_factory=dict)
-    # the local verification of the global pose (bufferx.verification.Verification.to_dict(): accepted,
-    # rotation_deg, shift_voxels, overlap, constraint, iterations; and T_target_source_global, the pose
-    # before it, in the original frames); None when config.verify is off
-    verification: dict[str, Any] | None = None
+    # what success / confidence were judged on (an EvidenceReport: inlier counts and ratios, consensus margin,
+    # agreement across scales, overlap of the aligned clouds, the rival pose, what the verification showed);
+    # None only for a result not made by the pipeline (to_dict then gives {})
+    evidence: EvidenceReport | None = None
+    # the local verification of the global pose (a VerificationReport: accepted, rotation_deg, shift_voxels,
+    # overlap, constraint, iterations, T_target_source_global); None when config.verify is off
+    verification: VerificationReport | None = None
     # one ScaleTrace per scale run, in run order: keypoints, matches, consensus, and the pose of a scale
     # solved alone (early exit)
     trace: tuple[ScaleTrace, ...] = ()
@@ -177,8 +336,8 @@ class RegistrationResult:
             "num_points": {k: int(v) for k, v in self.num_points.items()},
         }
         out["refinement"] = self.refinement.to_dict() if self.refinement is not None else None
-        out["evidence"] = dict(self.evidence)
-        out["verification"] = None if self.verification is None else dict(self.verification)
+        out["evidence"] = {} if self.evidence is None else self.evidence.to_dict()
+        out["verification"] = None if self.verification is None else self.verification.to_dict()
         out["trace"] = [scale.to_dict() for scale in self.trace]
         if include_config:
             out["config"] = self.config

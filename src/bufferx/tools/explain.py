@@ -1,6 +1,6 @@
 """Why a registration was judged unsuccessful, in plain words, with what to try.
 
-``plain_reason(result)`` reads ``result.evidence`` (``confidence.evidence_to_dict``) and
+``plain_reason(result)`` reads ``result.evidence`` (a ``result.EvidenceReport``, by attribute) and
 ``result.failure_reason`` (the model's own, technical message, left as it is) and returns one or
 two sentences for a person: what the evidence says about the clouds and what to do next. Pure:
 no I/O, no model. A finding counts when the failure reason names it (the calibrated model's
@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Optional
+from typing import Any, Callable, Optional
 
 __all__ = ["plain_reason"]
 
@@ -21,12 +21,13 @@ _VIEW = "look at the pair with --plot or --html"
 @dataclass(frozen=True)
 class _Finding:
     pattern: str  # how the technical failure reason names this evidence (a regex, case-insensitive)
-    weak: Callable[[Mapping[str, Any]], bool]  # is the evidence value weak on its own?
-    say: Callable[[Mapping[str, Any], Any], str]  # (evidence, result) -> the plain sentence
+    weak: Callable[[Any], bool]  # is the evidence value weak on its own?
+    say: Callable[[Any, Any], str]  # (evidence, result) -> the plain sentence
 
 
-def _number(evidence: Mapping[str, Any], key: str) -> Optional[float]:
-    value = evidence.get(key)
+def _number(evidence: Any, key: str) -> Optional[float]:
+    """The evidence's number ``key`` (an attribute; None when missing, not a number or not finite)."""
+    value = getattr(evidence, key, None)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         return None
     return float(value)
@@ -36,11 +37,11 @@ def _percent(value: Optional[float]) -> str:
     return "unknown" if value is None else f"{100 * value:.0f} %"
 
 
-def _lower_than(key: str, limit: float) -> Callable[[Mapping[str, Any]], bool]:
+def _lower_than(key: str, limit: float) -> Callable[[Any], bool]:
     return lambda e: (_number(e, key) is not None and _number(e, key) < limit)
 
 
-def _higher_than(key: str, limit: float) -> Callable[[Mapping[str, Any]], bool]:
+def _higher_than(key: str, limit: float) -> Callable[[Any], bool]:
     return lambda e: (_number(e, key) is not None and _number(e, key) > limit)
 
 
@@ -49,17 +50,17 @@ def _other_preset(result: Any) -> str:
     return "try --preset default" if len(getattr(result, "scales_used", ()) or ()) <= 1 else "try another --seed"
 
 
-def _no_matches(e: Mapping[str, Any], result: Any) -> str:
+def _no_matches(e: Any, result: Any) -> str:
     return ("no consistent point matches were found between the clouds: check that both files show the same "
             "place or object, at the same scale (both in metres, say)")
 
 
-def _overlap(e: Mapping[str, Any], result: Any) -> str:
+def _overlap(e: Any, result: Any) -> str:
     return (f"the overlap between the aligned clouds is small ({_percent(_number(e, 'overlap'))} of the source lies "
             f"on the target): check that they show the same place, or {_other_preset(result)}")
 
 
-def _scales(e: Mapping[str, Any], result: Any) -> str:
+def _scales(e: Any, result: Any) -> str:
     n = int(_number(e, "num_scales") or 0)
     agreement = _number(e, "scale_agreement")
     if n < 2 or agreement is None:
@@ -70,40 +71,40 @@ def _scales(e: Mapping[str, Any], result: Any) -> str:
             f"wrong: {_VIEW}, or try another --seed")
 
 
-def _flat(e: Mapping[str, Any], result: Any) -> str:
+def _flat(e: Any, result: Any) -> str:
     return ("the overlapping part is mostly one flat surface (a floor or a wall), which cannot fix the pose along "
             "it: use clouds with more structure in the overlap (corners, furniture, several walls)")
 
 
-def _ambiguous(e: Mapping[str, Any], result: Any) -> str:
+def _ambiguous(e: Any, result: Any) -> str:
     support = _number(e, "rival_support")
     share = "" if support is None else f" (it has {_percent(support)} of the answer's support)"
     return (f"a quite different pose fits almost as well{share}: the scene may be symmetric or repetitive "
             f"(a box-shaped room, a corridor, a symmetric object); crop to a distinctive part or add context")
 
 
-def _few_matches(e: Mapping[str, Any], result: Any) -> str:
+def _few_matches(e: Any, result: Any) -> str:
     consensus = _number(e, "num_consensus")
     count = "few" if consensus is None else f"only {int(consensus)}"
     return (f"{count} point matches support the pose: the clouds may overlap little or differ a lot in density "
             f"or noise; {_other_preset(result)}")
 
 
-def _moved(e: Mapping[str, Any], result: Any) -> str:
+def _moved(e: Any, result: Any) -> str:
     degrees = _number(e, "verify_rotation_deg")
     amount = "" if degrees is None else f" by {degrees:.1f} degrees"
     return (f"the local check (a short ICP) had to turn the pose{amount}, so the global estimate was off: "
             f"{_VIEW} before trusting it")
 
 
-def _no_gravity(e: Mapping[str, Any], result: Any) -> str:
+def _no_gravity(e: Any, result: Any) -> str:
     return ("the clouds share no common up direction, so the pose was searched over all 3D rotations and needs "
             "stronger evidence: if both are scans with z up (LiDAR), check that z is up in both files")
 
 
 # In the order a person should read them when the failure reason names none (most telling first).
 _FINDINGS = (
-    _Finding(r"no valid solution|no (mutual )?matches|no correspondences", lambda e: e.get("valid") is False
+    _Finding(r"no valid solution|no (mutual )?matches|no correspondences", lambda e: getattr(e, "valid", None) is False
              or _number(e, "num_correspondences") == 0, _no_matches),
     _Finding(r"ambiguous|different pose", lambda e: _higher_than("rival_support", 0.85)(e)
              or _higher_than("rival_overlap", 0.8)(e), _ambiguous),
@@ -125,7 +126,7 @@ def plain_reason(result: Any, limit: int = 2) -> str:
     """
     if getattr(result, "success", False):
         return ""
-    evidence: Mapping[str, Any] = getattr(result, "evidence", None) or {}
+    evidence = getattr(result, "evidence", None)  # an EvidenceReport, or None: every value then unknown
     reason = getattr(result, "failure_reason", None) or ""
     named = []  # findings the technical reason names, in its order
     for finding in _FINDINGS:

@@ -249,7 +249,7 @@ def register_record(source, target, T_gt, thresholds, preset: str, base: dict) -
         **base,
         "preset": preset,
         "config": config_hash(preset),
-        "evidence": result.evidence,
+        "evidence": result.evidence.to_dict(),
         "correct": bool(correct),
         "rte": rte,
         "rte_centroid": rte_centroid,
