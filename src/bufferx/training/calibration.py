@@ -345,6 +345,7 @@ def read_records(path: Path) -> list[dict]:
 
 
 def append_records(path: Path, records: Iterable[dict]) -> None:
+    """Append-only journal, synced per batch; read_records skips a line cut by a crash."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a") as fh:
         for record in records:
@@ -700,12 +701,12 @@ def fit_and_report(options: CalibrationOptions, records_path: Path,
     model_meta["report"] = report
     model_meta["collection_seconds"] = seconds
     model = ConfidenceModel(features, mean, scale, coef, intercept, threshold, impute_values, reference, params, model_meta)
-    if not options.no_write:
-        from ..io import atomic_write
+    from ..io import atomic_write
 
+    if not options.no_write:
         atomic_write(options.model_out, json.dumps(model.to_dict(), indent=2, allow_nan=False) + "\n")
         log(f"wrote {options.model_out}")
-    (records_path.parent / "report.md").write_text(text + "\n")
+    atomic_write(records_path.parent / "report.md", text + "\n")
     return model.to_dict(), text
 
 
