@@ -1,5 +1,8 @@
-"""Small constructed clouds shared by the benchmark tests."""
+"""Small constructed clouds (and a dataset over them) shared by the tests; importable as ``scenes``
+(pyproject: ``[tool.pytest.ini_options] pythonpath = ["tests"]``)."""
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -15,6 +18,23 @@ def box_scene(rng: np.random.Generator, n: int = 2000) -> np.ndarray:
         u[np.arange(per), rng.integers(0, 3, per)] = rng.integers(0, 2, per)
         parts.append(np.asarray(origin) + u * np.asarray(size))
     return np.concatenate(parts)
+
+
+def ring_scan(sensor, max_range: float, seed: int, rings: int = 24, per_ring: int = 600,
+              steepest_beam_deg: float = 60.0) -> np.ndarray:
+    """A spinning sensor 1.8 m above a flat ground at ``sensor`` (x, y): one ring of returns per beam, so
+    the points thin out with range as a real scan's do; plus posts (vertical structure) up to max_range."""
+    rng = np.random.default_rng(seed)
+    elevations = np.linspace(math.radians(steepest_beam_deg), math.atan(1.8 / max_range), rings)  # even in angle
+    ranges = 1.8 / np.tan(elevations)
+    phi = rng.uniform(0, 2 * math.pi, (rings, per_ring))
+    r = ranges[:, None] * (1 + rng.normal(0, 0.003, phi.shape))
+    ground = np.c_[(r * np.cos(phi)).ravel(), (r * np.sin(phi)).ravel(), rng.normal(0, 0.02, phi.size)]
+    num_posts = max(10, per_ring // 10)
+    posts = np.c_[rng.uniform(-max_range, max_range, (num_posts, 2)).repeat(30, axis=0),
+                  np.tile(np.linspace(0, 3, 30), num_posts)]
+    posts = posts[np.linalg.norm(posts[:, :2], axis=1) < max_range]
+    return np.vstack([ground, posts]) + np.r_[sensor[0], sensor[1], 0.0]
 
 
 class ListDataset:

@@ -450,6 +450,7 @@ def test_peer_voxel_resolution():
 # --------------------------------------------------------------------------- #
 # the loop
 # --------------------------------------------------------------------------- #
+@pytest.mark.slow  # ~6 s: spawned workers
 def test_peers_run_in_workers_and_resume(tmp_path):
     dataset = ListDataset([synthetic_pair("box0", 0)])
     out = tmp_path / "res"
@@ -477,6 +478,7 @@ def test_peers_run_in_workers_and_resume(tmp_path):
         run_benchmark(dataset, ["fpfh-ransac"], out, workers=1, peer_voxel=0.1, seed=1, console=quiet_console())
 
 
+@pytest.mark.slow  # ~9 s: a worker crash, a death and a timeout
 def test_crash_death_and_timeout_are_recorded(tmp_path, monkeypatch):
     plugin = write_plugin(tmp_path, monkeypatch, "bench_plugin_workers")
     no_gt = Pair("nogt", "synthetic", tiny_cloud(0), tiny_cloud(1), None, (0.3, 15.0), {})

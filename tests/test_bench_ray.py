@@ -52,6 +52,7 @@ def local_cluster(tmp_path):
         ray.shutdown()
 
 
+@pytest.mark.slow  # ~25 s with the cluster start
 def test_tasks_run_on_a_local_ray_cluster(tmp_path, local_cluster):
     from rich.console import Console
 

@@ -11,7 +11,7 @@ from bufferx.nn.compact import CompactConfig, CompactSpinNet, InferenceCompactSp
 from bufferx.nn.spinnet import MiniSpinNet
 from bufferx.nn.weights import SHIPPED_COMPACT_WEIGHTS, load_compact, load_networks, save_compact
 
-from test_nn import random_cells, roll_cells_azimuth
+from oracles import random_cells, roll_cells_azimuth
 
 
 @pytest.fixture(scope="module")

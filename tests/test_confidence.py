@@ -251,14 +251,14 @@ def test_pair_without_overlap_is_flagged_unsuccessful(model):
 
 
 def test_correct_oracle_registration_is_flagged_successful(model):
-    from test_pipeline import _oracle_pipeline
+    from oracles import oracle_pipeline
 
     from bufferx.geometry import transform_errors
     from bufferx.synth.pairs import make_pair, success_thresholds
 
     pair = make_pair(3, kind="object")
     config = BufferXConfig().replace(keypoints={"num_keypoints": 300})
-    result = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
+    result = oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
     rte, rre = transform_errors(result.T_target_source, pair.T_target_source)
     tau_t, tau_r = success_thresholds(pair)
     assert rte < tau_t and rre < tau_r

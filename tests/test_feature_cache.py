@@ -58,7 +58,7 @@ def test_generators_depend_on_the_seed_stream_and_index_only():
 
 
 def _oracle_setup(num_keypoints: int = 80):
-    from test_pipeline import GroundTruthOracle
+    from oracles import GroundTruthOracle
 
     from bufferx.synth.pairs import make_pair
 

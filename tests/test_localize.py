@@ -151,6 +151,7 @@ def town_localization(town):
     return result, registrar, seen, map_with_strays, submap, inputs_before, T_map_submap
 
 
+@pytest.mark.slow  # the town_localization fixture: ~7 s
 def test_localize_picks_the_most_confident_tile_and_skips_empty_ones(town_localization):
     result, registrar, seen, map_points, submap, (map_before, submap_before), T_map_submap = town_localization
     ran = [t for t in result.tiles if t.skipped is None]
@@ -170,6 +171,7 @@ def test_localize_picks_the_most_confident_tile_and_skips_empty_ones(town_locali
     np.testing.assert_array_equal(submap, submap_before)
 
 
+@pytest.mark.slow  # the town_localization fixture: ~7 s
 def test_localize_pose_is_in_the_map_frame_and_icp_sharpens_it(town_localization):
     result, *_, T_map_submap = town_localization
     global_pose = result.registration.T_target_source  # the winner's pose before ICP, map frame

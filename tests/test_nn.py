@@ -25,6 +25,8 @@ from bufferx.nn import (
     yaw_radians,
 )
 
+from oracles import random_cells, roll_cells_azimuth
+
 W = 20
 
 
@@ -39,17 +41,6 @@ def nets() -> tuple[MiniSpinNet, CostNet]:
             module.running_var.copy_(1.0 + 0.2 * torch.rand(module.running_var.shape, generator=gen))
             module.num_batches_tracked.fill_(42)
     return spinnet.eval(), costnet.eval()
-
-
-def random_cells(batch: int, seed: int = 0) -> torch.Tensor:
-    gen = torch.Generator().manual_seed(seed)
-    return torch.rand((batch, 3, 420, 10), generator=gen) * 2 - 1
-
-
-def roll_cells_azimuth(cells: torch.Tensor, shift: int) -> torch.Tensor:
-    """(B, 3, 420, 10) with 420 = [radial 3][polar 7][azimuth 20]: roll the azimuth index by +shift."""
-    b = cells.shape[0]
-    return cells.view(b, 3, 3, 7, W, 10).roll(shift, dims=4).reshape(b, 3, 420, 10)
 
 
 def random_eqv(batch: int, seed: int = 0) -> torch.Tensor:

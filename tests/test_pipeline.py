@@ -17,39 +17,8 @@ from bufferx import BufferXConfig
 from bufferx.geometry import transform_errors, transform_points
 from bufferx.nn.encoders import CorrelationYaw, PatchBatch
 from bufferx.pipeline import BufferX
-
-
-class GroundTruthOracle:
-    """PatchEncoder that knows T_target_source in the pipeline's working frame."""
-
-    def __init__(self, T_target_source: np.ndarray, offset: np.ndarray):
-        # working frame = original frame minus the target centroid (InputConfig.subtract_offset)
-        R = T_target_source[:3, :3]
-        self.R = R
-        self.t_work = T_target_source[:3, 3] + R @ offset - offset
-        self.calls = 0
-
-    def encode(self, batch: PatchBatch):
-        self.calls += 1
-        if batch.role == "source":
-            positions = batch.keypoints @ self.R.T + self.t_work
-            heading_vector = batch.frames @ (self.R.T @ np.array([1.0, 0.0, 0.0]))
-        else:
-            positions = batch.keypoints
-            heading_vector = batch.frames @ np.array([1.0, 0.0, 0.0])
-        heading_bins = np.arctan2(heading_vector[:, 1], heading_vector[:, 0]) / (2 * np.pi / 20)
-        j = np.arange(20)
-        channel_phase = np.linspace(0, np.pi, 32, endpoint=False)
-        # f_c(j - heading): tgt[j] = src[j - n] exactly when n = heading_t - heading_s
-        pattern = np.cos(2 * np.pi * (j[None, None, :] - heading_bins[:, None, None]) / 20 + channel_phase[None, :, None])
-        eqv = np.repeat(pattern[:, :, None, :], 7, axis=2)
-        eqv /= np.linalg.norm(eqv, axis=1, keepdims=True)
-        return positions.astype(np.float32), torch.from_numpy(eqv).float()
-
-
-def _oracle_pipeline(pair, config: BufferXConfig) -> BufferX:
-    offset = pair.target.mean(axis=0)
-    return BufferX(config, encoder=GroundTruthOracle(pair.T_target_source, offset), yaw=CorrelationYaw())
+from oracles import GroundTruthOracle, oracle_pipeline
+from scenes import ring_scan
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +32,7 @@ def test_stages_fit_together_with_ground_truth_oracle(kind, expected_mode, small
     from bufferx.synth.pairs import make_pair
 
     pair = make_pair(3, kind=kind)
-    pipeline = _oracle_pipeline(pair, small_config)
+    pipeline = oracle_pipeline(pair, small_config)
     result = pipeline.register(pair.source, pair.target, seed=0)
     rte, rre = transform_errors(result.T_target_source, pair.T_target_source)
     scale = np.linalg.norm(np.ptp(pair.target, axis=0))
@@ -89,8 +58,8 @@ def test_far_from_origin_offset_is_undone(small_config):
     T = pair.T_target_source.copy()
     T[:3, 3] = T[:3, 3] + shift - T[:3, :3] @ shift
     shifted = type(pair)(source, target, T, pair.domain, pair.overlap, pair.meta)
-    result = _oracle_pipeline(shifted, small_config).register(source, target, seed=0)
-    centred = _oracle_pipeline(pair, small_config).register(pair.source, pair.target, seed=0)
+    result = oracle_pipeline(shifted, small_config).register(source, target, seed=0)
+    centred = oracle_pipeline(pair, small_config).register(pair.source, pair.target, seed=0)
     # translations are ~1e6 here, so compare what the transforms do to the source points
     moved_shifted = transform_points(result.T_target_source, source) - shift
     moved_centred = transform_points(centred.T_target_source, pair.source)
@@ -105,7 +74,7 @@ def test_lite_early_exit_stops_after_one_scale(small_config):
     pair = make_pair(3, kind="object")
     config = small_config.replace(solver={"name": "kiss"}, early_exit={"enabled": True, "first_scale": "middle", "rule": "inliers",
                                                                      "min_inliers": 10})
-    result = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
+    result = oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
     assert result.scales_used == ("middle",)
     assert result.solver == "kiss"
     rte, rre = transform_errors(result.T_target_source, pair.T_target_source)
@@ -129,7 +98,7 @@ def test_support_exit_stops_on_consensus_inliers_when_the_solver_counts_few(smal
     for bar in (1, 10**9):
         config = small_config.replace(solver={"name": "kiss"}, early_exit={
             "enabled": True, "first_scale": "middle", "rule": "support", "min_inliers": 10**9, "min_consensus": bar})
-        result = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
+        result = oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
         exits[bar] = result.trace[0]
         assert result.trace[0].num_consensus >= 1
     assert exits[1].exited is True and len(exits) == 2
@@ -148,8 +117,8 @@ def test_trace_and_progress_report_every_scale_without_changing_the_result(small
     pair = make_pair(3, kind="object")
     config = small_config.replace(early_exit={"enabled": True, "first_scale": "local", "rule": "inliers", "min_inliers": 10**9})
     stages: list[str] = []
-    result = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0, progress=stages.append)
-    quiet = _oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
+    result = oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0, progress=stages.append)
+    quiet = oracle_pipeline(pair, config).register(pair.source, pair.target, seed=0)
     np.testing.assert_array_equal(result.T_target_source, quiet.T_target_source)
     assert stages == ["input", "bootstrap", "features local", "matching local", "consensus", "features global",
                       "matching global", "features middle", "matching middle", "consensus", "verify"]
@@ -178,7 +147,7 @@ def test_default_exits_after_the_global_scale_when_its_pose_is_flagged(small_con
     # the default's rule and first scale; the default's keypoint count (at 300 the oracle's global scale
     # alone is right but not confident enough to stop: 0.95 pooled, under the bar alone)
     config = small_config.replace(early_exit={"enabled": True}, keypoints={"num_keypoints": 1500})
-    pipeline = _oracle_pipeline(pair, config)
+    pipeline = oracle_pipeline(pair, config)
     result = pipeline.register(pair.source, pair.target, seed=0)
     assert result.scales_used == ("global",) and pipeline._encoder.calls == 2
     assert result.success and result.trace[0].exited is True
@@ -192,7 +161,7 @@ def test_default_exits_after_the_global_scale_when_its_pose_is_flagged(small_con
         return False, 0.0, "test: not flagged"
 
     monkeypatch.setattr(pipeline_module, "judge", never_flagged)
-    pipeline = _oracle_pipeline(pair, config)
+    pipeline = oracle_pipeline(pair, config)
     result = pipeline.register(pair.source, pair.target, seed=0)
     assert result.scales_used == ("global", "middle", "local") and pipeline._encoder.calls == 6
     assert result.trace[0].exited is False and judged  # the exit asked, was told no, and every scale ran
@@ -213,8 +182,8 @@ def test_same_seed_same_transform(small_config):
     from bufferx.synth.pairs import make_pair
 
     pair = make_pair(3, kind="object")
-    a = _oracle_pipeline(pair, small_config).register(pair.source, pair.target, seed=7)
-    b = _oracle_pipeline(pair, small_config).register(pair.source, pair.target, seed=7)
+    a = oracle_pipeline(pair, small_config).register(pair.source, pair.target, seed=7)
+    b = oracle_pipeline(pair, small_config).register(pair.source, pair.target, seed=7)
     np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
 
 
@@ -224,7 +193,7 @@ def test_nan_rows_dropped_with_warning(small_config):
     pair = make_pair(3, kind="object")
     source = pair.source.copy()
     source[:5] = np.nan
-    result = _oracle_pipeline(pair, small_config).register(source, pair.target, seed=0)
+    result = oracle_pipeline(pair, small_config).register(source, pair.target, seed=0)
     assert any("dropped 5 of" in w for w in result.warnings)
     assert np.all(np.isfinite(result.T_target_source))
 
@@ -302,8 +271,6 @@ class RandomRecorder:
 
 
 def test_overlap_region_draws_the_far_keypoints_near_its_viewpoint_and_a_failed_pose_retries_on_the_whole_clouds():
-    from test_bootstrap import ring_scan
-
     near, far = ring_scan((0.0, 0.0), 15.0, 1, per_ring=300), ring_scan((1.0, 0.5), 100.0, 2, per_ring=3000)
     config = BufferXConfig().replace(keypoints={"num_keypoints": 200}, scales=("middle",))
     recorder = RandomRecorder()
@@ -347,8 +314,6 @@ def _source_keypoints_and_frame_z(source: np.ndarray, target: np.ndarray, bootst
 
 @pytest.mark.parametrize("rule", ["origin", "estimated"])
 def test_local_frames_face_the_view_point_of_bootstrap_viewpoint(rule):
-    from test_bootstrap import ring_scan
-
     from bufferx.bootstrap import estimate_viewpoint
     from bufferx.geometry import random_rotation
 
@@ -442,6 +407,6 @@ def test_triple_hypotheses_register_where_every_per_match_hypothesis_is_wrong(sm
     runs = []
     for setting in ("lrf", "off"):
         config = small_config.replace(consensus={"triple_hypotheses": setting})
-        runs.append(_oracle_pipeline(lidar, config).register(lidar.source, lidar.target, seed=0))
+        runs.append(oracle_pipeline(lidar, config).register(lidar.source, lidar.target, seed=0))
     assert runs[0].mode == "gravity"
     np.testing.assert_array_equal(runs[0].T_target_source, runs[1].T_target_source)

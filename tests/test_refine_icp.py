@@ -91,7 +91,7 @@ def test_stage_schedule_from_the_voxel_and_from_a_given_distance():
 
 def test_pipeline_hook_refines_after_the_global_pose():
     """Through BufferX with the ground-truth oracle: the global pose is kept in the result, ICP runs, JSON has it."""
-    from test_pipeline import GroundTruthOracle
+    from oracles import GroundTruthOracle
 
     from bufferx.nn.encoders import CorrelationYaw
     from bufferx.pipeline import BufferX

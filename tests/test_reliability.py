@@ -37,7 +37,8 @@ from bufferx.inputs import as_points
 from bufferx.io import read_points, read_transform, write_points
 from bufferx.nn.encoders import CorrelationYaw
 from bufferx.pipeline import BufferX
-from scenes import box_scene  # noqa: E402 - tests/ is on sys.path under pytest
+from oracles import FAST_CONFIG, IdentityOracle
+from scenes import box_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT / ".." / "shared" / "data"
@@ -52,15 +53,10 @@ FUZZ = settings(max_examples=40, deadline=None, database=None,
 # --------------------------------------------------------------------------- #
 # helpers
 # --------------------------------------------------------------------------- #
-class IdentityOracle:
-    """PatchEncoder standing in for Mini-SpinNet: positions as descriptors, one constant equivariant map."""
-
-    def encode(self, batch):
-        maps = torch.ones(len(batch.keypoints), 32, 7, 20) / np.sqrt(32.0)
-        return batch.keypoints.astype(np.float32), maps
-
-
-FAST_CONFIG = BufferXConfig().replace(keypoints={"num_keypoints": 16}, scales=("middle",))
+def helpers_env(*folders: Path) -> dict[str, str]:
+    """The environment of a child Python that imports the tests' helper modules (scenes, oracles) and ``folders``."""
+    paths = [str(ROOT / "tests"), *map(str, folders), *filter(None, [os.environ.get("PYTHONPATH")])]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
 
 
 def fast_pipeline(config: BufferXConfig = FAST_CONFIG) -> BufferX:
@@ -428,10 +424,9 @@ def test_broken_files_through_the_cli_exit_0_or_2_with_one_line(seed_files, tmp_
 # ten million points: a capped, memory-bounded result, not a crash
 # --------------------------------------------------------------------------- #
 PEAK_MEMORY_SCRIPT = textwrap.dedent("""
-    import json, resource, sys
+    import json, resource
     import numpy as np, torch
-    sys.path.insert(0, {tests!r})
-    from test_reliability import FAST_CONFIG, IdentityOracle
+    from oracles import FAST_CONFIG, IdentityOracle
     from bufferx.nn.encoders import CorrelationYaw
     from bufferx.pipeline import BufferX
     from scenes import box_scene
@@ -447,8 +442,9 @@ PEAK_MEMORY_SCRIPT = textwrap.dedent("""
 @pytest.mark.slow
 def test_ten_million_points_are_capped_with_a_warning_and_bounded_memory(tmp_path):
     big = write_points(tmp_path / "big.ply", box_scene(np.random.default_rng(0), 10_000_000).astype(np.float32))
-    script = PEAK_MEMORY_SCRIPT.format(tests=str(ROOT / "tests"), big=str(big))
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    script = PEAK_MEMORY_SCRIPT.format(big=str(big))
+    proc = subprocess.run([sys.executable, "-c", script], env=helpers_env(), capture_output=True, text=True,
+                          timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     print(f"peak memory {report['peak_bytes'] / 2**30:.2f} GiB for 10,000,000 points")
@@ -589,6 +585,8 @@ SERIALISERS = re.compile(r"\b(savefig|torch\.save|np\.save|np\.savetxt|np\.savez
 WRITE_EXCEPTIONS = {
     ("datasets/results_csv.py", 'file.open("a"'): "append-only journal (the benchmark's results.csv and "
                                                  "details.jsonl), rewritten atomically at the start and the end",
+    ("training/calibration.py", 'path.open("a"'): "append-only journal (bufferx calibrate's records.jsonl, synced "
+                                                  "per case; a line cut by a crash is skipped when read)",
     ("tools/outputs.py", "os.replace(staging, final)"): "moves files already written by atomic_write into place "
                                                         "together (a command's outputs: all or none)",
 }
@@ -665,10 +663,7 @@ def test_a_write_interrupted_before_the_rename_leaves_the_old_file_and_no_tempor
 
 
 BENCH_SCRIPT = textwrap.dedent("""
-    import sys
     import numpy as np
-    sys.path.insert(0, {tests!r})
-    sys.path.insert(0, {folder!r})
     from scenes import ListDataset, box_scene
     from bufferx.bench import Pair, run_benchmark
     from rich.console import Console
@@ -705,12 +700,12 @@ def _csv_rows(path: Path) -> list[dict[str, str]]:
     return read_results_csv(path)
 
 
-@pytest.mark.parametrize("signal_name, workers", [("SIGKILL", 0), ("SIGINT", 1)])
+@pytest.mark.parametrize("signal_name, workers", [("SIGKILL", 0), pytest.param("SIGINT", 1, marks=pytest.mark.slow)])
 def test_benchmark_killed_midway_resumes_without_redoing_finished_pairs(tmp_path, signal_name, workers):
     (tmp_path / "bench_sleeper.py").write_text(SLEEPER_PLUGIN.format(seconds=0.6))  # >> the 0.1 s poll below
     out, log = tmp_path / "results", tmp_path / "calls.log"
-    script = BENCH_SCRIPT.format(tests=str(ROOT / "tests"), folder=str(tmp_path), out=str(out), workers=workers)
-    env = {**os.environ, "SLEEPER_LOG": str(log)}
+    script = BENCH_SCRIPT.format(out=str(out), workers=workers)
+    env = {**helpers_env(tmp_path), "SLEEPER_LOG": str(log)}  # tmp_path: the plugin
     proc = subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 300
     while not _csv_rows(out / "results.csv") and time.monotonic() < deadline and proc.poll() is None:

@@ -111,17 +111,13 @@ def test_bad_verification_config_is_refused(bad):
 
 
 def test_the_pipeline_returns_the_verified_pose_and_reports_the_verification():
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_pipeline import _oracle_pipeline
+    from oracles import oracle_pipeline
 
     from bufferx.synth.pairs import make_pair
 
     pair = make_pair(3, kind="outdoor_lidar")
     base = BufferXConfig().replace(keypoints={"num_keypoints": 300})
-    runs = {name: _oracle_pipeline(pair, base.replace(verify=v)).register(pair.source, pair.target, seed=0)
+    runs = {name: oracle_pipeline(pair, base.replace(verify=v)).register(pair.source, pair.target, seed=0)
             for name, v in (("on", {}), ("measure", {"apply": False}), ("off", {"enabled": False}))}
     on, measure, off = runs["on"], runs["measure"], runs["off"]
     assert isinstance(on.verification, VerificationReport) and isinstance(on.evidence, EvidenceReport)
