@@ -45,7 +45,7 @@ OVERLAP_MAX_POINTS = 3000  # source points (evenly strided) in aligned_overlap
 CONSTRAINT_RADIUS_VOXELS = 1.5  # pairs closer than this enter the information matrix
 CONSTRAINT_FLOOR = 1e-6  # eigenvalues are reported at least this (log-friendly)
 # a verified rival is still a different pose when this far from the verified pose (the bounds of
-# evidence.distinct_rival; the shift as the median displacement of the source sample)
+# consensus.distinct_rival; the shift as the median displacement of the source sample)
 RIVAL_MIN_ROTATION_DEG = AGREEMENT_MAX_ROTATION_DEG
 RIVAL_MIN_SHIFT_VOXELS = 2.0 * AGREEMENT_MAX_SHIFT_VOXELS
 
@@ -183,7 +183,7 @@ def check_pose(
     """Verify T (4, 4) and the rival pose (4, 4) or None on the downsampled clouds (N, 3), (M, 3)."""
     surface = TargetSurface(target_down, cfg.normal_neighbours)
     sample = strided_sample(source_down, cfg.max_points)
-    if not cfg.enabled:  # the rival is distinct from the pose by construction (evidence.distinct_rival)
+    if not cfg.enabled:  # the rival is distinct from the pose by construction (consensus.distinct_rival)
         rival = 0.0 if T_rival is None else aligned_overlap(sample, surface, T_rival, voxel)
         advantage = 0.0 if T_rival is None else _advantage(sample, surface, T_target_source, T_rival, voxel)
         return PoseCheck(None, aligned_overlap(sample, surface, T_target_source, voxel), rival, T_rival is not None,
