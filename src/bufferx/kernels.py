@@ -379,3 +379,117 @@ def farthest_points(
         current = cell_arg[best_cell]
         max_sq = cell_max[best_cell]
     return chosen
+
+
+@numba.njit(inline="always")
+def _ball_cells(q, cell_size, cell_low, cell_dims, cell_keys, out):
+    """The slots (into cell_keys) of the occupied cells among the 3 x 3 x 3 around point q -> how many."""
+    cx = int(np.floor(q[0] / cell_size))
+    cy = int(np.floor(q[1] / cell_size))
+    cz = int(np.floor(q[2] / cell_size))
+    found = 0
+    for ix in range(cx - 1, cx + 2):
+        sx = ix - cell_low[0]
+        if sx < 0 or sx >= cell_dims[0]:
+            continue
+        for iy in range(cy - 1, cy + 2):
+            sy = iy - cell_low[1]
+            if sy < 0 or sy >= cell_dims[1]:
+                continue
+            for iz in range(cz - 1, cz + 2):
+                sz = iz - cell_low[2]
+                if sz < 0 or sz >= cell_dims[2]:
+                    continue
+                key = (sx * cell_dims[1] + sy) * cell_dims[2] + sz
+                slot = np.searchsorted(cell_keys, key)
+                if slot < cell_keys.shape[0] and cell_keys[slot] == key:
+                    out[found] = slot
+                    found += 1
+    return found
+
+
+@numba.njit(parallel=True, **_JIT)
+def pooled_distance_histogram(
+    points: np.ndarray,
+    order: np.ndarray,
+    cell_keys: np.ndarray,
+    cell_starts: np.ndarray,
+    cell_low: np.ndarray,
+    cell_dims: np.ndarray,
+    cell_size: float,
+    queries: np.ndarray,
+    max_sq: float,
+    num_chunks: int,
+    hist: np.ndarray,
+) -> None:
+    """Histogram of the squared query-point distances up to ``max_sq``, in place.
+
+    points (N, 3) hashed as in ``gather_ball_samples`` with cell_size >= sqrt(max_sq); queries (Q, 3).
+    hist (num_chunks, B) int64, zero on entry: row c counts the pairs of the c-th contiguous chunk of
+    queries, bin floor(d_sq / max_sq * B) (d_sq = max_sq in the last bin). Per-chunk rows let
+    ``pooled_distances_in_bins`` place each chunk's values without a second count.
+    """
+    num_bins = hist.shape[1]
+    q = queries.shape[0]
+    scale = num_bins / max_sq
+    for c in numba.prange(num_chunks):
+        slots = np.empty(27, dtype=np.int64)
+        for row in range(c * q // num_chunks, (c + 1) * q // num_chunks):
+            qx, qy, qz = queries[row, 0], queries[row, 1], queries[row, 2]
+            found = _ball_cells(queries[row], cell_size, cell_low, cell_dims, cell_keys, slots)
+            for s in range(found):
+                slot = slots[s]
+                for at in range(cell_starts[slot], cell_starts[slot + 1]):
+                    index = order[at]
+                    dx = qx - points[index, 0]
+                    dy = qy - points[index, 1]
+                    dz = qz - points[index, 2]
+                    d_sq = dx * dx + dy * dy + dz * dz
+                    if d_sq <= max_sq:
+                        hist[c, min(int(d_sq * scale), num_bins - 1)] += 1
+
+
+@numba.njit(parallel=True, **_JIT)
+def pooled_distances_in_bins(
+    points: np.ndarray,
+    order: np.ndarray,
+    cell_keys: np.ndarray,
+    cell_starts: np.ndarray,
+    cell_low: np.ndarray,
+    cell_dims: np.ndarray,
+    cell_size: float,
+    queries: np.ndarray,
+    max_sq: float,
+    num_chunks: int,
+    num_bins: int,
+    slot_of_bin: np.ndarray,
+    start_of: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """The squared distances that fall in the wanted bins of ``pooled_distance_histogram``, in place.
+
+    slot_of_bin (B,): -1 for a bin not wanted, else its slot w; start_of (num_chunks, W): where chunk
+    c's values of slot w begin in ``out`` (from the histogram's per-chunk counts). Same arguments and
+    binning as the histogram, so every wanted value lands in its reserved place.
+    """
+    q = queries.shape[0]
+    scale = num_bins / max_sq
+    for c in numba.prange(num_chunks):
+        slots = np.empty(27, dtype=np.int64)
+        fill = start_of[c].copy()
+        for row in range(c * q // num_chunks, (c + 1) * q // num_chunks):
+            qx, qy, qz = queries[row, 0], queries[row, 1], queries[row, 2]
+            found = _ball_cells(queries[row], cell_size, cell_low, cell_dims, cell_keys, slots)
+            for s in range(found):
+                slot = slots[s]
+                for at in range(cell_starts[slot], cell_starts[slot + 1]):
+                    index = order[at]
+                    dx = qx - points[index, 0]
+                    dy = qy - points[index, 1]
+                    dz = qz - points[index, 2]
+                    d_sq = dx * dx + dy * dy + dz * dz
+                    if d_sq <= max_sq:
+                        w = slot_of_bin[min(int(d_sq * scale), num_bins - 1)]
+                        if w >= 0:
+                            out[fill[w]] = d_sq
+                            fill[w] += 1

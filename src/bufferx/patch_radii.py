@@ -2,20 +2,26 @@
 
 ``estimate_radii`` finds, per neighbourhood share tau, the smallest radius whose balls around FPS
 queries hold on average tau % of the points: the K-th smallest of the Q * N query-point distances,
-bracketed by KD-tree pair counts and then read off one bounded pass over the pairs (never Q x N in
-memory). A numerical search on its own, separate from the bootstrap's rules (``bootstrap.py``:
-voxel size from the shape, radius cap, mode), which call it.
+read off a histogram of the distances and the few values in the bins where the targets fall (two
+compiled passes over a hash grid, ``kernels.pooled_distance_histogram``; never Q x N in memory). A
+numerical search on its own, separate from the bootstrap's rules (``bootstrap/``: voxel size from the
+shape, radius cap, mode), which call it.
+
+Why compiled loops and not SciPy's KD-tree: the same exact quantile from ``cKDTree`` pair counts
+(bracketing, about ten counts) and one ``sparse_distance_matrix`` pass took 0.19 s of the 0.25 s
+bootstrap on the 3DMatch 4 -> 0 pair; the histogram passes give the same radii bit for bit.
 """
 from __future__ import annotations
 
 import math
 from fractions import Fraction
 
+import numba
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from .errors import ConfigError, PointCloudError
+from .kernels import hash_grid, pooled_distance_histogram, pooled_distances_in_bins
 from .sampling import farthest_point_sampling
 
 __all__ = ["check_cloud", "estimate_radii"]
@@ -33,88 +39,61 @@ def check_cloud(points: np.ndarray, name: str) -> np.ndarray:
     return points
 
 
-# Pairs held in memory at once: a chunk of the pair search, and the collected shell.
-_PAIR_BUDGET = 1 << 21
 _GUESS_QUERIES = 64
-
-
-def _pair_count(tree: cKDTree, queries: np.ndarray, radius: float) -> int:
-    """Number of (query, point) pairs with distance <= radius (counting only, no lists)."""
-    return int(np.sum(tree.query_ball_point(queries, radius, return_length=True)))
+_GUESS_BUDGET = 1 << 19  # distances of the guess at once
+_BINS = 1 << 14  # histogram bins of the squared distances up to the search radius
 
 
 def _guess_radii(points: np.ndarray, queries: np.ndarray, shares: list[float]) -> list[float]:
     """Pooled-distance quantiles over an evenly spread subset of the queries: starting guesses."""
     subset = queries[:: max(1, len(queries) // _GUESS_QUERIES)][:_GUESS_QUERIES]
-    rows = max(1, (_PAIR_BUDGET // 4) // len(points))
+    rows = max(1, _GUESS_BUDGET // len(points))
     dist = np.concatenate([cdist(subset[i : i + rows], points).ravel() for i in range(0, len(subset), rows)])
     ranks = [min(len(dist) - 1, max(0, math.ceil(share * len(dist)) - 1)) for share in shares]
     ordered = np.partition(dist, sorted(set(ranks)))
     return [float(ordered[rank]) for rank in ranks]
 
 
-def _bracket(tree: cKDTree, queries: np.ndarray, target: int, guess: float, span: float) -> tuple[float, float] | None:
-    """Radii lo < hi with C(lo) < target <= C(hi) and a shell C(hi) - C(lo) within the pair budget.
+def _kth_pooled_distances(points: np.ndarray, queries: np.ndarray, targets: list[int], guess: float,
+                          span: float) -> list[float]:
+    """The exact target-th smallest of the Q x N pooled query-point distances, for each target.
 
-    C(r) = pairs with distance <= r. Returns None when C(0) >= target (the radius is 0).
+    Squared distances up to a search radius (the guess with a margin, doubled until it holds the
+    largest target; at most ``span``, which holds them all) are counted in a histogram, one compiled
+    pass over a hash grid; a second pass keeps only the values in the bins where the targets fall, and
+    each target is read off its bin by a partial sort. Memory: the histogram and those bins, never
+    Q x N. The distance is sqrt(dx^2 + dy^2 + dz^2) summed in that order, as SciPy's KD-tree does.
     """
-    c_lo = _pair_count(tree, queries, 0.0)
-    if c_lo >= target:
-        return None
-    lo, hi, c_hi = 0.0, span, len(queries) * tree.n
-
-    def probe(r: float) -> None:
-        nonlocal lo, hi, c_lo, c_hi
-        if lo < r < hi:
-            c = _pair_count(tree, queries, r)
-            if c >= target:
-                hi, c_hi = r, c
-            else:
-                lo, c_lo = r, c
-
-    # widen around the guess until it brackets the target (cheap: counts near the answer)
-    for factor in (1.05, 1.3, 2.0, 4.0):
-        if guess <= 0.0:
+    num_chunks = 4 * max(1, numba.get_num_threads())
+    radius = min(span, 1.25 * guess) if guess > 0.0 else span
+    while True:
+        grid = hash_grid(points, radius)
+        max_sq = radius * radius
+        hist = np.zeros((num_chunks, _BINS), dtype=np.int64)
+        pooled_distance_histogram(points, grid.order, grid.keys, grid.starts, grid.low, grid.dims, grid.cell_size,
+                                  queries, max_sq, num_chunks, hist)
+        if hist.sum() >= max(targets) or radius >= span:
             break
-        probe(guess / factor)
-        probe(guess * factor)
-        if lo >= guess / factor and hi <= guess * factor:
-            break
-    # narrow by bisection until the shell fits the budget (or the interval is at float resolution)
-    while c_hi - c_lo > _PAIR_BUDGET and hi - lo > 1e-12 * hi:
-        probe(0.5 * (lo + hi))
-    return lo, hi
-
-
-def _kth_pooled_distances(
-    tree: cKDTree, queries: np.ndarray, brackets: list[tuple[float, float]], targets: list[int]
-) -> list[float]:
-    """Exact target-th smallest pooled query-point distance for each bracket, in one pair pass.
-
-    Every pair with distance <= max(hi) is visited once, queries in chunks of about
-    _PAIR_BUDGET pairs; per bracket, pairs <= lo are only counted and pairs in (lo, hi]
-    are kept, so memory stays bounded. The counts come from the same distances as the
-    kept values, so the rank is consistent even at float ties.
-    """
-    max_hi = max(hi for _, hi in brackets)
-    spread = queries[:: max(1, len(queries) // _GUESS_QUERIES)]
-    per_query = max(1.0, _pair_count(tree, spread, max_hi) / len(spread))
-    chunk = max(1, int(_PAIR_BUDGET // per_query))
-    below = [0] * len(brackets)
-    shells: list[list[np.ndarray]] = [[] for _ in brackets]
-    for start in range(0, len(queries), chunk):
-        pairs = cKDTree(queries[start : start + chunk]).sparse_distance_matrix(tree, max_hi, output_type="ndarray")
-        dist = pairs["v"]  # includes the zero distance of each query to itself
-        for b, (lo, hi) in enumerate(brackets):
-            below[b] += int(np.count_nonzero(dist <= lo))
-            shells[b].append(dist[(dist > lo) & (dist <= hi)])
+        radius = min(span, 2.0 * radius)
+    cumulative = np.cumsum(hist.sum(axis=0))
+    bins = [int(np.searchsorted(cumulative, target)) for target in targets]  # first bin reaching the target
+    wanted = sorted(set(bins))
+    slot_of_bin = np.full(_BINS, -1, dtype=np.int64)
+    slot_of_bin[wanted] = np.arange(len(wanted))
+    per_chunk = hist[:, wanted]  # (chunks, W)
+    slot_start = np.concatenate([[0], np.cumsum(per_chunk.sum(axis=0))])
+    start_of = (slot_start[:-1][None, :] + np.cumsum(per_chunk, axis=0) - per_chunk).astype(np.int64)
+    values = np.empty(int(slot_start[-1]), dtype=np.float64)
+    pooled_distances_in_bins(points, grid.order, grid.keys, grid.starts, grid.low, grid.dims, grid.cell_size,
+                             queries, max_sq, num_chunks, _BINS, slot_of_bin, start_of, values)
     radii = []
-    for b, target in enumerate(targets):
-        shell = np.concatenate(shells[b])
-        rank = target - below[b]  # 1-based rank inside the shell
-        if not 1 <= rank <= len(shell):  # pragma: no cover - only if the tree's counts disagreed with its distances
-            raise PointCloudError("radius estimate: inconsistent pair counts (duplicate points at a bracket border?)")
-        radii.append(float(np.partition(shell, rank - 1)[rank - 1]))
+    for target, b in zip(targets, bins):
+        w = int(slot_of_bin[b])
+        in_bin = values[slot_start[w] : slot_start[w + 1]]
+        rank = target - (int(cumulative[b - 1]) if b > 0 else 0)  # 1-based rank inside the bin
+        if not 1 <= rank <= len(in_bin):  # pragma: no cover - the two passes bin alike by construction
+            raise PointCloudError("radius estimate: the two distance passes disagree")
+        radii.append(math.sqrt(float(np.partition(in_bin, rank - 1)[rank - 1])))
     return radii
 
 
@@ -136,7 +115,7 @@ def estimate_radii(
     applies ``radius_cap``).
     ``min_neighbours`` > 0 raises K to at least (1 + min_neighbours) * Q, so tiny clouds
     (tau % of N below one point) still get a ball that holds neighbours.
-    Memory: KD-tree counts plus at most ~2M pair distances at a time, never Q x N.
+    Memory: a histogram and the distances in the target bins, never Q x N.
     ``count_sample``: count the pairs against a uniform random subsample of this many points
     instead of all N (the shares are fractions, so the radii agree in expectation; measured on the
     shared pairs within ~1 %). The queries stay an FPS of all the points: an FPS of the subsample
@@ -152,26 +131,14 @@ def estimate_radii(
     if count_sample is not None and len(points) > count_sample:
         points = points[np.sort(rng.choice(len(points), size=count_sample, replace=False))]
     n, q = len(points), len(queries)
-    tree = cKDTree(points)
-    span = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) * (1 + 1e-9) + 1e-300
+    # every pair lies within the diagonal of the queries' and points' joint bounding box
+    both = np.concatenate([points, queries])
+    span = float(np.linalg.norm(both.max(axis=0) - both.min(axis=0))) * (1 + 1e-9) + 1e-300
     # the integer pair count needed, in exact arithmetic on the decimal share (5 % of N * Q
     # must not become one pair more because 0.05 is not a binary fraction)
     floor = (1 + max(0, min_neighbours)) * q
     targets = [
         min(n * q, max(floor, math.ceil(Fraction(repr(float(tau))) * n * q / 100))) for tau in shares_percent
     ]
-    radii: list[float | None] = [None] * len(targets)
-    brackets, open_targets, open_slots = [], [], []
     guesses = _guess_radii(points, queries, [target / (n * q) for target in targets])
-    for slot, (target, guess) in enumerate(zip(targets, guesses)):
-        bracket = _bracket(tree, queries, target, guess, span)
-        if bracket is None:
-            radii[slot] = 0.0
-        else:
-            brackets.append(bracket)
-            open_targets.append(target)
-            open_slots.append(slot)
-    if brackets:
-        for slot, radius in zip(open_slots, _kth_pooled_distances(tree, queries, brackets, open_targets)):
-            radii[slot] = radius
-    return tuple(float(r) for r in radii)
+    return tuple(float(r) for r in _kth_pooled_distances(points, queries, targets, max(guesses), span))
