@@ -27,6 +27,7 @@ from bufferx.errors import ConfigError, PointCloudError
 from bufferx.patch_radii import estimate_radii
 from bufferx.geometry import random_rotation
 from bufferx.sampling import farthest_point_sampling, voxel_downsample
+from scenes import ring_scan
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 
@@ -106,10 +107,10 @@ def brute_force_radii(points, shares, num_queries, seed, min_neighbours=0):
     return radii, dist
 
 
-@pytest.mark.parametrize("budget", [None, 700])
-def test_radii_equal_brute_force(monkeypatch, budget):
-    if budget is not None:  # tiny pair budget: forces bisection and many chunks
-        monkeypatch.setattr(patch_radii, "_PAIR_BUDGET", budget)
+@pytest.mark.parametrize("bins", [None, 7])
+def test_radii_equal_brute_force(monkeypatch, bins):
+    if bins is not None:  # a coarse histogram: many values share a bin, the partial sort inside it decides
+        monkeypatch.setattr(patch_radii, "_BINS", bins)
     points = np.random.default_rng(1).uniform(size=(600, 3)) * [1.0, 2.0, 0.3]
     shares = (5.0, 2.0, 0.5, 37.3, 100.0)
     got = estimate_radii(points, shares, 50, np.random.default_rng(3))
@@ -451,23 +452,6 @@ def test_mode_guard_threshold():
 
 
 # --- overlap region [ours] ------------------------------------------------------------------------
-def ring_scan(sensor, max_range: float, seed: int, rings: int = 24, per_ring: int = 600,
-              steepest_beam_deg: float = 60.0) -> np.ndarray:
-    """A spinning sensor 1.8 m above a flat ground at ``sensor`` (x, y): one ring of returns per beam, so
-    the points thin out with range as a real scan's do; plus posts (vertical structure) up to max_range."""
-    rng = np.random.default_rng(seed)
-    elevations = np.linspace(math.radians(steepest_beam_deg), math.atan(1.8 / max_range), rings)  # even in angle
-    ranges = 1.8 / np.tan(elevations)
-    phi = rng.uniform(0, 2 * math.pi, (rings, per_ring))
-    r = ranges[:, None] * (1 + rng.normal(0, 0.003, phi.shape))
-    ground = np.c_[(r * np.cos(phi)).ravel(), (r * np.sin(phi)).ravel(), rng.normal(0, 0.02, phi.size)]
-    num_posts = max(10, per_ring // 10)
-    posts = np.c_[rng.uniform(-max_range, max_range, (num_posts, 2)).repeat(30, axis=0),
-                  np.tile(np.linspace(0, 3, 30), num_posts)]
-    posts = posts[np.linalg.norm(posts[:, :2], axis=1) < max_range]
-    return np.vstack([ground, posts]) + np.r_[sensor[0], sensor[1], 0.0]
-
-
 def test_viewpoint_is_where_the_scan_is_densest_and_moves_with_the_cloud():
     scan = ring_scan((7.0, -3.0), 60.0, 0)
     viewpoint = estimate_viewpoint(scan)
