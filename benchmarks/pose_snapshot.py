@@ -41,7 +41,9 @@ def record(csvs: list[str], presets: list[str], out: Path, seed: int) -> dict:
                 right = is_success(rte, rre, pair.thresholds)
                 done[key] = {"T": result.T_target_source.tolist(), "success": bool(result.success),
                              "right": bool(right), "confidence": float(result.confidence),
-                             "seconds": float(result.timings["total"])}
+                             "seconds": float(result.timings["total"]),
+                             # the default's compact screen (early_exit.cascade) gave the pose
+                             "cascade_kept": any(step.cascade and step.exited for step in result.trace)}
                 atomic_write(out, json.dumps(done, indent=1))
                 print(f"{key}: right={right} success={result.success} conf={result.confidence:.3f}", flush=True)
     return done
@@ -56,12 +58,17 @@ def compare(after: dict, before: dict, tolerance: float) -> None:
         flags += [f"success {b['success']}->{a['success']}"] if a["success"] != b["success"] else []
         if diff > tolerance or flags:
             changed.append(key)
-        print(f"{key:70s} max|dT| {diff:.2e} {' '.join(flags)}")
+        kept = " (compact screen kept)" if a.get("cascade_kept") else ""
+        print(f"{key:70s} max|dT| {diff:.2e} {' '.join(flags)}{kept}")
     for name, d in (("before", before), ("after", after)):
         print(f"{name}: right {sum(v['right'] for v in d.values())}/{len(d)}, "
               f"flagged success {sum(v['success'] for v in d.values())}, "
               f"wrong flagged success {sum(v['success'] and not v['right'] for v in d.values())}")
     print(f"{len(changed)} of {len(set(after) & set(before))} registrations differ by more than {tolerance:g}")
+    kept = [key for key in set(after) & set(before) if after[key].get("cascade_kept")]
+    if kept:
+        print(f"the compact screen gave {len(kept)} poses ({sum(not after[k]['right'] for k in kept)} wrong); of the "
+              f"others {sum(k not in changed for k in set(after) & set(before) if k not in kept)} are unchanged")
 
 
 def main() -> None:
