@@ -1,8 +1,8 @@
-"""A calibrated ``success`` and ``confidence`` for one registration (issue 6).
+"""A calibrated ``success`` and ``confidence`` for one registration.
 
 ``ConfidenceModel`` judges the ``Evidence`` a registration gathered (``evidence.py``): a logistic
 regression on a few transformed evidence features, fitted on simulated pairs (positive and
-non-overlapping ones) by ``benchmarks/calibrate_confidence.py`` and shipped as
+non-overlapping ones) by ``bufferx calibrate`` (``training/calibration.py``) and shipped as
 ``data/confidence.json``: ``confidence`` = the model's probability that the pose is right (within the
 protocol's RTE / RRE thresholds), ``success`` = confidence >= the shipped threshold (chosen for >= 99 %
 precision on the calibration pairs) and a valid solver result. One rule sits outside the model: when the
