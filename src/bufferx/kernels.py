@@ -205,6 +205,33 @@ def _below(state: np.uint64, bound: int) -> tuple[np.uint64, int]:
     return state, int(bits % np.uint64(bound))
 
 
+@numba.njit(inline="always")
+def _ball_cells(q, cell_size, cell_low, cell_dims, cell_keys, out):
+    """The slots (into cell_keys) of the occupied cells among the 3 x 3 x 3 around point q -> how many."""
+    cx = int(np.floor(q[0] / cell_size))
+    cy = int(np.floor(q[1] / cell_size))
+    cz = int(np.floor(q[2] / cell_size))
+    found = 0
+    for ix in range(cx - 1, cx + 2):
+        sx = ix - cell_low[0]
+        if sx < 0 or sx >= cell_dims[0]:
+            continue
+        for iy in range(cy - 1, cy + 2):
+            sy = iy - cell_low[1]
+            if sy < 0 or sy >= cell_dims[1]:
+                continue
+            for iz in range(cz - 1, cz + 2):
+                sz = iz - cell_low[2]
+                if sz < 0 or sz >= cell_dims[2]:
+                    continue
+                key = (sx * cell_dims[1] + sy) * cell_dims[2] + sz
+                slot = np.searchsorted(cell_keys, key)
+                if slot < cell_keys.shape[0] and cell_keys[slot] == key:
+                    out[found] = slot
+                    found += 1
+    return found
+
+
 @numba.njit(parallel=True, **_JIT)
 def gather_ball_samples(
     points: np.ndarray,
@@ -236,43 +263,28 @@ def gather_ball_samples(
     radius_sq = radius * radius
     for row in numba.prange(m):
         kx, ky, kz = keypoints[row, 0], keypoints[row, 1], keypoints[row, 2]
-        cx = int(np.floor(kx / cell_size))
-        cy = int(np.floor(ky / cell_size))
-        cz = int(np.floor(kz / cell_size))
         state = np.uint64(seeds[row])
         reservoir = np.empty(max(keep, 1), dtype=np.int64)
         seen = 0
-        for ix in range(cx - 1, cx + 2):
-            sx = ix - cell_low[0]
-            if sx < 0 or sx >= cell_dims[0]:
-                continue
-            for iy in range(cy - 1, cy + 2):
-                sy = iy - cell_low[1]
-                if sy < 0 or sy >= cell_dims[1]:
+        slots = np.empty(27, dtype=np.int64)
+        found = _ball_cells(keypoints[row], cell_size, cell_low, cell_dims, cell_keys, slots)
+        for s in range(found):
+            slot = slots[s]
+            for at in range(cell_starts[slot], cell_starts[slot + 1]):
+                index = order[at]
+                dx = points[index, 0] - kx
+                dy = points[index, 1] - ky
+                dz = points[index, 2] - kz
+                d_sq = dx * dx + dy * dy + dz * dz
+                if d_sq >= radius_sq or d_sq == 0.0:
                     continue
-                for iz in range(cz - 1, cz + 2):
-                    sz = iz - cell_low[2]
-                    if sz < 0 or sz >= cell_dims[2]:
-                        continue
-                    key = (sx * cell_dims[1] + sy) * cell_dims[2] + sz
-                    slot = np.searchsorted(cell_keys, key)
-                    if slot >= cell_keys.shape[0] or cell_keys[slot] != key:
-                        continue
-                    for at in range(cell_starts[slot], cell_starts[slot + 1]):
-                        index = order[at]
-                        dx = points[index, 0] - kx
-                        dy = points[index, 1] - ky
-                        dz = points[index, 2] - kz
-                        d_sq = dx * dx + dy * dy + dz * dz
-                        if d_sq >= radius_sq or d_sq == 0.0:
-                            continue
-                        if seen < keep:
-                            reservoir[seen] = index
-                        elif keep > 0:
-                            state, j = _below(state, seen + 1)
-                            if j < keep:
-                                reservoir[j] = index
-                        seen += 1
+                if seen < keep:
+                    reservoir[seen] = index
+                elif keep > 0:
+                    state, j = _below(state, seen + 1)
+                    if j < keep:
+                        reservoir[j] = index
+                seen += 1
         counts[row] = seen
         taken = min(seen, keep)
         for i in range(taken - 1, 0, -1):  # Fisher-Yates: the reservoir's order is not random
@@ -381,35 +393,8 @@ def farthest_points(
     return chosen
 
 
-@numba.njit(inline="always")
-def _ball_cells(q, cell_size, cell_low, cell_dims, cell_keys, out):
-    """The slots (into cell_keys) of the occupied cells among the 3 x 3 x 3 around point q -> how many."""
-    cx = int(np.floor(q[0] / cell_size))
-    cy = int(np.floor(q[1] / cell_size))
-    cz = int(np.floor(q[2] / cell_size))
-    found = 0
-    for ix in range(cx - 1, cx + 2):
-        sx = ix - cell_low[0]
-        if sx < 0 or sx >= cell_dims[0]:
-            continue
-        for iy in range(cy - 1, cy + 2):
-            sy = iy - cell_low[1]
-            if sy < 0 or sy >= cell_dims[1]:
-                continue
-            for iz in range(cz - 1, cz + 2):
-                sz = iz - cell_low[2]
-                if sz < 0 or sz >= cell_dims[2]:
-                    continue
-                key = (sx * cell_dims[1] + sy) * cell_dims[2] + sz
-                slot = np.searchsorted(cell_keys, key)
-                if slot < cell_keys.shape[0] and cell_keys[slot] == key:
-                    out[found] = slot
-                    found += 1
-    return found
-
-
 @numba.njit(parallel=True, **_JIT)
-def pooled_distance_histogram(
+def pooled_distance_pass(
     points: np.ndarray,
     order: np.ndarray,
     cell_keys: np.ndarray,
@@ -419,64 +404,27 @@ def pooled_distance_histogram(
     cell_size: float,
     queries: np.ndarray,
     max_sq: float,
-    num_chunks: int,
     hist: np.ndarray,
-) -> None:
-    """Histogram of the squared query-point distances up to ``max_sq``, in place.
-
-    points (N, 3) hashed as in ``gather_ball_samples`` with cell_size >= sqrt(max_sq); queries (Q, 3).
-    hist (num_chunks, B) int64, zero on entry: row c counts the pairs of the c-th contiguous chunk of
-    queries, bin floor(d_sq / max_sq * B) (d_sq = max_sq in the last bin). Per-chunk rows let
-    ``pooled_distances_in_bins`` place each chunk's values without a second count.
-    """
-    num_bins = hist.shape[1]
-    q = queries.shape[0]
-    scale = num_bins / max_sq
-    for c in numba.prange(num_chunks):
-        slots = np.empty(27, dtype=np.int64)
-        for row in range(c * q // num_chunks, (c + 1) * q // num_chunks):
-            qx, qy, qz = queries[row, 0], queries[row, 1], queries[row, 2]
-            found = _ball_cells(queries[row], cell_size, cell_low, cell_dims, cell_keys, slots)
-            for s in range(found):
-                slot = slots[s]
-                for at in range(cell_starts[slot], cell_starts[slot + 1]):
-                    index = order[at]
-                    dx = qx - points[index, 0]
-                    dy = qy - points[index, 1]
-                    dz = qz - points[index, 2]
-                    d_sq = dx * dx + dy * dy + dz * dz
-                    if d_sq <= max_sq:
-                        hist[c, min(int(d_sq * scale), num_bins - 1)] += 1
-
-
-@numba.njit(parallel=True, **_JIT)
-def pooled_distances_in_bins(
-    points: np.ndarray,
-    order: np.ndarray,
-    cell_keys: np.ndarray,
-    cell_starts: np.ndarray,
-    cell_low: np.ndarray,
-    cell_dims: np.ndarray,
-    cell_size: float,
-    queries: np.ndarray,
-    max_sq: float,
-    num_chunks: int,
-    num_bins: int,
     slot_of_bin: np.ndarray,
     start_of: np.ndarray,
     out: np.ndarray,
+    fill: bool,
 ) -> None:
-    """The squared distances that fall in the wanted bins of ``pooled_distance_histogram``, in place.
+    """One pass over the squared query-point distances up to ``max_sq``, in place (patch_radii's quantile).
 
-    slot_of_bin (B,): -1 for a bin not wanted, else its slot w; start_of (num_chunks, W): where chunk
-    c's values of slot w begin in ``out`` (from the histogram's per-chunk counts). Same arguments and
-    binning as the histogram, so every wanted value lands in its reserved place.
+    points (N, 3) hashed as in ``gather_ball_samples`` with cell_size >= sqrt(max_sq); queries (Q, 3); hist
+    (C, B) int64: the queries in C contiguous chunks, a distance d_sq in bin floor(d_sq / max_sq * B) (d_sq =
+    max_sq in the last bin). ``fill`` False: count, hist zero on entry (row c counts chunk c's pairs). ``fill``
+    True: hist is that count, and the values of the wanted bins go to ``out``: slot_of_bin (B,) is -1 for a
+    bin not wanted, else its slot w, and start_of (C, W) where chunk c's values of slot w begin in ``out``.
+    The two passes bin alike, so every wanted value lands in its reserved place.
     """
+    num_chunks, num_bins = hist.shape
     q = queries.shape[0]
     scale = num_bins / max_sq
     for c in numba.prange(num_chunks):
         slots = np.empty(27, dtype=np.int64)
-        fill = start_of[c].copy()
+        fill_at = start_of[c].copy() if fill else start_of[0].copy()
         for row in range(c * q // num_chunks, (c + 1) * q // num_chunks):
             qx, qy, qz = queries[row, 0], queries[row, 1], queries[row, 2]
             found = _ball_cells(queries[row], cell_size, cell_low, cell_dims, cell_keys, slots)
@@ -488,8 +436,12 @@ def pooled_distances_in_bins(
                     dy = qy - points[index, 1]
                     dz = qz - points[index, 2]
                     d_sq = dx * dx + dy * dy + dz * dz
-                    if d_sq <= max_sq:
-                        w = slot_of_bin[min(int(d_sq * scale), num_bins - 1)]
-                        if w >= 0:
-                            out[fill[w]] = d_sq
-                            fill[w] += 1
+                    if d_sq > max_sq:
+                        continue
+                    b = min(int(d_sq * scale), num_bins - 1)
+                    if not fill:
+                        hist[c, b] += 1
+                    elif slot_of_bin[b] >= 0:
+                        w = slot_of_bin[b]
+                        out[fill_at[w]] = d_sq
+                        fill_at[w] += 1

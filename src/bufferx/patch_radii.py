@@ -3,7 +3,7 @@
 ``estimate_radii`` finds, per neighbourhood share tau, the smallest radius whose balls around FPS
 queries hold on average tau % of the points: the K-th smallest of the Q * N query-point distances,
 read off a histogram of the distances and the few values in the bins where the targets fall (two
-compiled passes over a hash grid, ``kernels.pooled_distance_histogram``; never Q x N in memory). A
+compiled passes over a hash grid, ``kernels.pooled_distance_pass``; never Q x N in memory). A
 numerical search on its own, separate from the bootstrap's rules (``bootstrap/``: voxel size from the
 shape, radius cap, mode), which call it.
 
@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial.distance import cdist
 
 from .errors import ConfigError, PointCloudError
-from .kernels import hash_grid, pooled_distance_histogram, pooled_distances_in_bins
+from .kernels import hash_grid, pooled_distance_pass
 from .sampling import farthest_point_sampling
 
 __all__ = ["check_cloud", "estimate_radii"]
@@ -70,8 +70,9 @@ def _kth_pooled_distances(points: np.ndarray, queries: np.ndarray, targets: list
         grid = hash_grid(points, radius)
         max_sq = radius * radius
         hist = np.zeros((num_chunks, _BINS), dtype=np.int64)
-        pooled_distance_histogram(points, grid.order, grid.keys, grid.starts, grid.low, grid.dims, grid.cell_size,
-                                  queries, max_sq, num_chunks, hist)
+        pooled_distance_pass(points, grid.order, grid.keys, grid.starts, grid.low, grid.dims, grid.cell_size, queries,
+                             max_sq, hist, np.zeros(0, dtype=np.int64), np.zeros((1, 0), dtype=np.int64),
+                             np.zeros(0), False)
         if hist.sum() >= max(targets) or radius >= span:
             break
         radius = min(span, 2.0 * radius)
@@ -84,8 +85,8 @@ def _kth_pooled_distances(points: np.ndarray, queries: np.ndarray, targets: list
     slot_start = np.concatenate([[0], np.cumsum(per_chunk.sum(axis=0))])
     start_of = (slot_start[:-1][None, :] + np.cumsum(per_chunk, axis=0) - per_chunk).astype(np.int64)
     values = np.empty(int(slot_start[-1]), dtype=np.float64)
-    pooled_distances_in_bins(points, grid.order, grid.keys, grid.starts, grid.low, grid.dims, grid.cell_size,
-                             queries, max_sq, num_chunks, _BINS, slot_of_bin, start_of, values)
+    pooled_distance_pass(points, grid.order, grid.keys, grid.starts, grid.low, grid.dims, grid.cell_size, queries,
+                         max_sq, hist, slot_of_bin, start_of, values, True)
     radii = []
     for target, b in zip(targets, bins):
         w = int(slot_of_bin[b])
