@@ -172,6 +172,13 @@ def spherical_point_features(patches: np.ndarray | torch.Tensor, weight: np.ndar
     Equal to ``spherical_binning`` followed by a 1x1 convolution, ReLU and the max over the
     slots (kernels.bin_point_features), without the (M, 3, 420, 10) grid in memory.
     """
+    return torch.from_numpy(spherical_point_features_array(patches, weight, bias))
+
+
+def spherical_point_features_array(patches: np.ndarray | torch.Tensor, weight: np.ndarray, bias: np.ndarray
+                                   ) -> np.ndarray:
+    """``spherical_point_features`` as a numpy array (M, 420, F) float32: the input of the ONNX Runtime
+    encoders (nn/onnx_runtime.py), which need no torch tensor."""
     data = _as_patch_array(patches, "spherical_point_features")
     weight = np.ascontiguousarray(weight, dtype=np.float32)
     bias = np.ascontiguousarray(bias, dtype=np.float32)
@@ -180,7 +187,7 @@ def spherical_point_features(patches: np.ndarray | torch.Tensor, weight: np.ndar
     out = np.zeros((data.shape[0], NUM_CELLS, weight.shape[0]), dtype=np.float32)
     if data.size:
         bin_point_features(data, *_binning_arguments(), weight, bias, out)
-    return torch.from_numpy(out)
+    return out
 
 
 def _as_patch_array(patches: np.ndarray | torch.Tensor, where: str) -> np.ndarray:
