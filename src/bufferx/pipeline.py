@@ -221,6 +221,7 @@ class BufferX:
                 verified, _to_input(prepared, boot, solution.T_target_source)),
             trace=trace,
             notes=prepared.notes + boot.notes,
+            runtime=models.runtime,
         )
 
     # ---- steps --------------------------------------------------------------

@@ -305,6 +305,9 @@ class RegistrationResult:
     # informational: what the estimation decided on its own (a patch radius capped, the unit input.units='auto'
     # chose); ``warnings`` holds only what the user can act on
     notes: tuple[str, ...] = ()
+    # what ran the networks (``network.runtime`` resolved): "torch" or "onnx" (ONNX Runtime on the CPU); None
+    # for injected networks and results not made by the pipeline
+    runtime: str | None = None
 
     @property
     def rotation(self) -> np.ndarray:
@@ -329,6 +332,7 @@ class RegistrationResult:
             "mode": self.mode,
             "scales_used": list(self.scales_used),
             "solver": self.solver,
+            "runtime": self.runtime,
             "timings": {k: round(float(v), 6) for k, v in self.timings.items()},
             "warnings": list(self.warnings),
             "notes": list(self.notes),

@@ -11,16 +11,19 @@ Shapes: M patches of P points, L matches; the equivariant maps are
 from __future__ import annotations
 
 import functools
+import os
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import numpy as np
-import torch
 
 from .. import patches
 from ..config import NetworkConfig
+from ..errors import ConfigError, MissingDependencyError
 from ..patches import NUM_AZIMUTH, NUM_POLAR
-from .spinnet import DESCRIPTOR_DIM, POINT_FEATURES
+
+if TYPE_CHECKING:  # torch is imported where a torch network runs: the ONNX Runtime path never loads it
+    import torch
 
 __all__ = [
     "CorrelationYaw",
@@ -52,28 +55,33 @@ class PatchBatch:
     role: str
 
     @functools.cached_property
-    def binned(self) -> torch.Tensor:
+    def binned(self) -> "torch.Tensor":
         """(M, 3, 420, 10) float32 spherical grid, Mini-SpinNet's input (built on first use)."""
         return patches.spherical_binning(self.offsets)
 
 
 class PatchEncoder(Protocol):
-    def encode(self, batch: PatchBatch) -> tuple[np.ndarray, torch.Tensor]:
-        """-> descriptors (M, D) float32 numpy, equivariant maps (M, 32, 7, 20) torch."""
+    def encode(self, batch: PatchBatch) -> tuple[np.ndarray, Any]:
+        """-> descriptors (M, D) float32 numpy, equivariant maps (M, 32, 7, 20): a torch tensor (the torch
+        networks) or a float32 numpy array (the ONNX Runtime ones); a yaw estimator takes either."""
 
 
 class YawEstimator(Protocol):
-    def yaw_index(self, eqv_source: torch.Tensor, eqv_target: torch.Tensor) -> np.ndarray:
+    def yaw_index(self, eqv_source: Any, eqv_target: Any) -> np.ndarray:
         """(L, 32, 7, 20) x 2 -> yaw index d (L,) in [0, 20); theta = nn.yaw.yaw_radians(d)."""
 
 
 class NetworkEncoder:
     """Mini-SpinNet (its frozen inference copy, nn/inference.py), batched under ``torch.inference_mode``."""
 
-    def __init__(self, spinnet: torch.nn.Module, device: torch.device, batch_size: int):
+    def __init__(self, spinnet: "torch.nn.Module", device: "torch.device", batch_size: int):
         self.spinnet, self.device, self.batch_size = spinnet, device, batch_size
 
-    def encode(self, batch: PatchBatch) -> tuple[np.ndarray, torch.Tensor]:
+    def encode(self, batch: PatchBatch) -> tuple[np.ndarray, "torch.Tensor"]:
+        import torch
+
+        from .spinnet import DESCRIPTOR_DIM
+
         descriptors, maps = [], []
         weight, bias = self.spinnet.point_layer()
         with torch.inference_mode():
@@ -92,10 +100,12 @@ class NetworkEncoder:
 class CostNetYaw:
     """The learned yaw head: CostNet scores -> expected index (linear or circular)."""
 
-    def __init__(self, costnet: torch.nn.Module, device: torch.device, batch_size: int, expectation: str):
+    def __init__(self, costnet: "torch.nn.Module", device: "torch.device", batch_size: int, expectation: str):
         self.costnet, self.device, self.batch_size, self.expectation = costnet, device, batch_size, expectation
 
-    def yaw_index(self, eqv_source: torch.Tensor, eqv_target: torch.Tensor) -> np.ndarray:
+    def yaw_index(self, eqv_source: "torch.Tensor", eqv_target: "torch.Tensor") -> np.ndarray:
+        import torch
+
         from .yaw import expected_yaw_index
 
         out = []
@@ -111,7 +121,9 @@ class CostNetYaw:
 class CorrelationYaw:
     """[ours] argmax of the circular cross-correlation of the two maps, sub-bin refined."""
 
-    def yaw_index(self, eqv_source: torch.Tensor, eqv_target: torch.Tensor) -> np.ndarray:
+    def yaw_index(self, eqv_source: "torch.Tensor", eqv_target: "torch.Tensor") -> np.ndarray:
+        import torch
+
         from .yaw import correlation_yaw_index
 
         with torch.inference_mode():
@@ -125,14 +137,19 @@ class Models:
     encoder: PatchEncoder
     yaw: YawEstimator
     warnings: tuple[str, ...] = ()
+    runtime: str | None = None  # "torch" or "onnx" for networks built here; None for injected ones
 
 
 def load_models(cfg: NetworkConfig, encoder: PatchEncoder | None = None, yaw: YawEstimator | None = None) -> Models:
-    """The given encoder / yaw estimator, the missing ones built from the weights ``cfg`` names.
+    """The given encoder / yaw estimator, the missing ones built from the weights ``cfg`` names, on the
+    runtime ``resolve_runtime(cfg)`` picks when neither is given (else torch).
 
     The weights are read only when a network is needed: no encoder, or no yaw estimator with
     ``cfg.yaw_method == "costnet"``; ``"correlation"`` needs none.
     """
+    if encoder is None and yaw is None and resolve_runtime(cfg) == "onnx":
+        return _onnx_models(cfg)
+    built = encoder is None
     warnings: tuple[str, ...] = ()
     if encoder is None and cfg.architecture == "compact":
         encoder, warnings = _compact_encoder(cfg)
@@ -153,7 +170,99 @@ def load_models(cfg: NetworkConfig, encoder: PatchEncoder | None = None, yaw: Ya
         if yaw is None and cfg.yaw_method == "costnet":
             yaw = CostNetYaw(InferenceCostNet(networks.costnet, precision, networks.device),
                              networks.device, cfg.batch_size, cfg.yaw_expectation)
-    return Models(encoder, yaw if yaw is not None else CorrelationYaw(), warnings)
+    return Models(encoder, yaw if yaw is not None else CorrelationYaw(), warnings, "torch" if built else None)
+
+
+RUNTIMES = ("auto", "torch", "onnx")
+# oneDNN's ISA caps (ONEDNN_MAX_CPU_ISA) below bf16 convolutions: torch then runs float32
+_NO_BF16_CAPS = ("SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE", "AVX512_CORE_VNNI")
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU runs bfloat16 convolutions natively (AVX512-BF16 or AMX in /proc/cpuinfo, and no
+    ``ONEDNN_MAX_CPU_ISA`` cap below them), read without importing torch. False where it cannot tell."""
+    if os.environ.get("ONEDNN_MAX_CPU_ISA", "").upper() in _NO_BF16_CAPS:
+        return False
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as info:
+            for line in info:
+                if line.startswith("flags"):
+                    flags = line.split(":", 1)[1].split()
+                    return "avx512_bf16" in flags or "amx_bf16" in flags
+    except OSError:
+        pass
+    return False
+
+
+def _torch_may_use_cuda() -> bool:
+    """Whether ``device="auto"`` may find CUDA: torch's own answer when torch is loaded, else whether the
+    installed torch is a CUDA build (its version file, read without importing torch)."""
+    import importlib.util
+    import sys
+
+    if "torch" in sys.modules:
+        return bool(sys.modules["torch"].cuda.is_available())
+    spec = importlib.util.find_spec("torch")
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    version = os.path.join(list(spec.submodule_search_locations)[0], "version.py")
+    try:
+        text = open(version, encoding="utf-8").read()
+    except OSError:
+        return True  # cannot tell: let torch decide
+    return not any(line.replace(" ", "").startswith(("cuda:Optional[str]=None", "cuda=None"))
+                   for line in text.splitlines())
+
+
+def resolve_runtime(cfg: NetworkConfig) -> str:
+    """``network.runtime`` -> "torch" or "onnx" (see the field's comment in config.py).
+
+    "onnx" asked for where it cannot run (no onnxruntime, a GPU device, bfloat16, other weights) is an
+    error naming what to change; "auto" then picks torch."""
+    from . import onnx_runtime
+
+    if cfg.runtime not in RUNTIMES:
+        raise ConfigError(f"network.runtime must be one of {RUNTIMES}, got {cfg.runtime!r}")
+    if cfg.runtime == "torch":
+        return "torch"
+    blockers = []
+    if cfg.weights is not None or cfg.compact_weights is not None:
+        blockers.append("it runs the shipped weights only (network.weights / compact_weights are set; "
+                        "scripts/export_onnx.py exports other weights)")
+    if cfg.device not in ("auto", "cpu"):
+        blockers.append(f"it runs on the CPU (network.device is {cfg.device!r})")
+    if cfg.precision == "bfloat16":
+        blockers.append("it runs float32 (network.precision is 'bfloat16')")
+    if cfg.runtime == "onnx":
+        if blockers:
+            raise ConfigError("network.runtime = 'onnx' cannot run here: " + "; ".join(blockers))
+        if not onnx_runtime.available():
+            raise MissingDependencyError("network.runtime = 'onnx' needs onnxruntime: pip install onnxruntime")
+        return "onnx"
+    if blockers or not onnx_runtime.available():
+        return "torch"
+    if cfg.precision == "auto" and cpu_has_native_bf16():
+        return "torch"  # its bfloat16 kernels are faster there
+    if cfg.device == "auto" and _torch_may_use_cuda():
+        return "torch"
+    return "onnx"
+
+
+def _onnx_models(cfg: NetworkConfig) -> Models:
+    """The shipped networks on ONNX Runtime (nn/onnx_runtime.py): the encoder of ``cfg.architecture`` and the
+    yaw of ``cfg.yaw_method``; equivariant maps as numpy, and no torch import."""
+    from . import onnx_runtime
+
+    name = "compact" if cfg.architecture == "compact" else "spinnet"
+    encoder = onnx_runtime.OnnxEncoder(onnx_runtime.SHIPPED_ONNX[name], cfg.batch_size, cfg.num_threads)
+    if cfg.yaw_method == "costnet":
+        yaw: YawEstimator = onnx_runtime.OnnxCostNetYaw(onnx_runtime.SHIPPED_ONNX["costnet"], cfg.batch_size,
+                                                        cfg.yaw_expectation, cfg.num_threads)
+    else:
+        yaw = onnx_runtime.NumpyCorrelationYaw()
+    warnings = () if encoder.trained else (
+        f"the ONNX model {encoder.path} carries no trained weights; registration will not be meaningful",)
+    return Models(encoder, yaw, warnings, "onnx")
 
 
 def _compact_encoder(cfg: NetworkConfig) -> tuple[NetworkEncoder, tuple[str, ...]]:
@@ -179,6 +288,10 @@ def thread_probe(encoder: PatchEncoder) -> Callable[[], None] | None:
     encoder is not the network on the CPU (nothing to choose a thread count for)."""
     if not (isinstance(encoder, NetworkEncoder) and encoder.device.type == "cpu"):
         return None
+    import torch
+
+    from .spinnet import POINT_FEATURES
+
     features = torch.rand(16, patches.NUM_CELLS, POINT_FEATURES)
     spinnet = encoder.spinnet
 

@@ -1,8 +1,8 @@
-"""The networks on ONNX Runtime (CPU), without torch: a prototype, not yet wired into the pipeline.
+"""The networks on ONNX Runtime (CPU), without torch: ``network.runtime`` "onnx" (and "auto" where it is faster).
 
-``register`` on the command line pays for ``import torch`` and the .pt weights before any work; on
-the CPU torch only runs the three frozen networks. This module runs the same functions from ONNX
-files (written by ``scripts/export_onnx.py`` from the shipped .pt weights, float32, dynamic batch):
+On the CPU torch only runs the three frozen networks, and a command pays for ``import torch`` and the
+.pt weights before any work. This module runs the same functions from ONNX files (written by
+``scripts/export_onnx.py`` from the shipped .pt weights, float32, dynamic batch):
 
 - ``OnnxEncoder``: a ``PatchEncoder`` (nn/encoders.py) for ``spinnet.onnx`` or ``compact.onnx``:
   ``patches.spherical_point_features_array`` (the numba binning fused with the point layer, whose
@@ -14,9 +14,8 @@ files (written by ``scripts/export_onnx.py`` from the shipped .pt weights, float
   or CPU torch tensors, so either encoder's maps fit either.
 
 This module imports no torch: ``onnxruntime`` and ``bufferx.patches`` are imported on first use, and
-torch tensors given to the yaw estimators are duck-typed. (Today ``bufferx/nn/__init__.py``, which
-runs before this module, and ``bufferx.patches`` import torch at module level, so a process using
-this module still loads torch; making those two lazy is part of wiring a torch-free CPU path in.)
+torch tensors given to the yaw estimators are duck-typed. ``nn.encoders.load_models`` builds these when
+``nn.encoders.resolve_runtime`` picks "onnx".
 
 Agreement with the torch float32 path (tests/test_onnx_runtime.py): descriptors and maps to ~1e-6.
 """
@@ -68,7 +67,7 @@ def make_session(path: str | Path, threads: int | None = None) -> Any:
     try:
         import onnxruntime as ort
     except ImportError as exc:
-        raise MissingDependencyError("the ONNX Runtime networks need onnxruntime: pip install 'bufferx[onnx]'") from exc
+        raise MissingDependencyError("the ONNX Runtime networks need onnxruntime: pip install onnxruntime") from exc
     path = Path(path)
     if not path.is_file():
         raise WeightsError(f"ONNX model '{path}' does not exist (scripts/export_onnx.py writes it)")
@@ -78,6 +77,8 @@ def make_session(path: str | Path, threads: int | None = None) -> Any:
     if threads:
         options.intra_op_num_threads = int(threads)
     options.log_severity_level = 3  # errors only
+    # no busy-waiting between runs: on shared cores spinning threads stall the others (threads.py)
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
 
 
