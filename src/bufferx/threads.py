@@ -5,27 +5,33 @@ PyTorch and numba default to one thread per core. When another process keeps the
 threads that wait for each other at every parallel step stall: measured on this project's 2-core
 CPU with a second CPU-heavy process running, Mini-SpinNet took 8x longer at 2 threads than at 1
 (BENCHMARKS.md, "Threads"). ``ThreadPolicy`` times a tiny network call at 1 thread and at the
-maximum, keeps the faster for a few seconds, and sets torch's and numba's thread counts only
-for the duration of a registration (the caller's settings come back afterwards).
+maximum, keeps the faster for a few seconds, and sets numba's thread count, and torch's when torch
+is loaded, only for the duration of a registration (the caller's settings come back afterwards).
+Torch-free: torch is touched only when something else imported it (the torch encoders); the ONNX
+Runtime path never loads it.
 """
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-
-import torch
 
 RECHECK_SECONDS = 5.0  # machine load changes; the probe costs a few milliseconds
 
 
 class ThreadPolicy:
-    """``fixed`` threads, or (None) the faster of 1 and ``max_threads`` by timing ``probe``."""
+    """``fixed`` threads, or (None) the faster of 1 and ``max_threads`` by timing ``probe``.
+
+    ``max_threads`` defaults to torch's thread count when torch is loaded, else numba's
+    ``NUMBA_NUM_THREADS``. ``probe`` sets up its own runtime; the policy sets torch's thread count
+    around it only when torch is loaded.
+    """
 
     def __init__(self, fixed: int | None, probe: Callable[[], object] | None, max_threads: int | None = None):
         self.fixed = fixed
         self.probe = probe
-        self.max_threads = max_threads or torch.get_num_threads()
+        self.max_threads = max_threads or _default_max_threads()
         self._choice: int | None = None
         self._chosen_at = -float("inf")
 
@@ -42,7 +48,9 @@ class ThreadPolicy:
         return self._choice
 
     def _time_probe(self, threads: int) -> float:
-        torch.set_num_threads(threads)
+        torch = _loaded_torch()
+        if torch is not None:
+            torch.set_num_threads(threads)
         self.probe()  # warm: first calls at a new thread count pay for thread start-up
         start = time.perf_counter()
         self.probe()
@@ -50,15 +58,36 @@ class ThreadPolicy:
 
     @contextmanager
     def applied(self) -> Iterator[int]:
-        """Set torch's and numba's thread counts for the block; restore the caller's afterwards."""
+        """Set numba's thread count (and torch's, when torch is loaded) for the block; restore the
+        caller's afterwards."""
         import numba
 
-        previous_torch, previous_numba = torch.get_num_threads(), numba.get_num_threads()
+        torch = _loaded_torch()
+        previous_torch = torch.get_num_threads() if torch is not None else None
+        previous_numba = numba.get_num_threads()
         try:
             threads = self.choose()
-            torch.set_num_threads(threads)
+            if torch is None and (torch := _loaded_torch()) is not None:  # the probe loaded it
+                previous_torch = torch.get_num_threads()
+            if torch is not None:
+                torch.set_num_threads(threads)
             numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
             yield threads
         finally:
-            torch.set_num_threads(previous_torch)
+            if torch is not None:
+                torch.set_num_threads(previous_torch)
             numba.set_num_threads(previous_numba)
+
+
+def _loaded_torch():
+    """The torch module if something has imported it already, else None (never imports it)."""
+    return sys.modules.get("torch")
+
+
+def _default_max_threads() -> int:
+    torch = _loaded_torch()
+    if torch is not None:
+        return torch.get_num_threads()
+    import numba
+
+    return int(numba.config.NUMBA_NUM_THREADS)
