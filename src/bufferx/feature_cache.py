@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
-import torch
 
 from . import patches, sampling
 from .config import SCALE_NAMES
@@ -32,6 +31,8 @@ from .errors import ConfigError
 from .geometry import in_ball
 
 if TYPE_CHECKING:
+    import torch
+
     from .nn.encoders import PatchEncoder
 
 __all__ = [
@@ -65,12 +66,16 @@ def _untimed(stage: str) -> AbstractContextManager:
 
 @dataclass(frozen=True)
 class ScaleFeatures:
-    """Keypoint features of one cloud at one scale. M keypoints."""
+    """Keypoint features of one cloud at one scale. M keypoints.
+
+    ``equivariant`` is whatever the encoder returns: a torch tensor (the torch encoders) or a
+    numpy array (the ONNX Runtime encoders, nn/onnx_runtime.py); this module never converts it.
+    """
 
     keypoints: np.ndarray  # (M, 3) working frame
     frames: np.ndarray  # (M, 3, 3) local frames (patches.framed_patches)
     descriptors: np.ndarray  # (M, D)
-    equivariant: torch.Tensor  # (M, 32, 7, 20)
+    equivariant: torch.Tensor | np.ndarray  # (M, 32, 7, 20)
 
 
 @dataclass(frozen=True)

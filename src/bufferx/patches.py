@@ -8,14 +8,16 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-import torch
 
 from .errors import PointCloudError
 from .geometry import rotation_taking_to_z
 from .kernels import bin_patches, bin_point_features, gather_ball_samples, hash_grid
+
+if TYPE_CHECKING:  # torch is imported only by the functions that return torch tensors
+    import torch
 
 # The spherical grid, defined here once for the whole package (binning, networks, yaw, consensus,
 # training): cells ordered [shell][polar][azimuth]. The networks' maps are (DESCRIPTOR_DIM, NUM_POLAR,
@@ -158,6 +160,8 @@ def spherical_binning(patches: np.ndarray | torch.Tensor) -> torch.Tensor:
     tested only against the cells that can reach its voxel of a 32^3 grid; a compiled
     loop (kernels.bin_patches) runs the patches in parallel.
     """
+    import torch
+
     data = _as_patch_array(patches, "spherical_binning")
     out = np.zeros((data.shape[0], 3, NUM_CELLS, SAMPLES_PER_CELL), dtype=np.float32)
     if data.size:
@@ -172,6 +176,8 @@ def spherical_point_features(patches: np.ndarray | torch.Tensor, weight: np.ndar
     Equal to ``spherical_binning`` followed by a 1x1 convolution, ReLU and the max over the
     slots (kernels.bin_point_features), without the (M, 3, 420, 10) grid in memory.
     """
+    import torch
+
     return torch.from_numpy(spherical_point_features_array(patches, weight, bias))
 
 
@@ -191,7 +197,7 @@ def spherical_point_features_array(patches: np.ndarray | torch.Tensor, weight: n
 
 
 def _as_patch_array(patches: np.ndarray | torch.Tensor, where: str) -> np.ndarray:
-    if isinstance(patches, torch.Tensor):
+    if hasattr(patches, "detach"):  # a torch tensor (duck-typed: no torch import for numpy input)
         patches = patches.detach().cpu().numpy()
     data = np.ascontiguousarray(patches, dtype=np.float64)
     if data.ndim != 3 or data.shape[2] != 3:
