@@ -17,11 +17,11 @@ evaluated in float64 (float32 loses too much to cancellation at 100 m ranges).
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
-import torch
 from scipy.spatial.distance import cdist
 
 from .errors import ConfigError, PointCloudError
@@ -29,6 +29,9 @@ from .evidence import AGREEMENT_MAX_ROTATION_DEG, AGREEMENT_MAX_SHIFT_VOXELS, Sc
 from .geometry import batched_kabsch, make_transform, median_displacement, rotation_error_deg, rotation_z
 from .patches import NUM_AZIMUTH
 from .solvers.refit import kabsch_refit
+
+if TYPE_CHECKING:  # torch is imported only by _inlier_blocks, and only off the numpy path (_use_numpy)
+    import torch
 
 
 def hypotheses_from_matches(
@@ -193,7 +196,7 @@ def count_inliers(
     """
     counts = np.zeros(len(np.asarray(t).reshape(-1, 3)), dtype=np.int64)
     for start, mask in _inlier_blocks(R, t, p, q, eps, chunk_size, device):
-        counts[start : start + len(mask)] = mask.sum(dim=1).cpu().numpy()
+        counts[start : start + len(mask)] = _to_numpy(mask).sum(axis=1)
     return counts
 
 
@@ -220,7 +223,7 @@ def best_hypothesis(
     t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
     # same kernel as the counts, so the mask always agrees with counts[best]
     _, mask = next(_inlier_blocks(R[best : best + 1], t[best : best + 1], p, q, eps, 1, device))
-    return best, mask[0].cpu().numpy(), counts
+    return best, _to_numpy(mask)[0], counts
 
 
 def consensus_margin(counts: np.ndarray, inlier_mask: np.ndarray | None = None,
@@ -370,7 +373,15 @@ def distinct_rival(
 
 
 def _inlier_blocks(R, t, p, q, eps, chunk_size: int, device):
-    """Yield (start, mask (c, L) bool tensor) for consecutive blocks of hypotheses."""
+    """Yield (start, mask (c, L) bool) for consecutive blocks of hypotheses.
+
+    numpy arrays when ``_use_numpy(device)`` (the CPU without torch loaded: the ONNX Runtime path
+    never imports torch), torch tensors on ``device`` otherwise. Both evaluate the same float64
+    expression; their matrix products (OpenBLAS vs MKL) may differ in the last bits, which changes a
+    mask only where |R p + t - q| equals eps to the last bit (measured: no difference on 41 M random
+    and 9.9 M real entries, 11 in 24 M entries built to sit on the threshold), so whenever torch is
+    loaded the CPU keeps torch's product, as before.
+    """
     R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
     t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
     p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
@@ -382,9 +393,16 @@ def _inlier_blocks(R, t, p, q, eps, chunk_size: int, device):
         raise PointCloudError(f"count_inliers: p, q, eps must have the same length, got {len(p)}, {len(q)}, {len(eps)}")
     if int(chunk_size) < 1:
         raise ConfigError(f"consensus.chunk_size must be at least 1, got {chunk_size!r}")
+    use_numpy = _use_numpy(device)
     if len(p) == 0:
         for start in range(0, len(R), int(chunk_size)):
-            yield start, torch.zeros((min(int(chunk_size), len(R) - start), 0), dtype=torch.bool)
+            shape = (min(int(chunk_size), len(R) - start), 0)
+            if use_numpy:
+                yield start, np.zeros(shape, dtype=bool)
+            else:
+                import torch
+
+                yield start, torch.zeros(shape, dtype=torch.bool)
         return
 
     # centre both sides: the residual is unchanged (t absorbs the shift) and the
@@ -399,15 +417,35 @@ def _inlier_blocks(R, t, p, q, eps, chunk_size: int, device):
     match_offset = np.einsum("lk,lk->l", pc, pc) + np.einsum("lk,lk->l", qc, qc) - eps**2  # (L,)
     hyp_offset = np.einsum("hk,hk->h", tc, tc)  # (H,)
 
-    f64 = torch.float64
-    F = torch.as_tensor(match_features, dtype=f64, device=device)
-    G = torch.as_tensor(hyp_features, dtype=f64, device=device)
-    b_match = torch.as_tensor(match_offset, dtype=f64, device=device)
-    b_hyp = torch.as_tensor(hyp_offset, dtype=f64, device=device)
-    positive_eps = torch.as_tensor(eps > 0, device=device)  # e < eps is impossible when eps <= 0
+    if use_numpy:
+        F, G, b_match, b_hyp = match_features, hyp_features, match_offset, hyp_offset
+        positive_eps = eps > 0  # e < eps is impossible when eps <= 0
+    else:
+        import torch
+
+        f64 = torch.float64
+        F = torch.as_tensor(match_features, dtype=f64, device=device)
+        G = torch.as_tensor(hyp_features, dtype=f64, device=device)
+        b_match = torch.as_tensor(match_offset, dtype=f64, device=device)
+        b_hyp = torch.as_tensor(hyp_offset, dtype=f64, device=device)
+        positive_eps = torch.as_tensor(eps > 0, device=device)
     step = int(chunk_size)
     for start in range(0, len(R), step):
         stop = min(start + step, len(R))
         # |R p + t - q|^2 - eps^2 for the block (c, L)
         excess = G[start:stop] @ F.T + b_hyp[start:stop, None] + b_match[None, :]
         yield start, (excess < 0) & positive_eps[None, :]
+
+
+def _use_numpy(device) -> bool:
+    """numpy for a CPU ``device`` ("cpu", "cpu:N" or a torch CPU device) while torch is not loaded."""
+    if "torch" in sys.modules:
+        return False
+    kind = getattr(device, "type", None)
+    if kind is None:
+        kind = str(device).split(":", 1)[0]
+    return kind == "cpu"
+
+
+def _to_numpy(mask) -> np.ndarray:
+    return mask if isinstance(mask, np.ndarray) else mask.cpu().numpy()
