@@ -19,14 +19,16 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import torch
-from torch import nn
+from typing import TYPE_CHECKING, Any
 
 from ..errors import ConfigError, WeightsError
-from .costnet import CostNet
-from .spinnet import MiniSpinNet
+
+if TYPE_CHECKING:  # torch and the networks are imported by the functions that use them
+    import torch
+    from torch import nn
+
+    from .costnet import CostNet
+    from .spinnet import MiniSpinNet
 
 FORMAT_NAME = "bufferx-weights"
 FORMAT_VERSION = 1
@@ -64,6 +66,8 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
 
     Raises ConfigError for an unknown name or a CUDA device this machine does not have.
     """
+    import torch
+
     if isinstance(device, torch.device):
         device = str(device)
     name = str(device).strip().lower()
@@ -86,6 +90,11 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
 
 def build_networks(seed: int = RANDOM_INIT_SEED) -> tuple[MiniSpinNet, CostNet]:
     """Freshly initialised (MiniSpinNet, CostNet), the same for the same seed; global RNG untouched."""
+    import torch
+
+    from .costnet import CostNet
+    from .spinnet import MiniSpinNet
+
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return MiniSpinNet(), CostNet()
@@ -167,6 +176,8 @@ def check_state_dict(name: str, state_dict: Mapping[str, Any], module: nn.Module
     does not affect inference; old checkpoints lack it). Anything else raises
     WeightsError naming ``source``, the network and a few offending keys.
     """
+    import torch
+
     expected = module.state_dict()
     given = dict(state_dict)
     for key in expected:
@@ -196,6 +207,8 @@ def check_state_dict(name: str, state_dict: Mapping[str, Any], module: nn.Module
 
 def _read_checkpoint(path: Path, trust_pickle: bool) -> Any:
     """torch.load a file on CPU, tensors-only unless ``trust_pickle``; WeightsError naming the path."""
+    import torch
+
     if not path.exists():
         raise WeightsError(f"weights file '{path}' does not exist")
     if not path.is_file():
@@ -315,6 +328,7 @@ def _write_weights(path: str | Path, meta: Mapping[str, Any] | None, payload: di
         raise WeightsError(f"weights meta for '{path}' must be JSON-serialisable: {exc}") from exc
     from ..errors import InputFileError
     from ..io import atomic_write
+    import torch
 
     try:
         atomic_write(path, lambda handle: torch.save({**payload, "meta": meta_plain}, handle))
@@ -345,6 +359,7 @@ def load_compact(path: str | Path | None = None, device: str | torch.device = "a
     unreadable or ill-fitting file.
     """
     from .compact import CompactConfig, CompactSpinNet
+    import torch
 
     target_device = resolve_device(device)
     if path is None and not SHIPPED_COMPACT_WEIGHTS.is_file():

@@ -10,18 +10,23 @@ fractional bin index d in [0, 20); the yaw in radians is ``2 pi d / 20``
 from __future__ import annotations
 
 import math
-
-import torch
+from typing import TYPE_CHECKING
 
 from ..errors import ConfigError
 from ..patches import NUM_AZIMUTH
-from .costnet import shift_index_table
+
+if TYPE_CHECKING:  # torch is imported by the functions that use it: ``yaw_radians`` needs none
+    import numpy as np
+    import torch
+
 
 YAW_EXPECTATIONS = ("linear", "circular")
 
 
 def wrap_bins(index: torch.Tensor, bins: int = NUM_AZIMUTH) -> torch.Tensor:
     """Wrap fractional bin indices into [0, bins) (float remainder can round up to ``bins``)."""
+    import torch
+
     index = torch.remainder(index, bins)
     return torch.where(index >= bins, index - bins, index)
 
@@ -33,6 +38,8 @@ def expected_yaw_index(scores: torch.Tensor, mode: str = "circular") -> torch.Te
     split between bins 19 and 0 gives ~9.5. ``"circular"`` [ours]: the angle of
     sum_w p_w exp(i 2 pi w / 20), which gives ~19.5 there.
     """
+    import torch
+
     if mode not in YAW_EXPECTATIONS:
         raise ConfigError(f"yaw expectation mode must be one of {YAW_EXPECTATIONS}, got {mode!r}")
     bins = scores.shape[-1]
@@ -52,6 +59,10 @@ def correlation_scores(src_eqv: torch.Tensor, tgt_eqv: torch.Tensor) -> torch.Te
     reference ``EquiMatch``. Computed as a (20 x 20) azimuth Gram matrix per pair, then
     summed along its shifted diagonals, so memory stays O(B * 400).
     """
+    import torch
+
+    from .costnet import shift_index_table
+
     if src_eqv.shape != tgt_eqv.shape or src_eqv.ndim != 4:
         raise ValueError(f"src_eqv and tgt_eqv must be equal (B, C, H, W) shapes, got {tuple(src_eqv.shape)} and {tuple(tgt_eqv.shape)}")
     bins = src_eqv.shape[-1]
@@ -67,6 +78,8 @@ def refine_circular_peak(scores: torch.Tensor) -> torch.Tensor:
     The vertex offset is clipped to [-0.5, 0.5] and taken as 0 where the three values
     are not concave (flat or degenerate). Result in [0, W).
     """
+    import torch
+
     bins = scores.shape[-1]
     peak = scores.argmax(dim=-1)  # (B,)
     rows = torch.arange(scores.shape[0], device=scores.device)
@@ -88,6 +101,8 @@ def correlation_yaw_index(src_eqv: torch.Tensor, tgt_eqv: torch.Tensor) -> torch
     return refine_circular_peak(correlation_scores(src_eqv, tgt_eqv))
 
 
-def yaw_radians(index: torch.Tensor, bins: int = NUM_AZIMUTH) -> torch.Tensor:
-    """Fractional bin index d -> yaw angle 2 pi d / bins in radians (counter-clockwise about z)."""
+def yaw_radians(index: torch.Tensor | np.ndarray, bins: int = NUM_AZIMUTH) -> torch.Tensor | np.ndarray:
+    """Fractional bin index d -> yaw angle 2 pi d / bins in radians (counter-clockwise about z).
+
+    A multiply: a torch tensor or a numpy array (or a number) in, the same kind out; imports no torch."""
     return index * (2 * math.pi / bins)
