@@ -218,11 +218,9 @@ class NetworkConfig:
     architecture: Literal["spinnet", "compact"] = "spinnet"
     # CompactSpinNet checkpoint file; None: the compact weights shipped in the package (weights/compact.pt)
     compact_weights: str | None = None
-    # what runs the networks. "auto": ONNX Runtime on the CPU (weights/*.onnx, float32, no torch import)
-    # when onnxruntime is installed, the shipped weights run, the device is the CPU and the CPU has no
-    # native bfloat16; torch otherwise. "torch" / "onnx": that runtime ("onnx": CPU, shipped weights only).
-    # Why: on CPUs without bf16 ONNX Runtime runs the float32 networks faster and a command starts without
-    # torch; where bf16 is native torch's bf16 kernels are faster (docs/ALGORITHM.md section 4.4)
+    # what runs the networks: "auto" = ONNX Runtime (float32, no torch) for the shipped weights on a CPU without
+    # native bfloat16, else torch; "torch" / "onnx" pin it. Why: there ORT is faster and starts without torch,
+    # where bf16 is native torch's bf16 kernels are faster (docs/ALGORITHM.md section 4.4)
     runtime: Literal["auto", "torch", "onnx"] = "auto"
 
 
