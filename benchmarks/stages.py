@@ -4,9 +4,9 @@
     ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 python benchmarks/stages.py ...   # the AVX2 path
 
 The pipeline's own ``result.timings`` per stage, median over repeats (seeds 0, 1, ...), with the thread
-count pinned (``network.num_threads``: torch and numba). The binning is timed apart from the network
-(it runs inside the encoder, fused with the first point layer): this script wraps the encoder's call of
-``patches.spherical_point_features`` to time it, which changes no result. Groups as the speed budgets
+count pinned (``network.num_threads``: torch or ONNX Runtime, and numba). The binning is timed apart from
+the network (it runs inside the encoder, fused with the first point layer): this script wraps
+``patches.spherical_point_features_array`` to time it, which changes no result. Groups as the speed budgets
 read them: patches + binning; matching + yaw + consensus + solver (+ the evidence, "confidence");
 verification. Parallel fraction f per stage from Amdahl's law with two threads: t2 / t1 = 1 - f / 2.
 Prints Markdown tables for BENCHMARKS.md ("Speed", "Threads").
@@ -18,7 +18,7 @@ import statistics
 import time
 from pathlib import Path
 
-import bufferx.nn.encoders as encoders
+from bufferx import patches
 from bufferx.config import get_preset
 from bufferx.datasets import PairsCsv, load_cloud
 from bufferx.pipeline import BufferX
@@ -38,8 +38,9 @@ _binning_seconds = [0.0]
 
 
 def _timed_binning():
-    """Wrap the encoder's binning call so its seconds can be told from the network's."""
-    real = encoders.patches.spherical_point_features
+    """Wrap the binning so its seconds can be told from the network's: both runtimes' encoders call
+    ``patches.spherical_point_features_array`` (torch's through ``spherical_point_features``)."""
+    real = patches.spherical_point_features_array
 
     def timed(*args, **kwargs):
         start = time.perf_counter()
@@ -48,12 +49,7 @@ def _timed_binning():
         finally:
             _binning_seconds[0] += time.perf_counter() - start
 
-    class _Patches:  # the module as the encoder sees it, with the one function wrapped
-        def __getattr__(self, name):
-            return timed if name == "spherical_point_features" else getattr(real_module, name)
-
-    real_module = encoders.patches
-    encoders.patches = _Patches()
+    patches.spherical_point_features_array = timed
 
 
 def stage_seconds(pipeline: BufferX, source, target, seed: int) -> dict[str, float]:
