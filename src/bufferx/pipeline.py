@@ -149,10 +149,11 @@ class BufferX:
         if not result.success:
             # the overlap region assumes the scans were taken together, the levelling that the lowest points are
             # ground: when the pose is not judged right, solve once more without that assumption
-            with run.stage("bootstrap"):
-                fallback, what = bootstrap_stage.retry_estimate(boot, cfg.bootstrap, rng)
-            if fallback is not None:
-                retry = self._register_from(fallback, prepared, models, seed, run)
+            with run.timed("retry"):  # the whole second try; its stages are also under their own names
+                with run.stage("bootstrap"):
+                    fallback, what = bootstrap_stage.retry_estimate(boot, cfg.bootstrap, rng)
+                retry = self._register_from(fallback, prepared, models, seed, run) if fallback is not None else None
+            if retry is not None:
                 first = "the levelled clouds" if boot.levelling is not None else "the overlap region"
                 kept, which = (retry, "the second") if retry.confidence > result.confidence else (result, "the first")
                 note = (f"the pose from {first} was not judged a success (confidence {result.confidence:.2f}); "
