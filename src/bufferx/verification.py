@@ -69,16 +69,6 @@ class Verification:
     constraint: float
     iterations: int
 
-    def to_dict(self) -> dict:
-        return {
-            "accepted": bool(self.accepted),
-            "rotation_deg": float(self.rotation_deg),
-            "shift_voxels": float(self.shift_voxels),
-            "overlap": float(self.overlap),
-            "constraint": float(self.constraint),
-            "iterations": int(self.iterations),
-        }
-
 
 class TargetSurface:
     """The target (M, 3) as a k-d tree with per-point normals computed on demand (PCA of the
