@@ -26,7 +26,8 @@ def test_demo_writes_a_png(tmp_path, capsys):
     assert main(["demo", "--plot", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     out = " ".join(capsys.readouterr().out.split())  # rich wraps long lines at 80 columns off a terminal
-    assert "RTE" in out and "inliers" in out and "within the 2 m / 5 deg" in out
+    assert "RTE" in out and "consensus inliers" in out and "within the 2 m / 5 deg" in out
+    assert "confidence" in out  # the terminal line carries the calibrated confidence
     assert "fast_gicp" in out and "BSD-3-Clause" in out  # the one attribution line
 
 

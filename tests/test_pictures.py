@@ -171,3 +171,83 @@ def test_a_failing_late_output_leaves_no_output_behind(tmp_path, demo_files, cap
     assert captured.out == ""
     assert matrix.read_text() == "old matrix"  # the old file is left as it was
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # no file, no folder, no temp
+
+
+def _lite_result(T_target_source: np.ndarray) -> RegistrationResult:
+    """A KISS (lite) result as the pipeline makes it: KISS's own bound counts 0 inliers, the consensus 55."""
+    from bufferx.result import EvidenceReport
+
+    evidence = EvidenceReport(
+        valid=True, num_inliers=0, inlier_ratio=0.0, num_correspondences=763, num_consensus=55,
+        consensus_ratio=55 / 763, margin=0.3, num_scales=1, scale_agreement=None, scale_rotation_deg=(0.5,),
+        scale_shift_voxels=(0.4,), overlap=0.6, rival_support=0.1, rival_overlap=0.1, verify_rotation_deg=0.2,
+        verify_shift_voxels=0.3, constraint=0.05, mode="gravity", rival_distinct=None, rival_advantage=None)
+    return RegistrationResult(
+        T_target_source=T_target_source, success=True, num_inliers=0, inlier_ratio=0.0, num_correspondences=763,
+        voxel_size=0.0158, radii={"middle": 0.5}, mode="gravity", scales_used=("middle",), solver="kiss",
+        timings={"total": 0.0}, confidence=0.995, evidence=evidence)
+
+
+def test_register_prints_the_consensus_inliers_the_judgement_used(tmp_path, demo_files, capsys, monkeypatch):
+    # the lite preset printed "inliers 0/763" (KISS's own count) beside success 0.995
+    source_path, target_path, T_target_source, _ = demo_files
+    monkeypatch.setattr(bufferx.api, "register", lambda src, tgt, **kwargs: _lite_result(T_target_source))
+    assert main(["register", str(source_path), str(target_path)]) == 0
+    out = " ".join(capsys.readouterr().out.split())  # rich wraps long lines at 80 columns off a terminal
+    assert "success" in out and "confidence 0.995" in out
+    assert "consensus inliers 55 of 763 matches" in out, out
+    assert "inliers 0/763" not in out and "solver inliers" not in out  # KISS's count: not what was judged
+    assert main(["register", str(source_path), str(target_path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)  # --json unchanged: both counts, as before
+    assert report["num_inliers"] == 0 and report["evidence"]["num_consensus"] == 55
+    assert report["num_correspondences"] == 763
+
+
+def test_the_title_names_the_consensus_and_the_ransac_count():
+    from dataclasses import replace
+
+    lite = _lite_result(np.eye(4))
+    assert "consensus inliers 55 of 763 matches" in registration_title(lite)
+    ransac = replace(lite, solver="ransac", num_inliers=48)
+    assert "consensus inliers 55 of 763 matches (solver inliers 48)" in registration_title(ransac)
+
+
+def test_register_writes_the_aligned_source_with_the_other_outputs(tmp_path, demo_files, capsys):
+    from bufferx.geometry import transform_points
+    from bufferx.io import read_points
+
+    source_path, target_path, T_target_source, calls = demo_files
+    aligned, matrix = tmp_path / "out" / "aligned.ply", tmp_path / "out" / "T.txt"
+    code = main(["register", str(source_path), str(target_path), "--aligned", str(aligned), "-o", str(matrix)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert f"wrote {aligned}" in captured.err
+    source = read_points(source_path)
+    written = read_points(aligned)
+    assert written.shape == source.shape  # all its points, not the registration's downsampled copy
+    np.testing.assert_allclose(written, transform_points(T_target_source, source), atol=1e-4)  # float32 .ply
+    assert sorted(p.name for p in aligned.parent.iterdir()) == ["T.txt", "aligned.ply"]
+
+
+@pytest.mark.parametrize("name, message", [("aligned.png", "must end in"), ("source.ply", "refusing to overwrite")])
+def test_a_bad_aligned_path_exits_2_before_registering(tmp_path, demo_files, capsys, name, message):
+    source_path, target_path, _, calls = demo_files
+    before = source_path.read_bytes()
+    code = main(["register", str(source_path), str(target_path), "--aligned", str(tmp_path / name)])
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code == 2 and len(lines) == 1 and "--aligned" in lines[0] and message in lines[0], lines
+    assert calls == [] and source_path.read_bytes() == before
+
+
+def test_the_pictures_figure_is_higher_for_the_right_pose_than_for_none():
+    # the share of points within 2.5 voxels it replaced was 0.52 at identity and 0.44 at the right pose here
+    from bufferx.geometry import transform_points
+    from bufferx.tools.viz import fit_tolerance, surface_within
+
+    source, target, T_target_source, _ = demo_pair()
+    tolerance = fit_tolerance(source, target)
+    assert 0.2 < tolerance < 0.3  # 1 % of a 26 m scene
+    right = surface_within(transform_points(T_target_source, source), target, tolerance)
+    identity = surface_within(source, target, tolerance)
+    assert right > identity + 0.05, (right, identity)
+    assert surface_within(source + [0.0, 0.0, 5.0], target, tolerance) < identity  # far off: lower still

@@ -38,6 +38,7 @@ def run_demo(plot: Path, *, preset: str = "default", seed: int = 0) -> dict:
     from rich.markup import escape
 
     from ..api import register
+    from .explain import inlier_summary
     from .progress import stage_spinner
     from .viz import plot_registration
 
@@ -53,7 +54,7 @@ def run_demo(plot: Path, *, preset: str = "default", seed: int = 0) -> dict:
     max_rte, max_rre = meta["thresholds"]
     console.print(np.array2string(result.T_target_source, precision=4, suppress_small=True))
     verdict = "[green]success[/green]" if result.success else f"[red]not successful[/red] ({result.failure_reason})"
-    console.print(f"{verdict}: {result.num_inliers} inliers of {result.num_correspondences} matches, "
+    console.print(f"{verdict}, confidence {result.confidence:.3f}: {inlier_summary(result)}, "
                   f"voxel {result.voxel_size:.4f} m, mode {result.mode}, solver {result.solver}, "
                   f"{result.timings['total']:.1f} s")
     right = rte <= max_rte and rre <= max_rre
@@ -62,7 +63,7 @@ def run_demo(plot: Path, *, preset: str = "default", seed: int = 0) -> dict:
     for warning in result.warnings:
         console.print(f"[yellow]warning:[/yellow] {warning}")
     title = (f"bufferx demo: {'success' if result.success else 'not successful'}, confidence {result.confidence:.2f}, "
-             f"{result.num_inliers} inliers, voxel {result.voxel_size:.3f} m, RTE {rte:.3f} m, RRE {rre:.2f} deg")
-    plot_registration(plot, source, target, result.T_target_source, title=title, voxel_size=result.voxel_size)
+             f"{inlier_summary(result)}, voxel {result.voxel_size:.3f} m, RTE {rte:.3f} m, RRE {rre:.2f} deg")
+    plot_registration(plot, source, target, result.T_target_source, title=title, voxel_size=result.voxel_size, unit="m")
     console.print(f"wrote {plot}")
     return {"rte": rte, "rre": rre, "success": result.success, "right": right}

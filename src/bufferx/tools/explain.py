@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
-__all__ = ["plain_reason"]
+__all__ = ["plain_reason", "inlier_summary", "units_problem"]
 
 _VIEW = "look at the pair with --plot or --html"
 
@@ -118,11 +118,36 @@ _FINDINGS = (
 )
 
 
+def units_problem(result: Any) -> str:
+    """The units warning of ``result.warnings`` in plain words, "" when none fired. A cloud in another unit
+    taken as metres gets a voxel 100-1000x off, which spoils the verdict (and may spoil the pose) whatever
+    else the evidence says, so ``plain_reason`` puts this first."""
+    from ..inputs import UNIT_SCALES, units_warning
+
+    warning = units_warning(getattr(result, "warnings", ()))
+    if warning is None:
+        return ""
+    names = {"millimetres": "mm", "centimetres": "cm"}
+    look = re.search(r"look like (\w+), not metres", warning)
+    if look and look.group(1) in names:
+        unit = names[look.group(1)]
+        return (f"the clouds look like {look.group(1)}, not metres, but were registered as metres, so the voxel "
+                f"and this verdict are {round(1 / UNIT_SCALES[unit])}x off (the pose itself may be right): run "
+                f"again with --units {unit} (or --units auto)")
+    given = re.match(r"with units='(\w+)'", warning)
+    if given:
+        return (f"with --units {given.group(1)} the clouds come out smaller than any real scan: check their unit "
+                f"(--units auto finds it from the point spacing)")
+    return ("the clouds do not look like metres (no real scan is that size or that sparse) and the voxel rule "
+            "assumes metres: pass their unit with --units, scale them, or pin bootstrap.voxel_size")
+
+
 def plain_reason(result: Any, limit: int = 2) -> str:
     """One or two plain sentences on why ``result`` is not trusted and what to try; "" when it succeeded.
 
     ``result``: a ``RegistrationResult`` (or anything with ``success``, ``confidence``,
-    ``failure_reason``, ``evidence``, ``scales_used``).
+    ``failure_reason``, ``evidence``, ``scales_used``; ``warnings`` when it has them). A units warning
+    (``units_problem``) comes first.
     """
     if getattr(result, "success", False):
         return ""
@@ -138,7 +163,9 @@ def plain_reason(result: Any, limit: int = 2) -> str:
         chosen = [finding for finding in _FINDINGS if finding.weak(evidence)]
     if _FINDINGS[0] in chosen:  # no pose at all: the rest of the evidence says nothing more
         chosen = [_FINDINGS[0]]
-    sentences = [finding.say(evidence, result) for finding in chosen[:limit]]
+    units = units_problem(result)  # first: it spoils the rest of the evidence
+    sentences = [units] if units else []
+    sentences += [finding.say(evidence, result) for finding in chosen[:limit - len(sentences)]]
     if not sentences:
         confidence = getattr(result, "confidence", None)
         level = "" if not isinstance(confidence, (int, float)) else f" (confidence {confidence:.2f})"
@@ -146,3 +173,22 @@ def plain_reason(result: Any, limit: int = 2) -> str:
                      f"same place, or {_other_preset(result)}"]
     text = "; also, ".join(sentences)
     return text[0].upper() + text[1:] + "."
+
+
+def inlier_summary(result: Any) -> str:
+    """The inlier count the judgement used, for a person: "consensus inliers 55 of 763 matches".
+
+    ``success`` and ``confidence`` read the consensus inliers (``result.evidence.num_consensus``), not the
+    solver's count; the solver's (``result.num_inliers``) is added, labelled, where it counts the same
+    kind of thing (RANSAC's inliers among the matches), and left out for KISS, whose noise bound is
+    tighter (0-14 inliers on right poses). A result without evidence (not made by the pipeline): the
+    solver's count, as "321 inliers of 1284 matches".
+    """
+    matches = int(result.num_correspondences)
+    evidence = getattr(result, "evidence", None)
+    if evidence is None:
+        return f"{int(result.num_inliers)} inliers of {matches} matches"
+    text = f"consensus inliers {int(evidence.num_consensus)} of {matches} matches"
+    if getattr(result, "solver", None) != "kiss":
+        text += f" (solver inliers {int(result.num_inliers)})"
+    return text

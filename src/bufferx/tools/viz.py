@@ -3,9 +3,11 @@
 The PNG is made to judge a registration at a glance: its two views come from the target's
 own shape (principal axes: the view along the axis of least spread, which looks down on a
 floor plan or straight at an RGB-D fragment whatever its frame, and a side view), the target
-is grey and the source is coloured by its distance to the nearest target point, in voxels,
-so misaligned parts stand out in the "after" column; the title carries the verdict and the
-confidence. The interactive 3D page lives in ``bufferx.tools.viewer``; both use the
+is grey and the source is coloured by its distance to the nearest target point, green within
+a tolerance of 1 % of the scene's size (in the clouds' units, stated in the legend) and red from
+twice it, so misaligned parts stand out in the "after" column; each column states the share of the
+source's surface within that tolerance; the views zoom to the source. The title carries the
+verdict and the confidence. The interactive 3D page lives in ``bufferx.tools.viewer``; both use the
 subsampling defined here, and the page the role colours.
 """
 from __future__ import annotations
@@ -28,10 +30,15 @@ CLOUD_COLOURS_RGB = {
 }
 
 TARGET_GREY = "#9a9a9a"
-# The source's colour scale: distance to the nearest target point, 0 .. DISTANCE_SCALE_VOXELS voxels
-# (farther points take the top colour). 2.5 voxels is where the pipeline counts a point as overlapping.
-DISTANCE_SCALE_VOXELS = 5.0
-DISTANCE_COLOURMAP = "turbo"
+# The fit tolerance of the pictures: this share of the smaller cloud's bounding-box diagonal (fit_tolerance).
+# Measured (the share of the source's surface within it, surface_within), reference pose vs identity: the demo
+# pair 0.94 vs 0.85, 3DMatch 4 -> 0 0.53 vs 0.07, KITTI 10 -> 0 0.97 vs 0.71, bunny 000 -> 045 0.89 vs 0.12;
+# the share of points within 2.5 voxels it replaced fell from 0.52 (identity) to 0.44 (right) on the demo pair.
+FIT_TOLERANCE_FRACTION = 0.01
+# The source's colour scale: distance to the nearest target point, 0 .. DISTANCE_SCALE_TOLERANCES tolerances
+# (farther points take the top colour): green within the tolerance, red from twice it.
+DISTANCE_SCALE_TOLERANCES = 2.0
+DISTANCE_COLOURMAP = "RdYlGn_r"
 _KD_TREE_MAX_POINTS = 500_000
 
 
@@ -43,16 +50,22 @@ def thin_points(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.
 
 
 def registration_title(result: Any, source_label: str = "source", target_label: str = "target") -> str:
-    """Two or three lines for a picture of ``result`` (a RegistrationResult): the inputs, the verdict
-    and confidence, inlier count and voxel size, and (when unsuccessful) why, in plain words."""
-    from .explain import plain_reason
+    """Two to four lines for a picture of ``result`` (a RegistrationResult): the inputs, the verdict
+    and confidence (and the unit ``input.units`` "auto" found, when not metres: lengths are in the
+    input units), inlier count and voxel size, and (when unsuccessful) why, in plain words, a units
+    warning first; a units warning on a success too."""
+    from ..inputs import units_found
+    from .explain import inlier_summary, plain_reason, units_problem
 
     verdict = "success" if result.success else "not successful"
-    lines = [f"bufferx: {source_label} -> {target_label}: {verdict}, confidence {result.confidence:.2f}",
-             f"{result.num_inliers} inliers of {result.num_correspondences} matches, "
-             f"estimated voxel {result.voxel_size:.4g}"]
+    found = units_found(getattr(result, "notes", ()))
+    lines = [f"bufferx: {source_label} -> {target_label}: {verdict}, confidence {result.confidence:.2f}"
+             + (f", units: {found} (found)" if found else ""),
+             f"{inlier_summary(result)}, estimated voxel {result.voxel_size:.4g}" + (f" {found}" if found else "")]
     if not result.success:
         lines += textwrap.wrap(plain_reason(result), 150)
+    elif units_problem(result):
+        lines += textwrap.wrap(f"Units: {units_problem(result)}.", 150)
     return "\n".join(lines)
 
 
@@ -88,16 +101,6 @@ def distances_to(points: np.ndarray, reference: np.ndarray, rng: Optional[np.ran
     return cKDTree(reference).query(points, k=1)[0] if len(points) else np.zeros(0)
 
 
-def _typical_spacing(points: np.ndarray) -> float:
-    """Median distance between neighbouring points: the voxel stand-in when none is given."""
-    from scipy.spatial import cKDTree
-
-    if len(points) < 2:
-        return 1.0
-    spacing = float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
-    return spacing if spacing > 0 else 1.0
-
-
 def _xyz(points: Any) -> np.ndarray:
     """(N, >=3) -> (N, 3) float64; an empty cloud -> (0, 3)."""
     array = np.asarray(points, dtype=np.float64)
@@ -106,6 +109,69 @@ def _xyz(points: Any) -> np.ndarray:
 
 def _axis_text(axis: np.ndarray) -> str:
     return "(" + ", ".join(f"{v:+.2f}" for v in axis) + ")"
+
+
+def fit_tolerance(source: np.ndarray, target: np.ndarray) -> float:
+    """The length a right pose brings the source within of the target: ``FIT_TOLERANCE_FRACTION`` of the
+    smaller bounding-box diagonal of the two clouds (the same units), so a small source inside a big
+    target is judged at its own scale. 1.0 for empty or degenerate clouds."""
+    diagonals = [float(np.linalg.norm(c.max(axis=0) - c.min(axis=0))) for c in (source, target) if len(c)]
+    diagonals = [d for d in diagonals if np.isfinite(d) and d > 0]
+    return FIT_TOLERANCE_FRACTION * min(diagonals) if diagonals else 1.0
+
+
+def _cell_centres(points: np.ndarray, cell: float) -> np.ndarray:
+    """The centroids of the points in each occupied cube of side ``cell``: the surface at even density."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points / cell).astype(np.int64)
+    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    sums = np.zeros((int(inverse.max()) + 1, 3))
+    np.add.at(sums, inverse, points)
+    return sums / np.bincount(inverse)[:, None]
+
+
+def surface_within(points: np.ndarray, target: np.ndarray, tolerance: float) -> float:
+    """Share of the surface of ``points`` (N, 3) within ``tolerance`` of ``target`` (M, 3): both clouds
+    reduced to the centroids of their occupied cells of side tolerance / 2, the share of the source's cells
+    with a target cell within ``tolerance``. Counting cells, not points, keeps what a scanner samples densely
+    (the ground next to a LiDAR, returns stuck at the sensor's origin) from outweighing the rest of the scene:
+    on consecutive LiDAR scans those overlap best with no motion at all. 0 when either cloud is empty."""
+    if len(points) == 0 or len(target) == 0:
+        return 0.0
+    cell = tolerance / 2.0
+    return float(np.mean(distances_to(_cell_centres(points, cell), _cell_centres(target, cell)) <= tolerance))
+
+
+def _length(value: float, unit: Optional[str]) -> str:
+    return f"{value:.3g} {unit}" if unit else f"{value:.3g} (the clouds' units)"
+
+
+def _view_limits(points_2d: list[np.ndarray], margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) (2,) of the 1st-99th percentile box of the given 2D point sets together, plus ``margin``
+    and 5 % a side: the views zoom to the source, not to a much larger target."""
+    lows, highs = [], []
+    for pts in points_2d:
+        if len(pts):
+            lows.append(np.percentile(pts, 1, axis=0))
+            highs.append(np.percentile(pts, 99, axis=0))
+    if not lows:
+        return np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    low, high = np.min(lows, axis=0), np.max(highs, axis=0)
+    pad = margin + 0.05 * (high - low)
+    return low - pad, high + pad
+
+
+def _nice_exaggeration(needed: float) -> float:
+    """The smallest of 1, 2, 5, 10, 20, 50, ... at least ``needed`` (a vertical exaggeration of a side view)."""
+    factor = 1.0
+    while factor < needed:
+        for step in (2.0, 2.5, 2.0):  # 1, 2, 5, 10, 20, 50, ...
+            factor *= step
+            if factor >= needed:
+                break
+    return factor
 
 
 def plot_registration(
@@ -117,14 +183,21 @@ def plot_registration(
     title: str = "",
     voxel_size: Optional[float] = None,
     max_points: int = 30_000,
+    tolerance: Optional[float] = None,
+    unit: Optional[str] = None,
 ) -> Path:
     """Write the before/after PNG atomically; returns the path.
 
     source (N, 3) in its own frame, target (M, 3), T_target_source (4, 4) maps source into target;
     each cloud thinned to ``max_points``. Two views from the target's principal axes (along its
-    thinnest axis; a side view); the target grey, the source coloured by its distance to the
-    nearest target point in units of ``voxel_size`` (default: the target's typical point spacing),
-    before (as given) and after (moved by T_target_source).
+    thinnest axis; a side view, its vertical exaggerated, and said so, when the scene is flat), zoomed to
+    the source (after: where it was moved to; before: that and where it was given). The target grey; the
+    source coloured by its distance to the nearest target point, green within ``tolerance`` (default
+    ``fit_tolerance``: 1 % of the smaller cloud's diagonal), red from twice that; each panel states the
+    share of the source's surface within the tolerance (``surface_within``). ``unit``: the unit the
+    clouds are in, for the legend ("m"; None: "the clouds' units"). ``voxel_size`` is kept for callers
+    and shown in the legend; the scale no longer counts in voxels (1.6-6 cm on LiDAR: a right pose
+    came out red).
     """
     from ..io import atomic_write  # the package's one atomic writer (temp file in the folder, os.replace)
 
@@ -135,48 +208,79 @@ def plot_registration(
 
     rng = np.random.default_rng(0)
     full_target = _xyz(target)
-    src = thin_points(_xyz(source), max_points, rng)
+    full_source = _xyz(source)
+    src = thin_points(full_source, max_points, rng)
     tgt = thin_points(full_target, max_points, rng)
     aligned = transform_points(np.asarray(T_target_source, dtype=np.float64), src)
-    voxel = float(voxel_size) if voxel_size and np.isfinite(voxel_size) and voxel_size > 0 else _typical_spacing(tgt)
+    tol = float(tolerance) if tolerance and np.isfinite(tolerance) and tolerance > 0 else fit_tolerance(
+        full_source, full_target)
     axes3 = principal_axes(tgt if len(tgt) else aligned)
     centre = tgt.mean(axis=0) if len(tgt) else (aligned.mean(axis=0) if len(aligned) else np.zeros(3))
-    views = ((f"view along the target's thinnest axis {_axis_text(axes3[2])}", 0, 1),
-             (f"side view, along {_axis_text(axes3[1])}", 0, 2))
     panels = (("before (source as given)", src), ("after (source moved by T_target_source)", aligned))
-    norm = Normalize(0.0, DISTANCE_SCALE_VOXELS)
+    norm = Normalize(0.0, DISTANCE_SCALE_TOLERANCES)
     cmap = plt.get_cmap(DISTANCE_COLOURMAP)
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 9))
     tgt_2d = (tgt - centre) @ axes3.T
+    panel_2d = [(moved - centre) @ axes3.T for _, moved in panels]
+    # per view (plan: e1, e2; side: e1, e3): limits zoomed to the source; the before column also shows
+    # where the source was given, the after column where it went
+    limits = {}
+    for col in range(2):
+        shown = [panel_2d[1]] if col == 1 else [panel_2d[0], panel_2d[1]]
+        for a, b in ((0, 1), (0, 2)):
+            low, high = _view_limits([p[:, [a, b]] for p in shown], 2 * tol)
+            limits[col, b] = (low, high)
+    # the side view's vertical exaggeration: at least a third as tall as wide (one factor for both columns)
+    widths = [limits[col, 2][1][0] - limits[col, 2][0][0] for col in range(2)]
+    heights = [limits[col, 2][1][1] - limits[col, 2][0][1] for col in range(2)]
+    exaggeration = _nice_exaggeration(max(w / 3.0 / max(h, 1e-12) for w, h in zip(widths, heights)))
+    plan_ratio = float(np.clip(max((limits[c, 1][1][1] - limits[c, 1][0][1]) / max(w, 1e-12)
+                                   for c, w in zip(range(2), widths)), 0.45, 1.3))
+    side_ratio = float(np.clip(max(h * exaggeration / max(w, 1e-12) for w, h in zip(widths, heights)), 0.3, 1.0))
+    views = ((f"view along the target's thinnest axis {_axis_text(axes3[2])}", 0, 1, 1.0),
+             (f"side view, along {_axis_text(axes3[1])}"
+              + (f", vertical x{exaggeration:g}" if exaggeration > 1 else ""), 0, 2, exaggeration))
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 9), gridspec_kw={"height_ratios": (plan_ratio, side_ratio)})
+    shares = []
     for col, (label, moved) in enumerate(panels):
-        in_voxels = distances_to(moved, full_target, rng) / voxel
+        in_tol = distances_to(moved, full_target, rng) / tol
         # nearest drawn last, on top: the parts outside the overlap (far from any target point) never hide the fit
-        order = np.argsort(-in_voxels, kind="stable")
-        moved_2d = ((moved - centre) @ axes3.T)[order]
-        colours = cmap(norm(np.minimum(in_voxels[order], DISTANCE_SCALE_VOXELS)))
-        near = float(np.mean(in_voxels <= 2.5)) if len(in_voxels) else 0.0
-        for row, (view, a, b) in enumerate(views):
+        order = np.argsort(-in_tol, kind="stable")
+        moved_2d = panel_2d[col][order]
+        colours = cmap(norm(np.minimum(in_tol[order], DISTANCE_SCALE_TOLERANCES)))
+        share = surface_within(moved, full_target, tol)
+        shares.append(share)
+        for row, (view, a, b, aspect) in enumerate(views):
             ax = axes[row, col]
-            ax.scatter(tgt_2d[:, a], tgt_2d[:, b], s=0.3, c=TARGET_GREY, alpha=0.6, linewidths=0, rasterized=True)
-            ax.scatter(moved_2d[:, a], moved_2d[:, b], s=0.4, c=colours, linewidths=0, rasterized=True)
-            ax.set_aspect("equal", adjustable="datalim")
+            (x0, y0), (x1, y1) = limits[col, b]
+            keep = ((tgt_2d[:, a] >= x0) & (tgt_2d[:, a] <= x1) & (tgt_2d[:, b] >= y0) & (tgt_2d[:, b] <= y1))
+            ax.scatter(tgt_2d[keep, a], tgt_2d[keep, b], s=0.3, c=TARGET_GREY, alpha=0.6, linewidths=0,
+                       rasterized=True)
+            ax.scatter(moved_2d[:, a], moved_2d[:, b], s=0.5, c=colours, linewidths=0, rasterized=True)
+            ax.set_xlim(x0, x1)
+            ax.set_ylim(y0, y1)
+            ax.set_aspect(aspect, adjustable="box")
             ax.set_title(f"{label}\n{view}" if row == 0 else view, fontsize=9)
             ax.set_xlabel(f"along e1 {_axis_text(axes3[0])}", fontsize=7)
             ax.set_ylabel(f"along {'e2' if b == 1 else 'e3'} {_axis_text(axes3[b])}", fontsize=7)
             ax.tick_params(labelsize=7)
             if row == 0:
-                ax.text(0.01, 0.99, f"{near:.0%} of the source within 2.5 voxels of the target",
+                ax.text(0.01, 0.99, f"{share:.0%} of the source's surface within {_length(tol, unit)} of the target",
                         transform=ax.transAxes, va="top", fontsize=8,
                         bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none", "pad": 2})
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0.085, 1, 1))
     bar_axes = fig.add_axes((0.2, 0.05, 0.6, 0.016))
     bar = fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), cax=bar_axes, orientation="horizontal")
-    bar.set_ticks([0, 1, 2, 2.5, 3, 4, 5])
-    bar.set_ticklabels(["0", "1", "2", "2.5", "3", "4", ">= 5"], fontsize=7)
-    bar.set_label(f"source colour: distance to the nearest target point in voxels (1 voxel = {voxel:.4g}); "
-                  f">= 5: misaligned or outside the overlap; target in grey", fontsize=8)
+    ticks = [0.0, 0.5, 1.0, 1.5, DISTANCE_SCALE_TOLERANCES]
+    bar.set_ticks(ticks)
+    bar.set_ticklabels([f"{t * tol:.3g}" for t in ticks[:-1]] + [f">= {ticks[-1] * tol:.3g}"], fontsize=7)
+    voxel = (f"; estimated voxel {voxel_size:.4g}" if voxel_size and np.isfinite(voxel_size) and voxel_size > 0
+             else "")
+    bar.set_label(f"source colour: distance to the nearest target point in {unit or 'the clouds units'} "
+                  f"(green: within {_length(tol, unit)}, 1 % of the scene's diagonal; red: misaligned or "
+                  f"outside the overlap{voxel}); target in grey", fontsize=8)
     buffer = BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)

@@ -30,15 +30,21 @@ def register_command(
                                                              "distance to the target"),
     html: Optional[Path] = typer.Option(
         None, "--html", help="write a self-contained interactive 3D viewer page (.html), no network needed"),
+    aligned: Optional[Path] = typer.Option(
+        None, "--aligned", help="write the source moved into the target frame by T_target_source: all its "
+                                "points, in the input units (.ply, .pcd, .xyz, .txt, .npy)"),
 ) -> None:
     """Register SOURCE to TARGET and print T_target_source (maps source points into the target frame).
 
-    The output files (-o, --plot, --html) are checked before the registration and written together
+    The output files (-o, --plot, --html, --aligned) are checked before the registration and written together
     after it: all of them or, if one cannot be written, none.
     """
+    from ...io import WRITE_EXTENSIONS
+
     # Checked before the registration, which takes seconds to minutes, so a typo costs nothing.
     outputs = {o.option: o for o in check_outputs(
-        [Output("-o/--output", output), Output("--plot", plot, (".png",)), Output("--html", html, (".html", ".htm"))],
+        [Output("-o/--output", output), Output("--plot", plot, (".png",)), Output("--html", html, (".html", ".htm")),
+         Output("--aligned", aligned, WRITE_EXTENSIONS)],
         inputs=(source, target))}
     if plot is not None:
         from ...errors import require
@@ -53,7 +59,7 @@ def register_command(
     with stage_spinner(enabled=not json_output, label="bufferx register") as progress:  # a terminal only
         result = register_api(source, target, config=cfg, seed=seed, weights=weights, device=device, refine=refine,
                               progress=progress)
-    written = write_together(_writers(source, target, result, outputs))
+    written = write_together(_writers(source, target, result, outputs, cfg))
     for path in written:
         sys.stderr.write(f"wrote {path}\n")  # plain write: a path is not rich markup
     if json_output:
@@ -64,13 +70,24 @@ def register_command(
         raise typer.Exit(1)
 
 
-def _writers(source: str, target: str, result, outputs: dict[str, Output]) -> list:
+def _writers(source: str, target: str, result, outputs: dict[str, Output], cfg) -> list:
     """(output, function writing it at a given path) for each requested output of a finished registration."""
     writers = []
     if "-o/--output" in outputs:
         from ...io import write_transform
 
         writers.append((outputs["-o/--output"], lambda path: write_transform(path, result.T_target_source)))
+    if "--aligned" in outputs:
+        from ...geometry import transform_points
+        from ...inputs import as_points
+        from ...io import write_points
+
+        def write_aligned(path: Path) -> None:
+            # every finite point of the file as read, not the registration's capped or downsampled copy
+            points = as_points(source, name="source").points
+            write_points(path, transform_points(result.T_target_source, points))
+
+        writers.append((outputs["--aligned"], write_aligned))
     if "--plot" in outputs or "--html" in outputs:
         from ...inputs import as_points
         from ..viz import registration_title
@@ -79,12 +96,13 @@ def _writers(source: str, target: str, result, outputs: dict[str, Output]) -> li
         source_points = as_points(source, name="source").points
         target_points = as_points(target, name="target").points
         title = registration_title(result, Path(source).name, Path(target).name)
+        unit = cfg.input.units if cfg.input.units in ("m", "cm", "mm") else None  # lengths are in the input units
         if "--plot" in outputs:
             from ..viz import plot_registration
 
             writers.append((outputs["--plot"], lambda path: plot_registration(
                 path, source_points, target_points, result.T_target_source, title=title,
-                voxel_size=result.voxel_size)))
+                voxel_size=result.voxel_size, unit=unit)))
         if "--html" in outputs:
             from ..viewer import write_registration_viewer
 
@@ -98,7 +116,7 @@ def _print_result(result) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    from ..explain import plain_reason
+    from ..explain import inlier_summary, plain_reason
 
     console = Console()
     table = Table(title="bufferx: T_target_source (maps source into target)", show_header=False)
@@ -107,7 +125,7 @@ def _print_result(result) -> None:
     console.print(table)
     status = "[green]success[/green]" if result.success else "[red]not successful[/red]"
     console.print(
-        f"{status}  confidence {result.confidence:.3f}  inliers {result.num_inliers}/{result.num_correspondences}  "
+        f"{status}  confidence {result.confidence:.3f}  {inlier_summary(result)}  "
         f"voxel {result.voxel_size:.4f}  mode {result.mode}  scales {','.join(result.scales_used)}  "
         f"solver {result.solver}  {result.timings.get('total', 0.0):.2f} s"
     )
