@@ -239,3 +239,11 @@ def test_a_header_ordered_csv_reads_its_xyz_columns_through_the_cli(tmp_path, ca
     assert from_csv["points"] == from_npy["points"] == 400
     assert from_csv["sphericity"] == pytest.approx(from_npy["sphericity"], rel=1e-6)
     assert reports[0]["voxel_size"] == pytest.approx(reports[1]["voxel_size"], rel=1e-6)
+
+
+def test_the_notes_say_the_unit_of_their_lengths():
+    # "reaches 116 from its viewpoint": the notes' lengths are in the working frame, metres
+    from bufferx.bootstrap.viewpoint import OverlapRegion
+
+    text = OverlapRegion("target", 58.0, np.zeros(3), {"source": 38.6, "target": 116.0}).describe()
+    assert "reaches 116 m from its viewpoint" in text and "the source 38.6 m" in text and "within 58 m" in text

@@ -65,7 +65,7 @@ def pair_radii(source_down: np.ndarray, target_down: np.ndarray, region: Overlap
             )
         if r < r_free:
             notes.append(
-                f"the {name} patch radius {r_free:.4g} was capped at {r:.4g} "
+                f"the {name} patch radius {r_free:.4g} m was capped at {r:.4g} m "  # the working frame: metres
                 f"(bootstrap.radius_cap_rule = {cfg.radius_cap_rule!r})"
             )
         if r <= 0.0:

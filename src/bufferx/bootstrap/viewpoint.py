@@ -64,9 +64,10 @@ class OverlapRegion:
         return (*(float(c) for c in self.centre), float(self.radius)) if role == self.far_role else None
 
     def describe(self) -> str:
-        return (f"overlap region: the {self.far_role} reaches {self.reach[self.far_role]:.3g} from its viewpoint, "
-                f"the {self.near_role} {self.reach[self.near_role]:.3g}, so the {self.far_role}'s keypoints and "
-                f"the patch radii come from its points within {self.radius:.3g} of its viewpoint "
+        # lengths of the working frame, which is in metres (inputs.PreparedPair)
+        return (f"overlap region: the {self.far_role} reaches {self.reach[self.far_role]:.3g} m from its viewpoint, "
+                f"the {self.near_role} {self.reach[self.near_role]:.3g} m, so the {self.far_role}'s keypoints and "
+                f"the patch radii come from its points within {self.radius:.3g} m of its viewpoint "
                 f"(bootstrap.overlap_region)")
 
 
