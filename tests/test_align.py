@@ -132,7 +132,8 @@ def test_one_unit_for_the_set_and_the_voxel_found_in_metres(scan_set):
         assert np.isclose(scaled["voxel_size"], factor * metres["voxel_size"], rtol=1e-9)
         assert np.allclose(scaled["radii"], [factor * r for r in metres["radii"]], rtol=1e-9)
         pinned, pinned_m = pair_config(unit_cfg, scaled), pair_config(cfg, metres)
-        assert pinned.input.units == units and pinned_m.input.units is None
+        # metre scans under the default input.units "auto" (None before it): pinned to "m" (a metre pair as before)
+        assert pinned.input.units == units and pinned_m.input.units == "m"
         assert np.isclose(pinned.bootstrap.voxel_size, pinned_m.bootstrap.voxel_size, rtol=1e-9)
         assert np.allclose(pinned.bootstrap.radii, pinned_m.bootstrap.radii, rtol=1e-9)
     # "auto": decided once for the set, by the rule a pair of these scans follows, and pinned in every pair
@@ -141,7 +142,7 @@ def test_one_unit_for_the_set_and_the_voxel_found_in_metres(scan_set):
     auto = set_settings(ScanStore(scan_refs(in_mm)), auto_cfg, 0)
     pair_units = prepare_pair(in_mm[0], in_mm[1], auto_cfg.input, np.random.default_rng(0)).units
     assert auto["units"] == pair_units and pair_config(auto_cfg, auto).input.units == pair_units
-    assert metres["units"] is None and metres["scale"] == 1.0 and pair_config(cfg, metres).bootstrap.voxel_size == \
+    assert metres["units"] == "m" and metres["scale"] == 1.0 and pair_config(cfg, metres).bootstrap.voxel_size == \
         metres["voxel_size"]
 
 

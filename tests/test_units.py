@@ -57,7 +57,14 @@ def test_metre_clouds_are_prepared_exactly_as_before():
     np.testing.assert_array_equal(prepared.source, source - offset)
     np.testing.assert_array_equal(prepared.target, target - offset)
     np.testing.assert_array_equal(prepared.sensor_origin, -offset)
-    assert prepared.scale == 1.0 and prepared.units is None and prepared.warnings == () and prepared.notes == ()
+    # the default input.units is "auto" now (was None): metre clouds are taken as metres, which a note says
+    # (units "m" where None said "as given"); the clouds, the offset and the random stream are the same
+    assert prepared.scale == 1.0 and prepared.units == "m" and prepared.warnings == ()
+    (note,) = prepared.notes
+    assert "'auto'" in note and "taken as metres" in note
+    as_given = prepare_pair(source, target, InputConfig(units=None), np.random.default_rng(5))
+    assert as_given.scale == 1.0 and as_given.units is None and as_given.warnings == () and as_given.notes == ()
+    np.testing.assert_array_equal(as_given.source, prepared.source)
     # the check draws no random numbers: the pipeline's stream goes on unchanged
     assert rng.integers(1 << 62) == np.random.default_rng(5).integers(1 << 62)
     T = make_transform(random_rotation(np.random.default_rng(0)), [1.0, 2.0, 3.0])
@@ -68,7 +75,8 @@ def test_metre_clouds_are_prepared_exactly_as_before():
 
 def test_millimetre_clouds_warn_without_units():
     mm = room() * 1000
-    prepared = prepare_pair(mm, mm + 5.0, InputConfig(), np.random.default_rng(0))
+    # units None (as given; the default was None before "auto"): the warning
+    prepared = prepare_pair(mm, mm + 5.0, InputConfig(units=None), np.random.default_rng(0))
     assert prepared.scale == 1.0 and prepared.units is None
     (warning,) = prepared.warnings
     assert "look like millimetres" in warning and "units='mm'" in warning and "--units mm" in warning
@@ -114,7 +122,8 @@ def test_a_wrong_explicit_unit_is_warned_of():
 
 def test_implausible_extents_are_warned_of():
     huge = room() * [5000.0, 5000.0, 1.0]  # 25 km x 15 km, points ~50 m apart: not metres, not a known unit either
-    prepared = prepare_pair(huge, huge, InputConfig(), np.random.default_rng(0))
+    # as given (units None, the default before "auto"): a warning; "auto" reads these as a 25 x 15 m scene in mm
+    prepared = prepare_pair(huge, huge, InputConfig(units=None), np.random.default_rng(0))
     assert len(prepared.warnings) == 1 and "metres" in prepared.warnings[0]
     tiny = room() * 1e-4  # 0.6 mm across
     (warning,) = prepare_pair(tiny, tiny, InputConfig(), np.random.default_rng(0)).warnings
@@ -123,6 +132,8 @@ def test_implausible_extents_are_warned_of():
 
 
 def test_units_config_values():
+    assert InputConfig().units == "auto" and BufferXConfig().input.units == "auto"  # the default: found
+    assert BufferXConfig.from_dict({"input": {"units": "m"}}).input.units == "m"  # how to pin metres
     assert BufferXConfig.from_dict({"input": {"units": "mm"}}).input.units == "mm"
     assert BufferXConfig.from_dict({"input": {"units": None}}).input.units is None
     with pytest.raises(ConfigError, match="input.units"):
@@ -155,7 +166,15 @@ def test_cli_inspect_tells_the_units(tmp_path, capsys):
     from bufferx.tools.cli import main
 
     source, target, _, _ = _pair_in_mm(tmp_path)
+    # no option: the unit is found ("auto", the default), said in a note, and the lengths are in mm
     assert main(["inspect", str(source), str(target)]) == 0
+    captured = capsys.readouterr()
+    assert "look like millimetres" in " ".join(captured.err.split()) and "units mm" in captured.out
+    assert "warning" not in captured.err
+    # as given (input.units None, the default before "auto"): the warning naming the unit to pass
+    as_given = tmp_path / "as_given.json"
+    as_given.write_text(json.dumps({"input": {"units": None}}))
+    assert main(["inspect", str(source), str(target), "--config", str(as_given)]) == 0
     err = capsys.readouterr().err
     assert "look like millimetres" in " ".join(err.split()) and "--units mm" in " ".join(err.split())
     assert main(["inspect", str(source), str(target), "--units", "mm", "--json"]) == 0
@@ -170,9 +189,10 @@ def test_cli_register_millimetres(tmp_path, capsys):
     from bufferx.tools.cli import main
 
     source, target, T_mm, row = _pair_in_mm(tmp_path)
-    # as given: the units warning (a small configuration: only the warning matters here)
+    # as given: the units warning (a small configuration: only the warning matters here; units None, the
+    # default before "auto", pinned by the file)
     small = tmp_path / "small.json"
-    small.write_text(json.dumps({"keypoints": {"num_keypoints": 100}, "scales": ["global"]}))
+    small.write_text(json.dumps({"keypoints": {"num_keypoints": 100}, "scales": ["global"], "input": {"units": None}}))
     assert main(["register", str(source), str(target), "--config", str(small), "--json"]) == 0
     captured = capsys.readouterr()
     result = json.loads(captured.out)
@@ -185,6 +205,29 @@ def test_cli_register_millimetres(tmp_path, capsys):
     assert result["success"] and rte_mm < 1000.0 * float(row["success_rte"]) and rre < float(row["success_rre_deg"]), (
         rte_mm, rre)
     assert not any("millimetres" in w for w in result["warnings"])
+
+
+def test_cli_register_finds_millimetres_with_no_option(tmp_path, capsys):
+    """The 3DMatch pair 4 -> 0 x 1000 as .ply, ``bufferx register SRC TGT --json`` with no option: the unit
+    is found (a note says millimetres, no units warning), the registration succeeds, and the pose (in mm) is
+    within the pair's thresholds x 1000 of the ground truth in mm."""
+    from bufferx.inputs import as_points, units_found
+    from bufferx.io import write_points
+    from bufferx.tools.cli import main
+
+    npy_source, npy_target, T_mm, row = _pair_in_mm(tmp_path)
+    source = write_points(tmp_path / "source_mm.ply", np.load(npy_source))
+    target = write_points(tmp_path / "target_mm.ply", np.load(npy_target))
+    assert as_points(source).points.max() > 100  # written in mm
+    assert main(["register", str(source), str(target), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    rte_mm, rre = transform_errors(np.array(result["T_target_source"]), T_mm)
+    assert result["success"], result["failure_reason"]
+    assert rte_mm < 1000.0 * float(row["success_rte"]) and rre < float(row["success_rre_deg"]), (rte_mm, rre)
+    assert units_found(result["notes"]) == "mm"
+    assert any("look like millimetres" in n and "registered as millimetres" in n for n in result["notes"])
+    assert not any("metres" in w for w in result["warnings"]), result["warnings"]
+    assert 15.0 < result["voxel_size"] < 25.0  # 1.95 cm, as in metres, reported in mm
 
 
 def test_millimetres_with_units_give_the_metre_pose_times_1000(tmp_path):

@@ -35,11 +35,13 @@ class InputConfig:
     # each cloud is capped at this many points by a uniform random subset, as the first step (a warning says
     # so); >= 1. Why: bounds memory on huge inputs (BENCHMARKS.md "Memory")
     max_points: int = 2_000_000
-    # the clouds' unit: "m", "cm", "mm" scale them to metres internally and return the pose in these units;
-    # None: as given, with a warning when they do not look like metres (inputs.check_units); "auto": the unit
-    # that check finds likely (a note says which). The pipeline then works in metres: lengths pinned elsewhere
-    # in the config are metres. Why: every estimation rule is written for metres (docs/ALGORITHM.md section 0)
-    units: Literal["m", "cm", "mm", "auto"] | None = None
+    # the clouds' unit. "auto" (default): the unit their point spacing suggests (inputs.check_units; a note
+    # says which; metre clouds stay metres: none of the 77 at hand was taken for another unit); "m", "cm",
+    # "mm" pin it ("m" confirms metres, nothing guessed) and scale them to metres internally, returning the
+    # pose in these units; None: as given, with a warning when they do not look like metres. The pipeline
+    # then works in metres: lengths pinned elsewhere in the config are metres. Why: every estimation rule is
+    # written for metres (docs/ALGORITHM.md section 0); a cloud in mm taken as metres gets a voxel 1000x too small
+    units: Literal["m", "cm", "mm", "auto"] | None = "auto"
 
 
 @dataclass(frozen=True)

@@ -13,16 +13,19 @@ metres has a median spacing of 0.4 m or more (the 77 metre-scale clouds under ..
 scenes do (3DMatch in mm: 6 units): measured, all 77 in mm and 63 of 77 in cm are flagged (the 14 others,
 bunny and candlestick scans in cm, read as 2-3 m objects sampled every 5 mm, plausible metres). Which of
 mm and cm is the likelier is a guess from the spacing alone (mm first for 63 of the 77 in mm, cm first
-for 31 of the 63 flagged in cm); the warning names both. With ``input.units`` None the clouds are taken
-as metres and such clouds get a warning naming the likely unit; "m" / "cm" / "mm" scale them to metres
-internally (the pose comes back in the input units, ``PreparedPair.to_input_frame``); "auto" applies the
-likely unit. The working frame is in metres then, and so are the lengths a config pins
-(bootstrap.voxel_size / radii / radius_cap, solver.ransac_distance, refine.max_correspondence_distance).
+for 31 of the 63 flagged in cm); the warning names both. ``input.units`` "auto" (the default) applies the
+likely unit, and a note says which (``units_found`` reads it back; none of the 77 metre clouds is taken
+for another unit); "m" / "cm" / "mm" scale them to metres internally (the pose comes back in the input
+units, ``PreparedPair.to_input_frame``); None takes them as given (as metres), and such clouds get a
+warning naming the likely unit (``units_warning`` picks it out of the warnings). The working frame is in
+metres then, and so are the lengths a config pins (bootstrap.voxel_size / radii / radius_cap,
+solver.ransac_distance, refine.max_correspondence_distance).
 """
 from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,7 +38,7 @@ from .geometry import bounds, make_transform, pca, translate_frames
 from .io import read_points
 
 __all__ = ["CloudInput", "PreparedPair", "UnitsCheck", "as_points", "cap_points", "check_units", "prepare_pair",
-           "UNIT_SCALES"]
+           "units_found", "units_warning", "UNIT_SCALES"]
 
 # sqrt(l2 / l1) below this means the cloud is a line: no rotation about it is observable.
 COLLINEAR_SPREAD_RATIO = 1e-6
@@ -252,7 +255,7 @@ def _units_findings(check: UnitsCheck, units: str | None) -> tuple[float, str | 
         return scale, units, [], []
     applied = None if units is None else "m"  # what None / "auto" apply when the clouds look like metres
     if check.metres_plausible:
-        return 1.0, applied, [], [] if units is None else [f"input.units = 'auto': taken as metres ({observed})"]
+        return 1.0, applied, [], [] if units is None else [f"{_AUTO_NOTE} taken as metres ({observed})"]
     if check.extent < MIN_METRE_EXTENT:
         return 1.0, applied, [
             f"the clouds span {_length_text(check.extent)} as metres (bounding-box diagonal), smaller than any "
@@ -260,7 +263,7 @@ def _units_findings(check: UnitsCheck, units: str | None) -> tuple[float, str | 
     if units == "auto" and check.likely:
         unit = check.likely[0]
         return UNIT_SCALES[unit], unit, [], [
-            f"input.units = 'auto': the clouds look like {_UNIT_NAMES[unit]} ({observed}), registered as "
+            f"{_AUTO_NOTE} the clouds look like {_UNIT_NAMES[unit]} ({observed}), registered as "
             f"{_UNIT_NAMES[unit]}: {_as_metres(check, UNIT_SCALES[unit])}"]
     if check.likely:
         first, *others = check.likely
@@ -274,6 +277,31 @@ def _units_findings(check: UnitsCheck, units: str | None) -> tuple[float, str | 
                   "metres and silences this; or pin bootstrap.voxel_size")
     return 1.0, applied, [f"the clouds {look}: {observed}, which as metres would be {_as_metres(check, 1.0)}; the "
                           f"voxel and radius rules assume metres. {advice}"], []
+
+
+# How the notes and warnings above begin, read back by ``units_found`` and ``units_warning`` (the PNG's
+# title, the plain-words verdict): the texts and their readers in one place.
+_AUTO_NOTE = "input.units = 'auto':"
+_AUTO_FOUND = re.compile(re.escape(_AUTO_NOTE) + r" the clouds look like (\w+) ")
+_UNITS_WARNING = re.compile(r"^(with units='\w+' the clouds are |the clouds span |the clouds (look like \w+, not "
+                            r"metres|do not look like metres): )")
+
+
+def units_found(notes: Any) -> str | None:
+    """The unit ("cm", "mm") that ``input.units`` "auto" found in a result's or PreparedPair's ``notes``,
+    None when it took the clouds as metres or did not run."""
+    names = {name: unit for unit, name in _UNIT_NAMES.items()}
+    for note in notes or ():
+        match = _AUTO_FOUND.match(str(note))
+        if match and match.group(1) in names:
+            return names[match.group(1)]
+    return None
+
+
+def units_warning(warnings: Any) -> str | None:
+    """The units warning among ``warnings`` (clouds that do not look like metres, or come out smaller than
+    any real scan), None when there is none."""
+    return next((str(w) for w in warnings or () if _UNITS_WARNING.match(str(w))), None)
 
 
 # ---------------------------------------------------------------------------

@@ -16,9 +16,9 @@ PresetName = Literal["default", "lite"]  # bufferx.config.PRESETS
 RefineMethod = Literal["icp", "none"]  # config.refine.method
 UnitsName = Literal["m", "cm", "mm", "auto"]  # config.input.units
 
-UNITS_HELP = ("the clouds' unit: m, cm or mm (scaled to metres inside, the pose comes back in this unit), or auto "
-              "(the unit their point spacing suggests); default: as given, with a warning when they do not look "
-              "like metres")
+UNITS_HELP = ("the clouds' unit: auto (default: the unit their point spacing suggests, a note says which; metre "
+              "clouds stay metres), or m, cm or mm to pin it (scaled to metres inside, the pose comes back in this "
+              "unit; m: metres, nothing guessed); a --config file's input.units when not given")
 
 PresetOption = Annotated[PresetName, typer.Option(
     "--preset", help="default, or lite: faster, stops after one scale when that scale is convincing")]
@@ -31,6 +31,8 @@ RefineOption = Annotated[Optional[RefineMethod], typer.Option(
     "--refine", help="icp: refine with Open3D GICP from the global pose (needs the open3d extra; align: every used "
                      "edge of the graph, then the graph again); none: off (default: the config's; off in both presets)",
     show_default=False)]
+# Not given (None): the configuration's input.units, "auto" unless a --config file pins another, so the
+# file's unit is not overridden by a default.
 UnitsOption = Annotated[Optional[UnitsName], typer.Option("--units", help=UNITS_HELP, show_default=False)]
 WorkersOption = Annotated[int, typer.Option(
     "--workers", "-j", min=0, help="N worker processes, each loading its model once (0: all in this process)")]

@@ -88,8 +88,9 @@ def set_units(units: str | None, store: ScanStore) -> tuple[float, str | None]:
 
 def pair_config(cfg: BufferXConfig, settings: dict[str, Any]) -> BufferXConfig:
     """``cfg`` with the set's voxel, radii (in metres), mode and unit pinned and clouds kept in their own frames."""
+    # the set's unit pinned as settings.json has it; None (a set made with input.units None): as given, as then
     scale, units = settings.get("scale", 1.0), settings.get("units")
-    return cfg.replace(input={"subtract_offset": False, **({"units": units} if units else {})},
+    return cfg.replace(input={"subtract_offset": False, "units": units},
                        bootstrap={"voxel_size": settings["voxel_size"] * scale,
                                   "radii": tuple(r * scale for r in settings["radii"]),
                                   "gravity_aligned": settings["mode"] == "gravity"})
@@ -103,8 +104,8 @@ def load_or_make_settings(out_dir: Path | None, store: ScanStore, cfg: BufferXCo
 
     path = out_dir / "settings.json" if out_dir else None
     fingerprint = {"names": names, "seed": seed, "bootstrap": cfg.bootstrap.__dict__.__repr__()}
-    if cfg.input.units is not None:
-        fingerprint["units"] = cfg.input.units
+    if cfg.input.units not in (None, "auto"):  # "auto", the default, resumes the folders made before it was
+        fingerprint["units"] = cfg.input.units  # (their settings.json pins the unit they were made with)
     if path is not None and path.exists():
         try:
             saved = json.loads(path.read_text(encoding="utf-8"))
