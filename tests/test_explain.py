@@ -88,3 +88,27 @@ def test_missing_or_odd_evidence_never_raises(evidence):
     result = SimpleNamespace(success=False, confidence=None, failure_reason="low overlap",
                              evidence=SimpleNamespace(**evidence))
     assert "overlap" in plain_reason(result)
+
+
+MM_WARNING = ("the clouds look like millimetres, not metres: median point spacing 6 units over a 4,462-unit extent, "
+              "which as metres would be a 4.46 km scene sampled every 6 m; the voxel and radius rules assume metres. "
+              "Pass units='mm' (CLI --units mm; config input.units), units='cm' for centimetres, or units='m' if "
+              "they are metres (silences this)")
+
+
+def test_a_units_warning_comes_first_not_symmetry():
+    """A cloud in mm taken as metres (input.units None) fails on symmetry and disagreeing scales: the units
+    are what to fix, so they are said first, with the option to pass."""
+    failed = _failed("confidence 0.07 below 0.87: ambiguous: a different pose has 93% of the winner's consensus "
+                     "support; the scales disagree: 0 of 3 per-scale best hypotheses agree", rival_support=0.93,
+                     scale_agreement=0.0)
+    assert plain_reason(failed).startswith("A quite different pose")  # no warning: as before
+    failed.warnings = ("the target was capped at 2000000 points", MM_WARNING)
+    text = plain_reason(failed)
+    assert text.startswith("The clouds look like millimetres, not metres"), text
+    assert "--units mm" in text and "1000x" in text
+    assert text.index("millimetres") < text.index("symmetric")  # then the first of the evidence
+    assert "agree with the answer" not in text  # two sentences at most
+    failed.warnings = ("with units='mm' the clouds are a 4.46 mm scene sampled every 6 µm (median point spacing 0.006 "
+                       "units over a 4.462-unit extent), smaller than any real scan: check input.units",)
+    assert plain_reason(failed).startswith("With --units mm the clouds come out smaller than any real scan")

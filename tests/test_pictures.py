@@ -251,3 +251,26 @@ def test_the_pictures_figure_is_higher_for_the_right_pose_than_for_none():
     identity = surface_within(source, target, tolerance)
     assert right > identity + 0.05, (right, identity)
     assert surface_within(source + [0.0, 0.0, 5.0], target, tolerance) < identity  # far off: lower still
+
+
+def test_registration_title_names_the_unit_found_and_a_units_warning():
+    """input.units "auto" found mm: the title says so (lengths are in mm); a units warning shows even on a success,
+    and on a failure it is the first reason."""
+    import dataclasses
+
+    found = dataclasses.replace(_ground_truth_result(np.eye(4)), voxel_size=19.5, notes=(
+        "input.units = 'auto': the clouds look like millimetres (median point spacing 6 units over a 4,462-unit "
+        "extent), registered as millimetres: a 4.46 m scene sampled every 6 mm",))
+    title = registration_title(found, "a.ply", "b.ply")
+    assert "units: mm (found)" in title and "voxel 19.5 mm" in title
+    metres = dataclasses.replace(_ground_truth_result(np.eye(4)), notes=(
+        "input.units = 'auto': taken as metres (median point spacing 0.006 units over a 4.462-unit extent)",))
+    assert "units:" not in registration_title(metres) and "mm" not in registration_title(metres)
+    warned = dataclasses.replace(_ground_truth_result(np.eye(4)), warnings=(
+        "the clouds look like millimetres, not metres: median point spacing 6 units over a 4,462-unit extent, which "
+        "as metres would be a 4.46 km scene sampled every 6 m; the voxel and radius rules assume metres. Pass "
+        "units='mm' (CLI --units mm; config input.units), or units='m' if they are metres (silences this)",))
+    assert "Units: the clouds look like millimetres" in registration_title(warned)
+    failed = dataclasses.replace(warned, success=False, failure_reason="confidence 0.07 below 0.87: ambiguous")
+    lines = registration_title(failed).splitlines()
+    assert lines[2].startswith("The clouds look like millimetres") and "--units mm" in " ".join(lines[2:])

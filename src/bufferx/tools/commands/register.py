@@ -96,7 +96,10 @@ def _writers(source: str, target: str, result, outputs: dict[str, Output], cfg) 
         source_points = as_points(source, name="source").points
         target_points = as_points(target, name="target").points
         title = registration_title(result, Path(source).name, Path(target).name)
-        unit = cfg.input.units if cfg.input.units in ("m", "cm", "mm") else None  # lengths are in the input units
+        from ...inputs import units_found
+
+        # lengths are in the input units: the one pinned, or the one "auto" (the default) found other than metres
+        unit = cfg.input.units if cfg.input.units in ("m", "cm", "mm") else units_found(result.notes)
         if "--plot" in outputs:
             from ..viz import plot_registration
 
