@@ -125,7 +125,11 @@ def _cell_centres(points: np.ndarray, cell: float) -> np.ndarray:
     if len(points) == 0:
         return points
     keys = np.floor(points / cell).astype(np.int64)
-    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    # one int64 key per cell: np.unique on rows (axis=0) sorts structured rows, several times slower
+    packed = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, inverse = np.unique(packed, return_inverse=True)
     inverse = inverse.ravel()
     sums = np.zeros((int(inverse.max()) + 1, 3))
     np.add.at(sums, inverse, points)
@@ -140,8 +144,22 @@ def surface_within(points: np.ndarray, target: np.ndarray, tolerance: float) -> 
     on consecutive LiDAR scans those overlap best with no motion at all. 0 when either cloud is empty."""
     if len(points) == 0 or len(target) == 0:
         return 0.0
-    cell = tolerance / 2.0
-    return float(np.mean(distances_to(_cell_centres(points, cell), _cell_centres(target, cell)) <= tolerance))
+    return _SurfaceShare(target, tolerance)(points)
+
+
+class _SurfaceShare:
+    """``surface_within`` against one target for many sources: the target's cells and their tree built once."""
+
+    def __init__(self, target: np.ndarray, tolerance: float) -> None:
+        from scipy.spatial import cKDTree
+
+        self.cell, self.tolerance = tolerance / 2.0, tolerance
+        self.tree = cKDTree(_cell_centres(target, self.cell)) if len(target) else None
+
+    def __call__(self, points: np.ndarray) -> float:
+        if self.tree is None or len(points) == 0:
+            return 0.0
+        return float(np.mean(self.tree.query(_cell_centres(points, self.cell), k=1)[0] <= self.tolerance))
 
 
 def _length(value: float, unit: Optional[str]) -> str:
@@ -241,15 +259,23 @@ def plot_registration(
              (f"side view, along {_axis_text(axes3[1])}"
               + (f", vertical x{exaggeration:g}" if exaggeration > 1 else ""), 0, 2, exaggeration))
 
+    from scipy.spatial import cKDTree
+
     fig, axes = plt.subplots(2, 2, figsize=(11, 9), gridspec_kw={"height_ratios": (plan_ratio, side_ratio)})
+    # one tree of the target for both panels' distances, one of its cells for both shares
+    target_tree = cKDTree(thin_points(full_target, _KD_TREE_MAX_POINTS, rng)) if len(full_target) else None
+    surface_share = _SurfaceShare(full_target, tol)
     shares = []
     for col, (label, moved) in enumerate(panels):
-        in_tol = distances_to(moved, full_target, rng) / tol
+        # distances past the colour scale's end all get its last colour: the search stops there (a source
+        # given far from the target would otherwise search the whole tree for every point)
+        in_tol = (target_tree.query(moved, k=1, distance_upper_bound=DISTANCE_SCALE_TOLERANCES * tol)[0]
+                  if target_tree is not None and len(moved) else np.full(len(moved), np.inf)) / tol
         # nearest drawn last, on top: the parts outside the overlap (far from any target point) never hide the fit
         order = np.argsort(-in_tol, kind="stable")
         moved_2d = panel_2d[col][order]
         colours = cmap(norm(np.minimum(in_tol[order], DISTANCE_SCALE_TOLERANCES)))
-        share = surface_within(moved, full_target, tol)
+        share = surface_share(moved)
         shares.append(share)
         for row, (view, a, b, aspect) in enumerate(views):
             ax = axes[row, col]
