@@ -36,11 +36,9 @@ class InputConfig:
     # so); >= 1. Why: bounds memory on huge inputs (BENCHMARKS.md "Memory")
     max_points: int = 2_000_000
     # the clouds' unit. "auto" (default): the unit their point spacing suggests (inputs.check_units; a note
-    # says which; metre clouds stay metres: none of the 77 at hand was taken for another unit); "m", "cm",
-    # "mm" pin it ("m" confirms metres, nothing guessed) and scale them to metres internally, returning the
-    # pose in these units; None: as given, with a warning when they do not look like metres. The pipeline
-    # then works in metres: lengths pinned elsewhere in the config are metres. Why: every estimation rule is
-    # written for metres (docs/ALGORITHM.md section 0); a cloud in mm taken as metres gets a voxel 1000x too small
+    # says which); "m", "cm", "mm" pin it ("m": metres, nothing guessed), scaled to metres inside, the pose
+    # returned in these units; None: as given, warned when not metre-like. Lengths pinned elsewhere in the
+    # config are metres. Why: every rule is written for metres (docs/ALGORITHM.md section 0)
     units: Literal["m", "cm", "mm", "auto"] | None = "auto"
 
 
