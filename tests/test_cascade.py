@@ -61,6 +61,27 @@ def test_a_rejected_screen_leaves_the_full_networks_pose_bit_for_bit(pair, monke
     assert [s.num_matches for s in rest] == [s.num_matches for s in without.trace]
 
 
+@pytest.mark.slow
+def test_a_screen_accepted_below_the_cascade_bar_is_not_kept(pair, monkeypatch):
+    """early_exit.cascade_min_confidence: a screen the flag accepts with less confidence goes to the full networks."""
+    case, source, target = pair
+    without = BufferX(BufferXConfig().replace(early_exit={"cascade": False})).register(source, target, seed=0)
+    calls = []
+    real_judge = pipeline_module.judge
+
+    def accept_the_screen_weakly(evidence, reason):
+        calls.append(evidence)
+        if len(calls) == 1:
+            return True, 0.9, None  # the flag says yes, but under the bar (0.95)
+        return real_judge(evidence, reason)
+
+    monkeypatch.setattr(pipeline_module, "judge", accept_the_screen_weakly)
+    result = BufferX(BufferXConfig()).register(source, target, seed=0)
+    screen, *rest = result.trace
+    assert screen.cascade is True and screen.exited is False and rest
+    np.testing.assert_array_equal(result.T_target_source, without.T_target_source)
+
+
 def test_the_cascade_stays_off_for_lite_injected_networks_and_when_switched_off():
     from bufferx.config import get_preset
 

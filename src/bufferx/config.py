@@ -361,15 +361,14 @@ class EarlyExitConfig:
     # tau_N, solver inliers; >= 0. Why: the reference's figure; lite's 20 (PRESETS) gives the same pairs as 10
     # or 50 (docs/ALGORITHM.md section 8; BENCHMARKS.md "Lite design: first scale, tau_N, keypoints")
     min_inliers: int = 50
-    # the "support" rule's bar on the winning hypothesis's consensus inliers; >= 0. Why: above every wrong first
-    # scale measured (docs/ALGORITHM.md section 8; BENCHMARKS.md "Lite early exit")
-    min_consensus: int = 100
+    min_consensus: int = 100  # "support"'s bar on consensus inliers; above every wrong first scale (section 8)
     # [ours] a cheap first look: the first scale with the compact network and the correlation yaw, kept when
-    # the calibrated success flag accepts its pose; otherwise the configured networks run as if it had not
-    # (the same pose). Off when the pipeline runs the compact network already or has an injected encoder;
-    # True / False. Why: a pair the flag does not accept goes as with the full networks, so only an accepted
-    # wrong compact pose is at risk (docs/ALGORITHM.md section 8)
+    # the flag accepts its pose with confidence >= cascade_min_confidence; else the configured networks run as
+    # if it had not (the same pose). Off for the compact network or injected encoders. Why: a screen not kept
+    # costs only time, so it is kept only where the calibration split had no wrong pose (docs/ALGORITHM.md
+    # section 8; BENCHMARKS.md "Calibrated success and confidence": 0.95 there, 100 % precision)
     cascade: bool = True
+    cascade_min_confidence: float = 0.95
 
 
 @dataclass(frozen=True)

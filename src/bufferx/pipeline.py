@@ -174,7 +174,7 @@ class BufferX:
         if screen is None:
             return self._attempt(boot, prepared, models, clouds, seed, run, _scale_order(self.config))
         screened = self._attempt(boot, prepared, screen, clouds, seed, run, _scale_order(self.config)[:1], True)
-        if screened.success:
+        if screened.trace[0].exited:
             return screened
         result = self._attempt(boot, prepared, models, clouds, seed, run, _scale_order(self.config))
         return dataclasses.replace(result, trace=screened.trace + result.trace)
@@ -193,9 +193,10 @@ class BufferX:
         # the calibrated success / confidence on the evidence at the verified pose (docs/ALGORITHM.md section 13)
         evidence = solution.evidence.with_check(check)
         success, confidence, reason = judge(evidence, solution.failure_reason)
-        if screening:
+        if screening:  # kept only when confidently right: a screen not kept costs time, not accuracy
+            kept = success and confidence >= cfg.early_exit.cascade_min_confidence
             trace = (dataclasses.replace(trace[0], T_target_source=_to_input(prepared, boot, solution.T_target_source),
-                                         num_solver_inliers=evidence.num_inliers, exited=success, cascade=True),)
+                                         num_solver_inliers=evidence.num_inliers, exited=kept, cascade=True),)
         run.seconds["total"] = run.elapsed()
         return RegistrationResult(
             T_target_source=_to_input(prepared, boot, T_work),  # undo levelling, offset, units
