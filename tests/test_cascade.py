@@ -27,6 +27,18 @@ def pair():
     return found, load_cloud(found.source), load_cloud(found.target)
 
 
+def _judge_the_screen_as(monkeypatch, verdict):
+    """The pipeline's first judgement (the screening's comes first) returns ``verdict``; the others are real."""
+    calls = []
+    real_judge = pipeline_module.judge
+
+    def judge(evidence, reason):
+        calls.append(evidence)
+        return verdict if len(calls) == 1 else real_judge(evidence, reason)
+
+    monkeypatch.setattr(pipeline_module, "judge", judge)
+
+
 @pytest.mark.slow
 def test_an_accepted_screen_is_the_result_and_says_so(pair):
     case, source, target = pair
@@ -42,16 +54,7 @@ def test_an_accepted_screen_is_the_result_and_says_so(pair):
 def test_a_rejected_screen_leaves_the_full_networks_pose_bit_for_bit(pair, monkeypatch):
     case, source, target = pair
     without = BufferX(BufferXConfig().replace(early_exit={"cascade": False})).register(source, target, seed=0)
-    judged = []
-    real_judge = pipeline_module.judge
-
-    def reject_the_screen(evidence, reason):
-        judged.append(evidence)
-        if len(judged) == 1:  # the screening's judgement comes first
-            return False, 0.1, "rejected by the test"
-        return real_judge(evidence, reason)
-
-    monkeypatch.setattr(pipeline_module, "judge", reject_the_screen)
+    _judge_the_screen_as(monkeypatch, (False, 0.1, "rejected by the test"))
     result = BufferX(BufferXConfig()).register(source, target, seed=0)
     np.testing.assert_array_equal(result.T_target_source, without.T_target_source)
     assert result.confidence == without.confidence and result.scales_used == without.scales_used
@@ -66,16 +69,7 @@ def test_a_screen_accepted_below_the_cascade_bar_is_not_kept(pair, monkeypatch):
     """early_exit.cascade_min_confidence: a screen the flag accepts with less confidence goes to the full networks."""
     case, source, target = pair
     without = BufferX(BufferXConfig().replace(early_exit={"cascade": False})).register(source, target, seed=0)
-    calls = []
-    real_judge = pipeline_module.judge
-
-    def accept_the_screen_weakly(evidence, reason):
-        calls.append(evidence)
-        if len(calls) == 1:
-            return True, 0.9, None  # the flag says yes, but under the bar (0.95)
-        return real_judge(evidence, reason)
-
-    monkeypatch.setattr(pipeline_module, "judge", accept_the_screen_weakly)
+    _judge_the_screen_as(monkeypatch, (True, 0.9, None))  # the flag says yes, but under the bar (0.95)
     result = BufferX(BufferXConfig()).register(source, target, seed=0)
     screen, *rest = result.trace
     assert screen.cascade is True and screen.exited is False and rest
