@@ -1,9 +1,9 @@
 """The orchestrator: ``BufferX(config).register(source, target)``.
 
-``_register`` reads like docs/ALGORITHM.md ("The pipeline at a glance"): input hygiene, geometric bootstrapping, then per scale
-keypoints, patches + local frames and descriptors (feature_cache.scale_features), mutual matching
-and per-match yaw; cross-scale consensus and the solver (with the early exit after the first
-scale), the local verification, the optional dense refinement and the calibrated judgement. Each
+``_register`` reads like docs/ALGORITHM.md ("The pipeline at a glance"): input hygiene, geometric
+bootstrapping, then per scale keypoints, patches + local frames and descriptors (feature_cache), mutual
+matching and per-match yaw; cross-scale consensus and the solver (early exit after the first scale, the
+compact screen before it), the verification, the optional refinement and the calibrated judgement. Each
 step is a function in its own module; this file only wires them, times them and reports them.
 
 Frames: every pose here is ``T_target_source`` (4, 4) in the working frame (the input frames minus
@@ -141,6 +141,8 @@ class BufferX:
         run.warnings += prepared.warnings
         models = self._models()
         run.warnings += models.warnings
+        screen = self._screen_models()  # the cascade's networks: untrained weights warn as the others do
+        run.warnings += screen.warnings if screen is not None else ()
         with run.stage("bootstrap"):  # 1. voxel size, overlap region, radii, mode
             boot = bootstrap_stage.run_bootstrap(prepared.source, prepared.target, cfg.bootstrap, rng,
                                                   prepared.sensor_origin)
@@ -167,16 +169,17 @@ class BufferX:
         """Steps 2-9 on one bootstrap estimate -> the result (timings and warnings: so far).
 
         With ``early_exit.cascade`` the compact network screens the first scale first: its result when the
-        calibrated flag accepts it, else the configured networks' result as without the screening (the same
-        pose; its trace starts with the screening's step)."""
+        calibrated flag accepts it with confidence >= ``early_exit.cascade_min_confidence``, else the configured
+        networks' result as without the screening (the same pose; its trace starts with the screening's step)."""
         clouds = self._cloud_features(boot, prepared, models, seed, run)
+        order = _scale_order(self.config)
         screen = self._screen_models()
         if screen is None:
-            return self._attempt(boot, prepared, models, clouds, seed, run, _scale_order(self.config))
-        screened = self._attempt(boot, prepared, screen, clouds, seed, run, _scale_order(self.config)[:1], True)
+            return self._attempt(boot, prepared, models, clouds, seed, run, order)
+        screened = self._attempt(boot, prepared, screen, clouds, seed, run, order[:1], True)
         if screened.trace[0].exited:
             return screened
-        result = self._attempt(boot, prepared, models, clouds, seed, run, _scale_order(self.config))
+        result = self._attempt(boot, prepared, models, clouds, seed, run, order)
         return dataclasses.replace(result, trace=screened.trace + result.trace)
 
     def _attempt(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, clouds: list[CloudFeatures],
@@ -309,7 +312,8 @@ class BufferX:
             return _Solution(np.eye(4), cfg.solver.name, nothing, "no mutual matches between the clouds", None,
                              unknown)
         with run.stage("consensus"):
-            rule = consensus.resolve_threshold_rule(cfg.consensus.threshold_rule, boot.viewpoint.get("source") is not None)
+            has_view = boot.viewpoint.get("source") is not None
+            rule = consensus.resolve_threshold_rule(cfg.consensus.threshold_rule, has_view)
             eps = consensus.inlier_thresholds(pooled.p, rule, voxel_size=voxel, range_lambda=cfg.consensus.range_lambda,
                                               voxel_factor=cfg.consensus.voxel_factor, origin=source_view)
             R, t, triples = pooled.R, pooled.t, None
