@@ -20,15 +20,20 @@ def register(
     weights: str | None = None,
     device: str = "auto",
     refine: str | None = None,
+    scale: str | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> RegistrationResult:
     """One call: ``T_target_source`` between two clouds (arrays, tensors, open3d clouds or paths).
 
     ``config`` overrides ``preset``; ``weights`` and ``device`` override the config's network section;
-    ``refine`` ("icp" or "none") overrides ``config.refine.method`` (ICP needs ``bufferx[open3d]``).
+    ``refine`` ("icp" or "none") overrides ``config.refine.method`` (ICP needs ``bufferx[open3d]``);
+    ``scale`` ("fixed" or "estimate") overrides ``config.scale``: "estimate" returns the similarity
+    ``[s R | t]`` with ``result.scale`` = s (clouds in different units or of unknown scale).
     ``progress``: called with each stage's name as it starts (``BufferX.register``).
     """
     cfg = resolve_config(preset, config, weights=weights, device=device, refine=refine)
+    if scale is not None:
+        cfg = cfg.replace(scale=scale)
     return _cached_pipeline(cfg).register(source, target, seed=seed, progress=progress)
 
 

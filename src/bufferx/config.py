@@ -1,10 +1,9 @@
 """One typed, frozen configuration tree.
 
-``None`` means "estimate from the data" (voxel size, radii, mode, thresholds).
-Estimated values never go back into the config: they are reported in the result.
-Items that differ from the reference implementation ("[ours]" in docs/ALGORITHM.md; the list is its section 16)
-are switches here, with the reference behaviour as one of the choices, so the
-benchmark can compare them. Two presets: ``default`` and ``lite``.
+``None`` means "estimate from the data" (voxel size, radii, mode, thresholds). Estimated values never go back
+into the config: they are reported in the result. Items that differ from the reference implementation ("[ours]" in
+docs/ALGORITHM.md; the list is its section 16) are switches here, with the reference behaviour as one of the
+choices, so the benchmark can compare them. Two presets: ``default`` and ``lite``.
 
 Each field's comment says what it means, in which unit (metres in the working frame, docs/ALGORITHM.md
 section 0; "_voxels" fields in multiples of the voxel size v; degrees; shares in [0, 1]), which values it
@@ -93,9 +92,8 @@ class BootstrapConfig:
     # hypotheses), False the PCA local frames (mode A). Why: the reference picks by dataset name, and bufferx
     # has none (docs/ALGORITHM.md section 3.3)
     gravity_aligned: bool | None = None
-    # [ours] the mode test: "both": mode B only if both clouds are disc-like and level; "reference_cloud": look
-    # at the larger cloud only. Why: a tilted side LiDAR beside a level one must not get mode B
-    # (docs/ALGORITHM.md section 3.3)
+    # [ours] the mode test: "both": mode B only if both clouds are disc-like and level; "reference_cloud": look at the
+    # larger cloud only. Why: a tilted side LiDAR beside a level one must not get mode B (docs/ALGORITHM.md section 3.3)
     gravity_rule: Literal["both", "reference_cloud"] = "both"
     # a cloud is level when |v3 . e_z| > this (a cosine: 0.98 is about 11.5 deg); (0, 1].
     # Why: passes the shared level LiDAR scans, not the tilted ones (docs/ALGORITHM.md section 3.3)
@@ -158,9 +156,8 @@ class BootstrapConfig:
     # whole clouds. Why: farthest point sampling otherwise spreads the far cloud's keypoints where the near one has
     # nothing (docs/ALGORITHM.md sections 1.4, 1.6; BENCHMARKS.md "Overlap region and view points")
     overlap_region: Literal["co_located", "whole"] = "co_located"
-    # the reach ratio (far / near; reach = the 99th percentile of a downsampled cloud's distances from its view
-    # point) from which the region applies; > 1. Why: it fires on the heterogeneous pairs only
-    # (docs/ALGORITHM.md section 1.4)
+    # the reach ratio (far / near; reach = the 99th percentile of a downsampled cloud's distances from its view point)
+    # from which the region applies; > 1. Why: it fires on the heterogeneous pairs only (docs/ALGORITHM.md section 1.4)
     overlap_min_reach_ratio: float = 2.0
     # the region's radius, a multiple of the near cloud's reach; > 0. Why: if the sensors stood together nothing
     # beyond the near reach can overlap; the margin leaves room (docs/ALGORITHM.md section 1.4)
@@ -193,10 +190,9 @@ class NetworkConfig:
     device: str = "auto"
     # patches per network call; >= 1. Why: smaller batches are faster on CPU (docs/ALGORITHM.md section 4.2)
     batch_size: int = 128
-    # the yaw of each match: "costnet" (reference): the learned yaw head; [ours] "correlation": argmax of the
-    # circular cross-correlation of the equivariant maps. Why: correlation is closer on simulated patches but
-    # CostNet registers one more real pair, so the default stays with the reference (docs/ALGORITHM.md
-    # section 5.2; docs/TRAINING.md)
+    # the yaw of each match: "costnet" (reference): the learned yaw head; [ours] "correlation": argmax of the circular
+    # cross-correlation of the equivariant maps. Why: correlation is closer on simulated patches but CostNet registers
+    # one more real pair, so the default stays with the reference (docs/ALGORITHM.md section 5.2; docs/TRAINING.md)
     yaw_method: Literal["costnet", "correlation"] = "costnet"
     # how CostNet's scores give a yaw: "linear" (reference): the expectation sum p_w w; [ours] "circular": the
     # circular mean. Why: the linear one puts scores split between bins 19 and 0 at the opposite yaw
@@ -210,11 +206,10 @@ class NetworkConfig:
     # recent GPUs), else float32; "float32"; "bfloat16". Why: the same successes with a faster Mini-SpinNet;
     # "float32" makes poses identical across CPUs (docs/ALGORITHM.md sections 4.2, 15)
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
-    # the descriptor network: "spinnet" (reference): Mini-SpinNet from ``weights``; [ours] "compact":
-    # CompactSpinNet (nn/compact.py, distilled from Mini-SpinNet) from ``compact_weights``, to be paired with
-    # yaw_method="correlation". Why: the compact one is several times faster but loses a pair the reference
-    # network registers, so only the lite preset uses it (PRESETS below; docs/ALGORITHM.md section 4.3;
-    # BENCHMARKS.md "Compact descriptor network")
+    # the descriptor network: "spinnet" (reference): Mini-SpinNet from ``weights``; [ours] "compact": CompactSpinNet
+    # (nn/compact.py, distilled from Mini-SpinNet) from ``compact_weights``, to be paired with yaw_method="correlation".
+    # Why: the compact one is several times faster but loses a pair the reference network registers, so only the lite
+    # preset uses it (PRESETS below; docs/ALGORITHM.md section 4.3; BENCHMARKS.md "Compact descriptor network")
     architecture: Literal["spinnet", "compact"] = "spinnet"
     # CompactSpinNet checkpoint file; None: the compact weights shipped in the package (weights/compact.pt)
     compact_weights: str | None = None
@@ -226,12 +221,11 @@ class NetworkConfig:
 
 @dataclass(frozen=True)
 class ConsensusConfig:
-    # per-match inlier threshold eps_m: "range" (reference): eps_m = |p_m - o| * pi / W * range_lambda, o the
-    # source's view point (bootstrap.viewpoint); [ours] "voxel": eps = voxel_factor * v; [ours] "auto": the
-    # larger of the two, the range measured from the source's estimated view point, when the source has one (a
-    # scanner's cloud, bootstrap.estimate_viewpoint), else "voxel". Why: a true match's position error grows
-    # with range on scans and stays a few voxels elsewhere (docs/ALGORITHM.md section 6.1; BENCHMARKS.md
-    # "Overlap region and view points")
+    # per-match inlier threshold eps_m: "range" (reference): eps_m = |p_m - o| * pi / W * range_lambda, o the source's
+    # view point (bootstrap.viewpoint); [ours] "voxel": eps = voxel_factor * v; [ours] "auto": the larger of the two,
+    # the range measured from the source's estimated view point, when the source has one (a scanner's cloud,
+    # bootstrap.estimate_viewpoint), else "voxel". Why: a true match's position error grows with range on scans and
+    # stays a few voxels elsewhere (docs/ALGORITHM.md section 6.1; BENCHMARKS.md "Overlap region and view points")
     threshold_rule: Literal["range", "voxel", "auto"] = "auto"
     # lambda of "range" (the share of a half-bin yaw error's displacement at the match's range); > 0.
     # Why: the reference's indoor value (docs/ALGORITHM.md section 6.1)
@@ -292,14 +286,23 @@ class SolverConfig:
     refit: Literal["none", "kabsch"] = "none"
     # at most this many re-fit iterations; >= 0 (docs/ALGORITHM.md section 7.4)
     refit_iterations: int = 20
+    # [ours] scale "estimate": features run again on the source rescaled by the consensus's residual scale while it
+    # is off by more than this share, at most scale_passes runs; > 0, >= 1 (docs/ALGORITHM.md section 18)
+    scale_rerun_above: float = 0.02
+    scale_passes: int = 3
+
+    def __post_init__(self) -> None:
+        if not self.scale_rerun_above > 0 or self.scale_passes < 1:
+            raise ConfigError(f"solver: scale_rerun_above > 0 and scale_passes >= 1 needed, got "
+                              f"{self.scale_rerun_above}, {self.scale_passes}")
 
 
 @dataclass(frozen=True)
 class RefineConfig:
     """Dense refinement of the global pose on the two downsampled clouds (Open3D ICP, ``bufferx[open3d]``).
 
-    Not to be confused with ``solver.refit`` ("kabsch"), which polishes the pose on the sparse
-    keypoint matches inside the solver. Distances are multiples of the voxel size v (docs/ALGORITHM.md section 14).
+    Not to be confused with ``solver.refit`` ("kabsch"), which polishes the pose on the sparse keypoint matches
+    inside the solver. Distances are multiples of the voxel size v (docs/ALGORITHM.md section 14).
     """
 
     # "none" (off) or "icp"
@@ -373,10 +376,9 @@ class EarlyExitConfig:
 
 @dataclass(frozen=True)
 class VerificationConfig:
-    """[ours] Local verification of the global pose (verification.py): a short robust point-to-plane ICP on
-    a strided source sample, then the evidence the calibrated confidence reads (overlap, how far the ICP
-    moved the pose, how well the overlap pins it). Distances are multiples of the voxel size v
-    (docs/ALGORITHM.md section 12)."""
+    """[ours] Local verification of the global pose (verification.py): a short robust point-to-plane ICP on a
+    strided source sample, then the evidence the calibrated confidence reads (overlap, how far the ICP moved the
+    pose, how well the overlap pins it). Distances are multiples of the voxel size v (docs/ALGORITHM.md section 12)."""
 
     # True / False (False: only the overlaps and the rival's advantage at the unverified poses are measured)
     enabled: bool = True
@@ -422,6 +424,8 @@ class BufferXConfig:
     # the scales run, in this order: a non-empty subset of SCALE_NAMES (the reference code's order); the early
     # exit moves its first scale to the front (docs/ALGORITHM.md section 6.2)
     scales: tuple[str, ...] = SCALE_NAMES
+    # the transform: "fixed" (reference): rigid; [ours] "estimate": a similarity [s R | t] (docs/ALGORITHM.md section 18)
+    scale: Literal["fixed", "estimate"] = "fixed"
 
     def __post_init__(self) -> None:
         for name in self.scales:
@@ -474,10 +478,7 @@ def _deep_merge(base: dict, update: dict) -> dict:
     for key, value in update.items():
         if dataclasses.is_dataclass(value):
             value = dataclasses.asdict(value)
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _deep_merge(out[key], value)
-        else:
-            out[key] = value
+        out[key] = _deep_merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
     return out
 
 

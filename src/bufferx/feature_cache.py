@@ -50,7 +50,7 @@ __all__ = [
 ]
 
 # the random streams of one registration after the input and bootstrap stages (any fixed, distinct numbers)
-STREAMS = {"keypoints": 1, "patches": 2, "solver": 3, "triples": 4}
+STREAMS = {"keypoints": 1, "patches": 2, "solver": 3, "triples": 4, "similarity": 5}
 
 StageTimer = Callable[[str], AbstractContextManager]
 

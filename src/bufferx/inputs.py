@@ -347,20 +347,24 @@ class PreparedPair:
 
 
 def prepare_pair(
-    source: Any, target: Any, cfg: InputConfig, rng: np.random.Generator, *, target_is_source: bool = False
+    source: Any, target: Any, cfg: InputConfig, rng: np.random.Generator, *, target_is_source: bool = False,
+    units_from_target: bool = False,
 ) -> PreparedPair:
     """docs/ALGORITHM.md section 0: finite rows, point caps, units, a common offset for far-from-origin frames.
 
     ``target_is_source``: the source stands in for both sides (``bufferx inspect`` of one
     cloud); ``target`` is then ignored and the file is read once. The units check draws no
     random numbers, so the pipeline's stream is the same with and without it.
+    ``units_from_target``: the units check looks at the target alone (``scale="estimate"``: the
+    source's scale is what is unknown); its unit applies to both clouds.
     """
     src_in = as_points(source, name="source", min_points=cfg.min_points)
     tgt_in = src_in if target_is_source else as_points(target, name="target", min_points=cfg.min_points)
     warnings = [*src_in.warnings, *([] if target_is_source else tgt_in.warnings)]
     src = cap_points(src_in.points, cfg.max_points, "source", rng, warnings)
     tgt = src if target_is_source else cap_points(tgt_in.points, cfg.max_points, "target", rng, warnings)
-    check = _pair_units_check(src, None if target_is_source else tgt)
+    check = _pair_units_check(tgt, None) if units_from_target else \
+        _pair_units_check(src, None if target_is_source else tgt)
     scale, units, unit_warnings, notes = _units_findings(check, cfg.units)
     warnings += unit_warnings
     offset = tgt.mean(axis=0) if cfg.subtract_offset else np.zeros(3)

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from . import bootstrap as bootstrap_stage
-from . import consensus, matching
+from . import consensus, matching, similarity
 from .bootstrap import BootstrapEstimate
 from .config import BufferXConfig
 from .confidence import evidence_report, judge
@@ -44,7 +44,8 @@ class _Solution:
     evidence: what the solve knows (the overlaps and the verification come from ``check_pose``);
     failure_reason: set when there were no matches or no valid solver result; T_rival (4, 4): the
     best distinct rival pose (consensus.distinct_rival) or None; scale_consensus: per pooled scale,
-    the inliers of its own best hypothesis (None without matches).
+    the inliers of its own best hypothesis (None without matches); residual_scale: with scale "estimate",
+    the scale of the similarity its matches support (similarity.similarity_consensus), else 1.
     """
 
     T_target_source: np.ndarray
@@ -53,6 +54,7 @@ class _Solution:
     failure_reason: str | None
     T_rival: np.ndarray | None
     scale_consensus: tuple[int | None, ...]
+    residual_scale: float = 1.0
 
 
 class BufferX:
@@ -68,14 +70,8 @@ class BufferX:
     what a recomputation would and the result is the same with and without a cache.
     """
 
-    def __init__(
-        self,
-        config: BufferXConfig | None = None,
-        *,
-        encoder: PatchEncoder | None = None,
-        yaw: YawEstimator | None = None,
-        feature_cache: FeatureCache | None = None,
-    ) -> None:
+    def __init__(self, config: BufferXConfig | None = None, *, encoder: PatchEncoder | None = None,
+                 yaw: YawEstimator | None = None, feature_cache: FeatureCache | None = None) -> None:
         self.config = config if config is not None else BufferXConfig()
         if not isinstance(self.config, BufferXConfig):
             raise ConfigError(f"config must be a BufferXConfig, got {type(self.config).__name__}")
@@ -124,7 +120,8 @@ class BufferX:
 
         source, target: (N, >=3) arrays, torch tensors, open3d PointClouds or file paths. seed: all
         random draws follow from it (the same seed gives the same transform). progress: optional
-        callable, called with the name of each stage as it starts: "input", "bootstrap", then per scale
+        callable, called with the name of each stage as it starts: "input", ("scale" with scale "estimate",
+        whose passes repeat the rest), "bootstrap", then per scale
         run "features <scale>" and "matching <scale>" (scale: global / middle / local), "consensus"
         (once per solve: after the first scale with the early exit, after the last), "verify" and, with
         ``config.refine``, "refine"; it does not change the result.
@@ -137,12 +134,22 @@ class BufferX:
         cfg = self.config
         rng = np.random.default_rng(seed)  # input and bootstrap; features and solver draw from their own streams
         with run.stage("input"):  # 0. finite rows, caps, a common offset for far-from-origin frames
-            prepared = prepare_pair(source, target, cfg.input, rng)
+            prepared = prepare_pair(source, target, cfg.input, rng, units_from_target=cfg.scale == "estimate")
         run.warnings += prepared.warnings
         models = self._models()
         run.warnings += models.warnings
         screen = self._screen_models()  # the cascade's networks: untrained weights warn as the others do
         run.warnings += screen.warnings if screen is not None else ()
+        solve_rigid = lambda pair: self._register_rigid(pair, models, seed, run, rng)  # noqa: E731
+        result = solve_rigid(prepared) if cfg.scale == "fixed" else \
+            similarity.register_similarity(prepared, solve_rigid, cfg, rng, run)  # a similarity (section 18)
+        return dataclasses.replace(result, timings={**run.seconds, "total": run.elapsed()},
+                                   warnings=tuple(dict.fromkeys(run.warnings)))
+
+    def _register_rigid(self, prepared: PreparedPair, models: Models, seed: int, run: RunLog,
+                        rng: np.random.Generator) -> RegistrationResult:
+        """Steps 1-9 on a prepared pair, with the retry -> the result (timings and warnings: so far)."""
+        cfg = self.config
         with run.stage("bootstrap"):  # 1. voxel size, overlap region, radii, mode
             boot = bootstrap_stage.run_bootstrap(prepared.source, prepared.target, cfg.bootstrap, rng,
                                                   prepared.sensor_origin)
@@ -161,8 +168,7 @@ class BufferX:
                 note = (f"the pose from {first} was not judged a success (confidence {result.confidence:.2f}); "
                         f"solved again on {what} (confidence {retry.confidence:.2f}): kept {which}, the more confident")
                 result = dataclasses.replace(kept, notes=kept.notes + (note,))
-        return dataclasses.replace(result, timings={**run.seconds, "total": run.elapsed()},
-                                   warnings=tuple(dict.fromkeys(run.warnings)))
+        return result
 
     def _register_from(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog
                        ) -> RegistrationResult:
@@ -203,30 +209,21 @@ class BufferX:
         run.seconds["total"] = run.elapsed()
         return RegistrationResult(
             T_target_source=_to_input(prepared, boot, T_work),  # undo levelling, offset, units
-            success=success,
-            num_inliers=evidence.num_inliers,
-            inlier_ratio=evidence.inlier_ratio,
+            success=success, confidence=confidence, failure_reason=reason,
+            num_inliers=evidence.num_inliers, inlier_ratio=evidence.inlier_ratio,
             num_correspondences=evidence.num_correspondences,
             voxel_size=prepared.to_input_length(boot.voxel_size),
             radii={k: prepared.to_input_length(v) for k, v in boot.radii.items()},
-            mode=boot.mode,
-            scales_used=tuple(step.scale for step in trace),
-            solver=solution.solver,
-            timings=dict(run.seconds),
-            warnings=tuple(run.warnings),
-            confidence=confidence,
-            failure_reason=reason,
+            mode=boot.mode, scales_used=tuple(step.scale for step in trace), solver=solution.solver,
+            timings=dict(run.seconds), warnings=tuple(run.warnings),
             sphericity={k: float(s.sphericity) for k, s in boot.shapes.items()},
             num_points={"source": prepared.num_points[0], "target": prepared.num_points[1],
                         "source_downsampled": len(boot.source_down), "target_downsampled": len(boot.target_down)},
-            config=cfg.to_dict(),
-            refinement=refinement,
-            evidence=evidence_report(evidence),
+            config=cfg.to_dict(), refinement=refinement, evidence=evidence_report(evidence),
             verification=None if verified is None else VerificationReport.of(
                 verified, _to_input(prepared, boot, solution.T_target_source)),
-            trace=trace,
-            notes=prepared.notes + boot.notes,
-            runtime=models.runtime,
+            trace=trace, notes=prepared.notes + boot.notes, runtime=models.runtime,
+            scale=solution.residual_scale,  # scale "estimate": the pass's residual, composed by register_similarity
         )
 
     # ---- steps --------------------------------------------------------------
@@ -342,7 +339,9 @@ class BufferX:
         evidence = Evidence(bool(out.valid), int(out.num_inliers if out.valid else 0), len(pooled), int(mask.sum()),
                             float(margin), agreement.rotation_deg, agreement.shift_voxels, rival_support=rival_support,
                             mode=boot.mode)
-        return _Solution(T, solver.name, evidence, reason, T_rival, agreement.consensus)
+        residual = 1.0 if cfg.scale == "fixed" else similarity.similarity_consensus(  # under gravity: scale and yaw
+            pooled.p, pooled.q, eps, T, stream_rng(seed, "similarity", len(scales)), boot.mode == "gravity").scale
+        return _Solution(T, solver.name, evidence, reason, T_rival, agreement.consensus, residual)
 
     def _exits_early(self, solution: _Solution, boot: BootstrapEstimate, run: RunLog) -> tuple[bool, PoseCheck | None]:
         """Is the first scale's pose good enough to stop (config.early_exit.rule)?

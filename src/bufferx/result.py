@@ -259,6 +259,42 @@ class VerificationReport:
         }
 
 
+@dataclass(frozen=True)
+class ScalePass:
+    """One rigid pass of ``scale="estimate"``: the source rescaled by ``applied`` (about its centroid), the
+    ``residual`` scale its consensus inliers showed, its ``confidence`` and ``success``."""
+
+    applied: float
+    residual: float
+    confidence: float
+    success: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"applied": float(self.applied), "residual": float(self.residual),
+                "confidence": float(self.confidence), "success": bool(self.success)}
+
+
+@dataclass(frozen=True)
+class ScaleEstimate:
+    """How ``scale="estimate"`` found s (``RegistrationResult.scale_estimate``; docs/ALGORITHM.md section 18).
+
+    prior: the target's characteristic length over the source's (each from the cloud's own voxel and radii);
+    source_radii / target_radii: each cloud's own patch radii (global, middle, local), in its input units;
+    passes: the rigid passes run, in order; kept: the index of the pass the result comes from (the most confident).
+    """
+
+    prior: float
+    source_radii: tuple[float, float, float]
+    target_radii: tuple[float, float, float]
+    passes: tuple[ScalePass, ...]
+    kept: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"prior": float(self.prior), "source_radii": [float(r) for r in self.source_radii],
+                "target_radii": [float(r) for r in self.target_radii],
+                "passes": [step.to_dict() for step in self.passes], "kept": int(self.kept)}
+
+
 def _finite(value: float | None) -> float | None:
     if value is None:
         return None
@@ -270,7 +306,8 @@ def _finite(value: float | None) -> float | None:
 class RegistrationResult:
     """What ``BufferX.register`` returns.
 
-    ``T_target_source`` (4, 4) maps source points into the target frame.
+    ``T_target_source`` (4, 4) maps source points into the target frame: ``[R | t]``, or with
+    ``scale="estimate"`` the similarity ``[s R | t]`` (q = s R p + t) with ``scale`` = s.
     ``success`` is the pipeline's decision that the transform is right, not "it ran".
     """
 
@@ -308,10 +345,16 @@ class RegistrationResult:
     # what ran the networks (``network.runtime`` resolved): "torch" or "onnx" (ONNX Runtime on the CPU); None
     # for injected networks and results not made by the pipeline
     runtime: str | None = None
+    # s of T_target_source = [s R | t]: 1.0 unless scale="estimate"; scale_estimate: how it was found (prior,
+    # passes, each cloud's own radii), None with scale="fixed". With "estimate", voxel_size and radii are those
+    # of the source rescaled into the target's units (each cloud's own radii: scale_estimate)
+    scale: float = 1.0
+    scale_estimate: ScaleEstimate | None = None
 
     @property
     def rotation(self) -> np.ndarray:
-        return self.T_target_source[:3, :3]
+        """(3, 3) R, the rotation part (T_target_source[:3, :3] / scale)."""
+        return self.T_target_source[:3, :3] / self.scale
 
     @property
     def translation(self) -> np.ndarray:
@@ -343,6 +386,8 @@ class RegistrationResult:
         out["evidence"] = {} if self.evidence is None else self.evidence.to_dict()
         out["verification"] = None if self.verification is None else self.verification.to_dict()
         out["trace"] = [scale.to_dict() for scale in self.trace]
+        out["scale"] = float(self.scale)
+        out["scale_estimate"] = None if self.scale_estimate is None else self.scale_estimate.to_dict()
         if include_config:
             out["config"] = self.config
         return out

@@ -15,6 +15,7 @@ import typer
 PresetName = Literal["default", "lite"]  # bufferx.config.PRESETS
 RefineMethod = Literal["icp", "none"]  # config.refine.method
 UnitsName = Literal["m", "cm", "mm", "auto"]  # config.input.units
+ScaleName = Literal["fixed", "estimate"]  # config.scale
 
 UNITS_HELP = ("the clouds' unit: auto (default: the unit their point spacing suggests, a note says which; metre "
               "clouds stay metres), or m, cm or mm to pin it (scaled to metres inside, the pose comes back in this "
@@ -34,6 +35,10 @@ RefineOption = Annotated[Optional[RefineMethod], typer.Option(
 # Not given (None): the configuration's input.units, "auto" unless a --config file pins another, so the
 # file's unit is not overridden by a default.
 UnitsOption = Annotated[Optional[UnitsName], typer.Option("--units", help=UNITS_HELP, show_default=False)]
+# Not given (None): the configuration's scale, "fixed" unless a --config file says "estimate".
+ScaleOption = Annotated[Optional[ScaleName], typer.Option(
+    "--scale", help="fixed (default): a rigid pose; estimate: also the source's scale s, for clouds in unknown or "
+                    "different units (SfM, photogrammetry, CAD): T_target_source = [s R | t]", show_default=False)]
 WorkersOption = Annotated[int, typer.Option(
     "--workers", "-j", min=0, help="N worker processes, each loading its model once (0: all in this process)")]
 RayOption = Annotated[Optional[str], typer.Option(

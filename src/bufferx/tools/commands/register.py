@@ -8,7 +8,8 @@ from typing import Optional
 
 import typer
 
-from ..options import ConfigFileOption, DeviceOption, PresetOption, RefineOption, UnitsOption, WeightsOption
+from ..options import (ConfigFileOption, DeviceOption, PresetOption, RefineOption, ScaleOption, UnitsOption,
+                       WeightsOption)
 from ..outputs import Output, check_outputs, write_together
 
 
@@ -25,6 +26,7 @@ def register_command(
     strict: bool = typer.Option(False, "--strict", help="exit 1 when the registration is judged unsuccessful"),
     refine: RefineOption = None,
     units: UnitsOption = None,
+    scale: ScaleOption = None,
     plot: Optional[Path] = typer.Option(None, "--plot", help="write a before/after PNG (.png): two views chosen "
                                                              "from the target's shape, source coloured by its "
                                                              "distance to the target"),
@@ -58,7 +60,7 @@ def register_command(
     cfg = load_config(preset, config_file, units=units)
     with stage_spinner(enabled=not json_output, label="bufferx register") as progress:  # a terminal only
         result = register_api(source, target, config=cfg, seed=seed, weights=weights, device=device, refine=refine,
-                              progress=progress)
+                              scale=scale, progress=progress)
     written = write_together(_writers(source, target, result, outputs, cfg))
     for path in written:
         sys.stderr.write(f"wrote {path}\n")  # plain write: a path is not rich markup
@@ -126,6 +128,9 @@ def _print_result(result) -> None:
     for row in result.T_target_source:
         table.add_row(*[f"{v: .6f}" for v in row])
     console.print(table)
+    if result.scale_estimate is not None:  # scale "estimate": T_target_source = [s R | t]
+        console.print(f"scale s = {result.scale:.6g} (source units -> target units; prior "
+                      f"{result.scale_estimate.prior:.4g})")
     status = "[green]success[/green]" if result.success else "[red]not successful[/red]"
     console.print(
         f"{status}  confidence {result.confidence:.3f}  {inlier_summary(result)}  "
