@@ -22,14 +22,14 @@ DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 BUNNY = DATA / "clouds" / "stanford_bunny_scans"
 
 
-def _similarity(rng: np.random.Generator, scale: float, yaw_only: bool = False) -> np.ndarray:
+def _similarity(rng: np.random.Generator, scale: float, yaw_only: bool = False, shift: float = 1.0) -> np.ndarray:
     T = np.eye(4)
     if yaw_only:
         angle = rng.uniform(-np.pi, np.pi)
         R = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
     else:
         R = random_rotation(rng)
-    T[:3, :3], T[:3, 3] = scale * R, rng.normal(size=3)
+    T[:3, :3], T[:3, 3] = scale * R, shift * rng.normal(size=3)
     return T
 
 
@@ -39,7 +39,7 @@ def _bunny_pair(factor: float, seed: int = 3) -> tuple[np.ndarray, np.ndarray, n
     T_gt = np.array([[0.826350588, 0.00413668099, -0.56314083, 0.0368384619],
                      [-0.0106003762, 0.999910111, -0.00820987873, -0.000257167502],
                      [0.563056248, 0.0127537427, 0.826320158, 0.0383210192], [0, 0, 0, 1]])
-    M = _similarity(np.random.default_rng(seed), factor)
+    M = _similarity(np.random.default_rng(seed), factor, shift=0.03 * factor)  # ~20 % of the bunny's extent
     return source @ M[:3, :3].T + M[:3, 3], target, T_gt @ np.linalg.inv(M)
 
 
@@ -200,3 +200,18 @@ def test_scaled_synthetic_pair_is_a_similarity_of_the_seen_surface():
         return float(np.mean(tree.query(pair.source @ T[:3, :3].T + T[:3, 3])[0] < spacing))
 
     assert share_on_target(1 / factor) > 0.2 > share_on_target(1.1 / factor)
+
+
+def test_cli_synth_scaled_writes_the_scale_column(tmp_path):
+    import csv
+
+    out = run_cli("synth", "--scaled", "--n", "1", "--seed", "2", "--out", str(tmp_path / "set"))
+    assert out.returncode == 0, out.stderr
+    with open(tmp_path / "set" / "pairs.csv", newline="") as handle:
+        (row,) = list(csv.DictReader(handle))
+    assert row["gt_kind"] == "synthetic_exact_scaled" and 0.25 <= float(row["scale"]) <= 4.0
+    from bufferx.datasets.pairs_csv import read_pairs_csv
+
+    assert read_pairs_csv(tmp_path / "set" / "pairs.csv")[0].T_target_source_gt is not None  # rigid part: readable
+    refused = run_cli("synth", "--scaled", "--kinds", "rgbd", "--n", "1", "--out", str(tmp_path / "other"))
+    assert refused.returncode == 2 and "--kinds" in refused.stderr
