@@ -9,7 +9,8 @@ each source scaled by a factor log-uniform in [1/4, 4] and moved by a random rot
 2 % and the rotation / translation within the pair's thresholds (bench/metrics.py; the translation, a length
 in the target frame, against the target-frame threshold). equal: the same motions at scale 1: the scale must
 come back within 1 %. synth: ``bufferx synth --scaled`` pairs (a photogrammetry-like source against a scan),
-bufferx against FPFH + RANSAC given the source rescaled by the true scale (the oracle), and as given.
+bufferx against FPFH + RANSAC given the source rescaled by the true scale (the oracle), and as given, and
+against the rigid bufferx pipeline given the oracle scale (what the scale estimate costs).
 
 Each registration is stored as it ends (the JSON is rewritten atomically), so a killed run resumes.
 """
@@ -93,6 +94,8 @@ def shared_parts(rows, done: dict, save, pipe, seed: int, parts: list[str]) -> N
 def synth_part(done: dict, save, pipe, seed: int, n: int, folder: Path) -> None:
     from bufferx.synth.scaled import write_scaled_pairs
 
+    rigid = bufferx.BufferX()
+
     csv_path = write_scaled_pairs(folder, n, seed=seed)
     rows = read_pairs_csv(csv_path)
     scales = {r["case_id"]: float(r["scale"]) for r in _csv_dicts(csv_path)}
@@ -110,6 +113,11 @@ def synth_part(done: dict, save, pipe, seed: int, n: int, folder: Path) -> None:
             record = {**similarity_errors(T, T_gt), **extra}
             record["prior_error"] = extra["prior"] / s_gt - 1.0
             save(key, judged(record, row.thresholds, "synth"))
+        key = f"synth/{row.case_id}/bufferx-fixed-oracle-scale"  # the rigid pipeline given the true scale
+        if key not in done:
+            T, extra = run_bufferx(rigid, source * s_gt, target)
+            save(key, judged({**similarity_errors(T @ np.diag([s_gt, s_gt, s_gt, 1.0]), T_gt), **extra},
+                             row.thresholds, "synth"))
         if reason is not None:
             continue
         voxel, _ = resolve_peer_voxel(row.domain, target)

@@ -286,15 +286,17 @@ class SolverConfig:
     refit: Literal["none", "kabsch"] = "none"
     # at most this many re-fit iterations; >= 0 (docs/ALGORITHM.md section 7.4)
     refit_iterations: int = 20
-    # [ours] scale "estimate": features run again on the source rescaled by the consensus's residual scale while it
-    # is off by more than this share, at most scale_passes runs; > 0, >= 1 (docs/ALGORITHM.md section 18)
+    # [ours] scale "estimate": features run again on the source rescaled by the consensus's residual scale while it is
+    # off by more than this share, at most scale_passes runs; when none is judged a success, they start again from the
+    # prior times each scale_search factor in turn; > 0, >= 1, each > 0 (docs/ALGORITHM.md section 18)
     scale_rerun_above: float = 0.02
     scale_passes: int = 3
+    scale_search: tuple[float, ...] = (1.25, 0.8, 1.5625, 0.64)
 
     def __post_init__(self) -> None:
-        if not self.scale_rerun_above > 0 or self.scale_passes < 1:
-            raise ConfigError(f"solver: scale_rerun_above > 0 and scale_passes >= 1 needed, got "
-                              f"{self.scale_rerun_above}, {self.scale_passes}")
+        if not self.scale_rerun_above > 0 or self.scale_passes < 1 or not all(f > 0 for f in self.scale_search):
+            raise ConfigError(f"solver: scale_rerun_above > 0, scale_passes >= 1 and scale_search factors > 0 needed, "
+                              f"got {self.scale_rerun_above}, {self.scale_passes}, {self.scale_search}")
 
 
 @dataclass(frozen=True)
@@ -424,7 +426,7 @@ class BufferXConfig:
     # the scales run, in this order: a non-empty subset of SCALE_NAMES (the reference code's order); the early
     # exit moves its first scale to the front (docs/ALGORITHM.md section 6.2)
     scales: tuple[str, ...] = SCALE_NAMES
-    # the transform: "fixed" (reference): rigid; [ours] "estimate": a similarity [s R | t] (docs/ALGORITHM.md section 18)
+    # "fixed" (reference): a rigid pose; [ours] "estimate": a similarity [s R | t] (docs/ALGORITHM.md section 18)
     scale: Literal["fixed", "estimate"] = "fixed"
 
     def __post_init__(self) -> None:
@@ -502,10 +504,7 @@ def _build(cls: type, data: Any, where: str):
                     if (where, key) in REMOVED_KEYS]
         hint = f" ({'; '.join(renamed)})" if renamed else ""
         raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}{hint}; known: {sorted(known)}")
-    kwargs = {}
-    for key, value in data.items():
-        kwargs[key] = _coerce(hints[key], value, f"{where}.{key}")
-    return cls(**kwargs)
+    return cls(**{key: _coerce(hints[key], value, f"{where}.{key}") for key, value in data.items()})
 
 
 def _coerce(hint: Any, value: Any, where: str):

@@ -29,6 +29,9 @@ SIMILARITY_DRAWS = 1000
 SAMPLE_REACH = 3.0
 # least-squares re-fits on the inliers after the best sample
 REFIT_ROUNDS = 10
+# the surface fit's scale: at most this change per Gauss-Newton step and, from its start, in all
+MAX_ICP_STEP_GROWTH = 0.02
+MAX_ICP_GROWTH = 1.15
 # a sample whose scale is outside [1 / MAX_RESIDUAL, MAX_RESIDUAL] of the rigid pose's is no candidate: the
 # source was already brought to the target's scale, what is left is the prior's error
 MAX_RESIDUAL = 2.0
@@ -85,8 +88,9 @@ def similarity_consensus(p: np.ndarray, q: np.ndarray, eps: np.ndarray, T_rigid:
 
     p (N, 3), q (N, 3): matched keypoints (source, target); eps (N,): per-match inlier distances; T_rigid (4, 4):
     the rigid pipeline's pose. Candidates: the rigid pose and ``draws`` minimal samples (3 matches, 2 with
-    yaw_only; from the matches within SAMPLE_REACH eps of the rigid pose) fitted by ``umeyama``; the one with most inliers (|s R p + t - q| < eps) is re-fitted on its
-    inliers ``REFIT_ROUNDS`` times. -> ``SimilarityFit`` (the rigid pose, scale 1, when nothing beats it).
+    yaw_only; from the matches within SAMPLE_REACH eps of the rigid pose) fitted by ``umeyama``; the one with
+    most inliers (|s R p + t - q| < eps) is re-fitted on its inliers up to ``REFIT_ROUNDS`` times.
+    -> ``SimilarityFit`` (the rigid pose, scale 1, when nothing beats it).
     """
     p, q, eps = np.asarray(p, dtype=np.float64), np.asarray(q, dtype=np.float64), np.asarray(eps, dtype=np.float64)
     if not (p.shape == q.shape and p.ndim == 2 and p.shape[1] == 3 and eps.shape == (len(p),)):
@@ -134,7 +138,9 @@ def similarity_icp(source: np.ndarray, target: TargetSurface, T_target_source: n
 
     The verification's schedule (docs/ALGORITHM.md section 12) with one more unknown: each Gauss-Newton step
     solves rotation, translation and scale about the paired points' centroid (Cauchy weights of scale d / 2 for
-    the cut-off d). Dense surfaces pin the scale where sparse keypoint matches only bound it.
+    the cut-off d). Dense surfaces pin the scale where sparse keypoint matches only bound it. A step changes the
+    scale by at most MAX_ICP_STEP_GROWTH; a fit whose scale ends more than MAX_ICP_GROWTH from its start has
+    shrunk the source onto a patch of the target, and the input pose is returned instead.
     """
     T = np.asarray(T_target_source, dtype=np.float64).copy()
     for distance_voxels in distances_voxels:
@@ -153,7 +159,7 @@ def similarity_icp(source: np.ndarray, target: TargetSurface, T_target_source: n
             weight = 1.0 / (1.0 + (residual / (0.5 * cutoff)) ** 2)
             J = np.column_stack([np.cross(arm, n), n, np.einsum("ni,ni->n", arm, n)])  # (K, 7): rotation, shift, scale
             x = np.linalg.lstsq((J * weight[:, None]).T @ J, -(J * weight[:, None]).T @ residual, rcond=None)[0]
-            w, shift, growth = x[:3], x[3:6], x[6]
+            w, shift, growth = x[:3], x[3:6], float(np.clip(x[6], -MAX_ICP_STEP_GROWTH, MAX_ICP_STEP_GROWTH))
             angle = float(np.linalg.norm(w))
             K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]]) / max(angle, 1e-300)
             R = np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * K @ K
@@ -163,6 +169,9 @@ def similarity_icp(source: np.ndarray, target: TargetSurface, T_target_source: n
             T = step @ T
             if np.linalg.norm(shift) < 1e-3 * voxel and angle < 1e-5 and abs(growth) < 1e-5:
                 break
+    start = similarity_parts(T_target_source)[0]
+    if not 1.0 / MAX_ICP_GROWTH <= similarity_parts(T)[0] / start <= MAX_ICP_GROWTH:
+        return np.asarray(T_target_source, dtype=np.float64).copy()  # shrunk onto a patch: no fit of the surfaces
     return T
 
 
@@ -184,37 +193,44 @@ def similarity_parts(T_target_source: np.ndarray) -> tuple[float, np.ndarray, np
 def register_similarity(prepared: PreparedPair, solve_rigid: Callable[[PreparedPair], RegistrationResult],
                         cfg: BufferXConfig, rng: np.random.Generator, run: RunLog) -> RegistrationResult:
     """``scale="estimate"`` (docs/ALGORITHM.md section 18): the rigid steps on the source rescaled into the target's
-    units, the residual scale from each pass's consensus.
+    units, the residual scale from each pass's consensus, a search over starting scales when none succeeds.
 
     prepared: the pair in the working frame; solve_rigid: the rigid steps (bootstrap to judgement) on a pair ->
     their result, whose ``scale`` carries the residual scale its consensus inliers showed. Pass 1 rescales the
     source by the prior (``bootstrap.scale``); while a pass's residual is off by more than
     ``solver.scale_rerun_above`` the next pass rescales by the corrected scale, at most ``solver.scale_passes``
-    passes. The most confident pass is kept (the later on a tie); its pose, composed with its scale times its
-    residual, maps the input source into the target frame, and so do every pose it reports.
+    passes; when no pass is judged a success, the passes start again from the prior times each
+    ``solver.scale_search`` factor in turn, until one is. The most confident pass is kept (the later on a
+    tie); its pose, composed with its scale times its residual, maps the input source into the target frame,
+    and so does every pose it reports.
     """
     with run.stage("scale"):  # each cloud's own voxel and radii, in its own units
         own = [cloud_scale(points, cfg.bootstrap, rng, role)
                for role, points in (("source", prepared.source), ("target", prepared.target))]
     prior = prior_scale(*own)
     centre = prepared.source.mean(axis=0)  # working frame; the rescaling keeps the source's centroid in place
-    scale, passes, results, poses = prior, [], [], []
-    for _ in range(cfg.solver.scale_passes):
-        rescaled = dataclasses.replace(prepared, source=centre + scale * (prepared.source - centre))
-        result = solve_rigid(rescaled)
-        with run.stage("scale"):  # the residual: the consensus's, then the dense surfaces'
-            T_pass = _to_working(prepared, result.T_target_source) @ rescale_about(result.scale, centre)
-            voxel = result.voxel_size * prepared.scale
-            surface = TargetSurface(voxel_downsample(prepared.target, voxel), cfg.verify.normal_neighbours)
-            sample = strided_sample(voxel_downsample(rescaled.source, voxel), cfg.verify.max_points)
-            T_pass = similarity_icp(sample, surface, T_pass, voxel, cfg.verify.distances_voxels, cfg.verify.iterations)
-        residual = similarity_parts(T_pass)[0]
-        passes.append(ScalePass(scale, residual, result.confidence, result.success))
-        results.append(result)
-        poses.append(T_pass @ rescale_about(scale, centre))  # working source -> working target
-        if abs(residual - 1.0) <= cfg.solver.scale_rerun_above:
+    passes, results, poses = [], [], []
+    for start in (1.0,) + tuple(cfg.solver.scale_search):  # the search only while no pass is judged a success
+        if any(step.success for step in passes):
             break
-        scale *= residual
+        scale = prior * start
+        for _ in range(cfg.solver.scale_passes):
+            rescaled = dataclasses.replace(prepared, source=centre + scale * (prepared.source - centre))
+            result = solve_rigid(rescaled)
+            with run.stage("scale"):  # the residual: the consensus's, then the dense surfaces'
+                T_pass = _to_working(prepared, result.T_target_source) @ rescale_about(result.scale, centre)
+                voxel = result.voxel_size * prepared.scale
+                surface = TargetSurface(voxel_downsample(prepared.target, voxel), cfg.verify.normal_neighbours)
+                sample = strided_sample(voxel_downsample(rescaled.source, voxel), cfg.verify.max_points)
+                T_pass = similarity_icp(sample, surface, T_pass, voxel, cfg.verify.distances_voxels,
+                                        cfg.verify.iterations)
+            residual = similarity_parts(T_pass)[0]
+            passes.append(ScalePass(scale, residual, result.confidence, result.success))
+            results.append(result)
+            poses.append(T_pass @ rescale_about(scale, centre))  # working source -> working target
+            if abs(residual - 1.0) <= cfg.solver.scale_rerun_above:
+                break
+            scale *= residual
     kept = max(range(len(passes)), key=lambda k: (passes[k].confidence, k))
     result, step = results[kept], passes[kept]
     s = step.applied * step.residual
