@@ -215,3 +215,27 @@ def test_cli_synth_scaled_writes_the_scale_column(tmp_path):
     assert read_pairs_csv(tmp_path / "set" / "pairs.csv")[0].T_target_source_gt is not None  # rigid part: readable
     refused = run_cli("synth", "--scaled", "--kinds", "rgbd", "--n", "1", "--out", str(tmp_path / "other"))
     assert refused.returncode == 2 and "--kinds" in refused.stderr
+
+
+def test_the_surface_fit_recovers_a_few_percent_of_scale_and_refuses_a_collapse():
+    from bufferx.similarity import similarity_icp
+    from bufferx.verification import TargetSurface
+
+    target = box_scene(np.random.default_rng(0), 40000)
+    source = box_scene(np.random.default_rng(1), 3000)  # another sampling of the same surfaces
+    surface, voxel = TargetSurface(target), 0.05
+    start = rescale_about(1.04, source.mean(axis=0))  # 4 % too large
+    T = similarity_icp(source, surface, start, voxel, (3.0, 2.0, 1.5), 20)
+    assert similarity_parts(T)[0] == pytest.approx(1.0, abs=0.005)
+    # one plane and a source far too large for it: the fit would shrink it onto the plane; the start comes back
+    plane = np.c_[np.random.default_rng(2).uniform(0, 1, (20000, 2)), np.zeros(20000)]
+    blob = np.random.default_rng(3).normal(0.5, 0.3, (2000, 3))
+    refused = similarity_icp(blob, TargetSurface(plane), np.eye(4), 0.2, (3.0, 2.0, 1.5), 50)
+    assert 1 / 1.15 <= similarity_parts(refused)[0] <= 1.15
+
+
+def test_alignment_of_many_scans_refuses_the_scale_estimate():
+    from bufferx.tools.align.registration import load_pipeline
+
+    with pytest.raises(ConfigError, match="align needs config.scale = 'fixed'"):
+        load_pipeline(BufferXConfig().replace(scale="estimate"), 1)

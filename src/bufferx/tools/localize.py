@@ -275,6 +275,10 @@ def localize(
 def _build_pipeline(cfg: BufferXConfig, weights: str | None, device: str):
     from ..pipeline import BufferX
 
+    if cfg.scale != "fixed":  # the map and the submap share one metric scale; the search composes rigid poses
+        raise ConfigError(f"localize needs config.scale = 'fixed', got {cfg.scale!r}; register a pair of unknown "
+                          "scale with bufferx register --scale estimate")
+
     return BufferX(resolve_config(config=cfg, weights=weights, device=device)).load()
 
 

@@ -29,9 +29,13 @@ OnRow = Callable[[int, int, dict], None]
 
 def load_pipeline(cfg: BufferXConfig, cache_entries: int):
     """A loaded ``BufferX`` with a feature cache of ``cache_entries`` (scan, scale) entries."""
+    from ...errors import ConfigError
     from ...feature_cache import FeatureCache
     from ...pipeline import BufferX
 
+    if cfg.scale != "fixed":  # the pose graph composes rigid poses of scans at one scale
+        raise ConfigError(f"align needs config.scale = 'fixed', got {cfg.scale!r}; register a pair of unknown scale "
+                          "with bufferx register --scale estimate")
     return BufferX(cfg, feature_cache=FeatureCache(max_entries=max(1, cache_entries))).load()
 
 
