@@ -9,7 +9,7 @@ import typer
 def synth_set_command(
     out: Path = typer.Option(..., "--out", help="folder for clouds/scan_*.ply, poses.csv (ground truth) and scan_set.json"),
     n: int = typer.Option(6, "--n", help="number of scans"),
-    kind: str = typer.Option("object", "--kind", help="object (turntable) or street (LiDAR on a car)"),
+    kind: str = typer.Option("object", "--kind", help="object (turntable), street (LiDAR on a car; round the street's circuit when longer than the street) or loop (once round the circuit: the last scan meets the first)"),
     seed: int = typer.Option(0, "--seed"),
     resolution: float = typer.Option(1.0, "--resolution", help="ray-count factor of the sensor"),
 ) -> None:
