@@ -48,3 +48,20 @@ class ListDataset:
 
     def __getitem__(self, k):
         return self.pairs[k]
+
+
+def candlestick(rng: np.random.Generator, n: int = 4000) -> np.ndarray:
+    """Points (n, 3) on a candlestick, a solid of revolution about the z axis (metres, 0.3 m tall): a base disc,
+    a stem, a drip pan and a cup; any rotation about z maps it onto itself."""
+    # (z, radius) knots of the profile, linear between them; the surface weighted by its radius
+    z_knots = np.array([0.0, 0.02, 0.03, 0.19, 0.20, 0.21, 0.23, 0.30])
+    r_knots = np.array([0.06, 0.06, 0.015, 0.015, 0.045, 0.02, 0.02, 0.025])
+    z = rng.uniform(0.0, 0.30, 6 * n)
+    radius = np.interp(z, z_knots, r_knots)
+    keep = rng.uniform(0.0, r_knots.max(), len(z)) < radius  # area grows with the radius
+    z, radius = z[keep][:n], radius[keep][:n]
+    phi = rng.uniform(0.0, 2 * math.pi, len(z))
+    side = np.c_[radius * np.cos(phi), radius * np.sin(phi), z]
+    base = int(0.1 * n)
+    rho, psi = 0.06 * np.sqrt(rng.uniform(0, 1, base)), rng.uniform(0.0, 2 * math.pi, base)
+    return np.vstack([side[: n - base], np.c_[rho * np.cos(psi), rho * np.sin(psi), np.zeros(base)]])

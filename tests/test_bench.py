@@ -500,9 +500,9 @@ def test_crash_death_and_timeout_are_recorded(tmp_path, monkeypatch):
     inline = run_benchmark(ListDataset([no_gt]), ["identity", "quits"], tmp_path / "inline", workers=0,
                            plugins=[plugin], console=quiet_console())
     assert inline.rows == [{"case_id": "nogt", "domain": "synthetic", "method": "identity", "success": "",
-                            "rte": "", "rre": "", "seconds": inline.rows[0]["seconds"], "num_inliers": "7",
+                            "success_sym": "", "rte": "", "rre": "", "seconds": inline.rows[0]["seconds"], "num_inliers": "7",
                             "error": ""},
-                           {"case_id": "nogt", "domain": "synthetic", "method": "quits", "success": "",
+                           {"case_id": "nogt", "domain": "synthetic", "method": "quits", "success": "", "success_sym": "",
                             "rte": "", "rre": "", "seconds": "", "num_inliers": "", "error": "SystemExit: 4"}]
     detail = json.loads((tmp_path / "inline" / "details.jsonl").read_text().splitlines()[0])
     assert detail["extra"] == {"note": 1.5} and detail["T_target_source"] == np.eye(4).tolist()

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from . import bootstrap as bootstrap_stage
-from . import consensus, matching
+from . import consensus, initial_pose, matching
 from .bootstrap import BootstrapEstimate
 from .config import BufferXConfig
 from .confidence import evidence_report, judge
@@ -30,7 +30,7 @@ from .geometry import make_transform
 from .inputs import PreparedPair, prepare_pair
 from .nn.encoders import Models, PatchEncoder, YawEstimator, load_models, thread_probe
 from .nn.yaw import yaw_radians
-from .result import Refinement, RegistrationResult, ScaleTrace, VerificationReport
+from .result import Refinement, RegistrationResult, ScaleTrace, VerificationReport, with_alternatives
 from .run_log import Progress, RunLog
 from .solvers import make_solver, solver_threshold
 from .solvers.refit import kabsch_refit
@@ -118,17 +118,19 @@ class BufferX:
         return self._threads
 
     # ---- the verb ---------------------------------------------------------
-    def register(self, source: Any, target: Any, *, seed: int = 0,
-                 progress: Progress | None = None) -> RegistrationResult:
+    def register(self, source: Any, target: Any, *, seed: int = 0, progress: Progress | None = None,
+                 init: Any = None) -> RegistrationResult:
         """Estimate ``T_target_source`` (4, 4) mapping ``source`` into ``target``'s frame.
 
-        source, target: (N, >=3) arrays, torch tensors, open3d PointClouds or file paths. seed: all
-        random draws follow from it (the same seed gives the same transform). progress: optional
-        callable, called with the name of each stage as it starts: "input", "bootstrap", then per scale
-        run "features <scale>" and "matching <scale>" (scale: global / middle / local), "consensus"
-        (once per solve: after the first scale with the early exit, after the last), "verify" and, with
-        ``config.refine``, "refine"; it does not change the result.
+        source, target: (N, >=3) arrays, torch tensors, open3d PointClouds or file paths. seed: all random draws
+        follow from it (the same seed gives the same transform). progress: optional callable, called with the name
+        of each stage as it starts: "input", "bootstrap", then per scale run "features <scale>" and "matching
+        <scale>" (scale: global / middle / local), "consensus" (once per solve: after the first scale with the early
+        exit, after the last), "verify" and, with ``config.refine``, "refine"; it does not change the result.
+        init: a rough T_target_source (4, 4): registered locally from it, globally if that fails (initial_pose.py).
         """
+        if init is not None:  # no network unless the local registration is not judged a success
+            return initial_pose.register_from_init(source, target, init, self.config, seed, progress, self.register)
         self._models()
         with self._thread_policy().applied():
             return self._register(source, target, seed, RunLog(progress))
@@ -201,7 +203,7 @@ class BufferX:
             trace = (dataclasses.replace(trace[0], T_target_source=_to_input(prepared, boot, solution.T_target_source),
                                          num_solver_inliers=evidence.num_inliers, exited=kept, cascade=True),)
         run.seconds["total"] = run.elapsed()
-        return RegistrationResult(
+        result = RegistrationResult(
             T_target_source=_to_input(prepared, boot, T_work),  # undo levelling, offset, units
             success=success,
             num_inliers=evidence.num_inliers,
@@ -228,6 +230,7 @@ class BufferX:
             notes=prepared.notes + boot.notes,
             runtime=models.runtime,
         )
+        return with_alternatives(result, check.alike, lambda T: _to_input(prepared, boot, T))  # fit alike: listed
 
     # ---- steps --------------------------------------------------------------
     def _cloud_features(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog
@@ -300,9 +303,8 @@ class BufferX:
                run: RunLog) -> _Solution:
         """Consensus over the pooled hypotheses, the solver on the winner's inliers, the evidence of the pose.
 
-        source_view (3,): where the source's sensor stood (the "range" threshold grows with the distance from it).
-
-        The solver draws from its own stream (numbered by how many scales are pooled).
+        source_view (3,): where the source's sensor stood (the "range" threshold grows with the distance from it);
+        the solver draws from its own stream (numbered by how many scales are pooled).
         """
         cfg, voxel = self.config, boot.voxel_size
         pooled = ScaleMatches.pool(scales)
@@ -345,10 +347,8 @@ class BufferX:
         return _Solution(T, solver.name, evidence, reason, T_rival, agreement.consensus)
 
     def _exits_early(self, solution: _Solution, boot: BootstrapEstimate, run: RunLog) -> tuple[bool, PoseCheck | None]:
-        """Is the first scale's pose good enough to stop (config.early_exit.rule)?
-
-        -> (stop, the pose check the "confidence" rule took, reused when it stops; None for "inliers").
-        """
+        """Is the first scale's pose good enough to stop (config.early_exit.rule)? -> (stop, the pose check the
+        "confidence" rule took, reused when it stops; None for "inliers")."""
         rule = self.config.early_exit
         if rule.rule == "inliers":
             return solution.evidence.num_inliers >= rule.min_inliers, None
@@ -390,9 +390,8 @@ def _to_input(prepared: PreparedPair, boot: BootstrapEstimate, T: np.ndarray) ->
 
 
 def _scale_order(cfg: BufferXConfig) -> list[str]:
-    """config.scales, with early_exit.first_scale moved to the front when the early exit is on. When
-    config.scales leaves that scale out, the exit is tried after the first of config.scales (the default
-    exit's "global" must not make a chosen subset of scales an error)."""
+    """config.scales, with early_exit.first_scale moved to the front when the early exit is on. When config.scales
+    leaves it out, the exit is tried after the first of them (the default "global" must not refuse a subset)."""
     order = list(cfg.scales)
     if cfg.early_exit.enabled and cfg.early_exit.first_scale in order:
         order.remove(cfg.early_exit.first_scale)

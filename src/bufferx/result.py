@@ -6,6 +6,7 @@ Frames and units: every pose ``T_target_source`` (4, 4) maps source points into 
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any
@@ -14,7 +15,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from .evidence import Evidence
-    from .verification import Verification
+    from .verification import AlikePose, Verification
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,45 @@ class Refinement(IcpQuality):
             "max_correspondence_distance": float(self.max_correspondence_distance),
             "accepted": bool(self.accepted),
             "T_target_source_global": _matrix(self.T_target_source_global),
+        }
+
+
+@dataclass(frozen=True)
+class InitialPoseReport:
+    """What a registration from a known rough pose did (``RegistrationResult.initial_pose``; ``init=`` / ``--init``;
+    docs/ALGORITHM.md section 18). Poses (4, 4) between the input frames, lengths in the input units.
+
+    T_init: the initial pose given; path: "local" (the result is the local registration's) or "global" (the local
+    one was not judged a success and the global registration ran: the result is its); local_success /
+    local_confidence / local_failure_reason: the local judgement; local_T_target_source: the local registration's
+    pose; rotation_deg / translation: how far it moved from T_init; global_rotation_deg / global_translation: how
+    far T_init is from the global registration's pose (None on the local path).
+    """
+
+    T_init: np.ndarray
+    path: str
+    local_success: bool
+    local_confidence: float
+    local_failure_reason: str | None
+    local_T_target_source: np.ndarray
+    rotation_deg: float
+    translation: float
+    global_rotation_deg: float | None = None
+    global_translation: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: the ``initial_pose`` object of ``bufferx register --init ... --json``."""
+        return {
+            "T_init": _matrix(self.T_init),
+            "path": self.path,
+            "local_success": bool(self.local_success),
+            "local_confidence": float(self.local_confidence),
+            "local_failure_reason": self.local_failure_reason,
+            "local_T_target_source": _matrix(self.local_T_target_source),
+            "rotation_deg": float(self.rotation_deg),
+            "translation": float(self.translation),
+            "global_rotation_deg": None if self.global_rotation_deg is None else float(self.global_rotation_deg),
+            "global_translation": None if self.global_translation is None else float(self.global_translation),
         }
 
 
@@ -259,6 +299,60 @@ class VerificationReport:
         }
 
 
+@dataclass(frozen=True)
+class AlternativePose:
+    """A pose distinct from the returned one that fits the target alike (``RegistrationResult.alternatives``;
+    docs/ALGORITHM.md section 12.1): the data cannot tell the two apart, as on a symmetric shape.
+
+    T_target_source (4, 4): the pose between the input frames, like the result's own; overlap: its verified overlap
+    (the share of the verification's source sample within 2.5 voxels of the target; compare ``evidence.overlap``);
+    advantage: McNemar's paired z of its overlap over the returned pose's (``evidence.rival_advantage``; within
+    +-3: neither fits significantly better); rotation_deg: its rotation from the returned pose (degrees) and axis
+    (3,): the unit axis of that rotation in the target frame (``R_alternative @ R.T`` as a rotation vector);
+    shift: the median displacement of the verification's source sample between it and the verified pose (input
+    units).
+    """
+
+    T_target_source: np.ndarray
+    overlap: float
+    advantage: float
+    rotation_deg: float
+    axis: np.ndarray
+    shift: float
+
+    @classmethod
+    def of(cls, alike: "AlikePose", T_target_source: np.ndarray, T_returned: np.ndarray, voxel_size: float
+           ) -> "AlternativePose":
+        """One ``verification.AlikePose`` with its pose (4, 4) mapped to the input frames, measured from the
+        returned pose T_returned (4, 4, input frames); voxel_size: the result's (input units)."""
+        from scipy.spatial.transform import Rotation
+
+        T = np.asarray(T_target_source, dtype=np.float64)
+        turn = Rotation.from_matrix(T[:3, :3] @ np.asarray(T_returned, dtype=np.float64)[:3, :3].T).as_rotvec()
+        angle = float(np.linalg.norm(turn))
+        axis = turn / angle if angle > 0 else np.array([0.0, 0.0, 1.0])
+        return cls(T, float(alike.overlap), float(alike.advantage), math.degrees(angle), axis,
+                   float(alike.shift_voxels) * float(voxel_size))
+
+    def describe(self, overlap: float | None) -> str:
+        """The alternative for a person, beside the returned pose's ``overlap`` (None: unknown)."""
+        mine = "?" if overlap is None else f"{overlap:.2f}"
+        x, y, z = (0.0 if abs(v) < 5e-3 else v for v in self.axis)
+        return (f"overlap {mine} vs {self.overlap:.2f}, {self.rotation_deg:.0f} deg apart about the axis "
+                f"({x:.2f}, {y:.2f}, {z:.2f}) of the target frame, shifted {self.shift:.3g}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: one entry of ``alternatives`` in ``bufferx register --json``."""
+        return {
+            "T_target_source": _matrix(self.T_target_source),
+            "overlap": float(self.overlap),
+            "advantage": float(self.advantage),
+            "rotation_deg": float(self.rotation_deg),
+            "axis": [float(v) for v in self.axis],
+            "shift": float(self.shift),
+        }
+
+
 def _finite(value: float | None) -> float | None:
     if value is None:
         return None
@@ -281,7 +375,7 @@ class RegistrationResult:
     num_correspondences: int
     voxel_size: float
     radii: dict[str, float]
-    mode: str  # "lrf" (mode A) or "gravity" (mode B)
+    mode: str  # "lrf" (mode A) or "gravity" (mode B); "local": registered locally from an initial pose
     scales_used: tuple[str, ...]
     solver: str
     timings: dict[str, float]
@@ -299,6 +393,9 @@ class RegistrationResult:
     # the local verification of the global pose (a VerificationReport: accepted, rotation_deg, shift_voxels,
     # overlap, constraint, iterations, T_target_source_global); None when config.verify is off
     verification: VerificationReport | None = None
+    # set for a registration from a known rough pose (init= / --init; InitialPoseReport: the local path or the
+    # global fallback, the local judgement, how far the initial pose was); None otherwise
+    initial_pose: InitialPoseReport | None = None
     # one ScaleTrace per scale run, in run order: keypoints, matches, consensus, and the pose of a scale
     # solved alone (early exit)
     trace: tuple[ScaleTrace, ...] = ()
@@ -308,6 +405,9 @@ class RegistrationResult:
     # what ran the networks (``network.runtime`` resolved): "torch" or "onnx" (ONNX Runtime on the CPU); None
     # for injected networks and results not made by the pipeline
     runtime: str | None = None
+    # distinct poses that fit the target alike the returned one (AlternativePose: pose, overlap, rotation and shift
+    # from the returned pose), the data unable to tell them apart (a symmetric shape); () when none; a note says so
+    alternatives: tuple[AlternativePose, ...] = ()
 
     @property
     def rotation(self) -> np.ndarray:
@@ -340,9 +440,36 @@ class RegistrationResult:
             "num_points": {k: int(v) for k, v in self.num_points.items()},
         }
         out["refinement"] = self.refinement.to_dict() if self.refinement is not None else None
+        out["initial_pose"] = None if self.initial_pose is None else self.initial_pose.to_dict()
         out["evidence"] = {} if self.evidence is None else self.evidence.to_dict()
         out["verification"] = None if self.verification is None else self.verification.to_dict()
         out["trace"] = [scale.to_dict() for scale in self.trace]
+        out["alternatives"] = [alternative.to_dict() for alternative in self.alternatives]
         if include_config:
             out["config"] = self.config
         return out
+
+
+def with_alternatives(result: RegistrationResult, alike: "tuple[AlikePose, ...]", to_input: Any
+                      ) -> RegistrationResult:
+    """``result`` with the poses that fit alike (``verification.PoseCheck.alike``, working frame; ``to_input`` maps a
+    pose (4, 4) to the input frames) as ``alternatives``, and a note that says so; the pose and the confidence as
+    they were."""
+    if not alike:
+        return result
+    alternatives = tuple(AlternativePose.of(a, to_input(a.T_target_source), result.T_target_source, result.voxel_size)
+                         for a in alike)
+    return dataclasses.replace(result, alternatives=alternatives,
+                               notes=result.notes + (alternatives_note(result, alternatives),))
+
+
+def alternatives_note(result: Any, alternatives: "tuple[AlternativePose, ...]") -> str:
+    """The plain sentence on poses that fit alike (a note of the result, also ``bufferx register``'s)."""
+    evidence = getattr(result, "evidence", None)
+    overlap = None if evidence is None else evidence.overlap
+    support = None if evidence is None else evidence.rival_support
+    share = "" if support is None else f" (the other: {100 * support:.1f} % as much)"
+    apart = "; ".join(alternative.describe(overlap) for alternative in alternatives)
+    return (f"{len(alternatives) + 1} poses fit alike ({apart}): the shape looks symmetric or repetitive, so the data "
+            f"cannot tell them apart; the one returned has the most support among the point matches{share}; "
+            f"the other{'s are' if len(alternatives) > 1 else ' is'} in result.alternatives")

@@ -34,11 +34,11 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .config import VerificationConfig
-from .evidence import AGREEMENT_MAX_ROTATION_DEG, AGREEMENT_MAX_SHIFT_VOXELS
+from .evidence import AGREEMENT_MAX_ROTATION_DEG, AGREEMENT_MAX_SHIFT_VOXELS, RIVAL_ADVANTAGE_Z
 from .geometry import local_normals, median_displacement, rotation_error_deg, strided_sample
 
-__all__ = ["OVERLAP_RADIUS_VOXELS", "PoseCheck", "TargetSurface", "Verification", "aligned_overlap", "check_pose",
-           "strided_sample", "verify_pose"]
+__all__ = ["ALIKE_MAX_Z", "AlikePose", "OVERLAP_RADIUS_VOXELS", "PoseCheck", "TargetSurface", "Verification",
+           "aligned_overlap", "check_pose", "overlap_mask", "strided_sample", "verify_pose"]
 
 OVERLAP_RADIUS_VOXELS = 2.5  # a source point overlaps when a target point lies within this many voxels
 OVERLAP_MAX_POINTS = 3000  # source points (evenly strided) in aligned_overlap
@@ -48,6 +48,9 @@ CONSTRAINT_FLOOR = 1e-6  # eigenvalues are reported at least this (log-friendly)
 # consensus.distinct_rival; the shift as the median displacement of the source sample)
 RIVAL_MIN_ROTATION_DEG = AGREEMENT_MAX_ROTATION_DEG
 RIVAL_MIN_SHIFT_VOXELS = 2.0 * AGREEMENT_MAX_SHIFT_VOXELS
+# a distinct verified rival "fits alike" when neither pose overlaps significantly more: |rival_advantage| at most
+# this (the bar above which the rival fits better, mirrored: the pose fits significantly better below -3)
+ALIKE_MAX_Z = RIVAL_ADVANTAGE_Z
 
 
 @dataclass(frozen=True)
@@ -143,6 +146,23 @@ def verify_pose(
 
 
 @dataclass(frozen=True)
+class AlikePose:
+    """A verified pose distinct from the verified pose that fits the target alike (docs/ALGORITHM.md section 12.1).
+
+    T_target_source (4, 4): the pose (working frame); overlap: its aligned overlap on the verification's sample;
+    rotation_deg / shift_voxels: its rotation from the verified pose (degrees) and the median displacement of the
+    sample between the two (voxels); advantage: the paired (McNemar) z of its overlap over the pose's, in
+    [-ALIKE_MAX_Z, ALIKE_MAX_Z].
+    """
+
+    T_target_source: np.ndarray
+    overlap: float
+    rotation_deg: float
+    shift_voxels: float
+    advantage: float
+
+
+@dataclass(frozen=True)
 class PoseCheck:
     """What the end of a registration measures on a global pose and its distinct rival (``check_pose``).
 
@@ -152,7 +172,8 @@ class PoseCheck:
     different pose from the verified one (the ICP can pull a rival onto the pose: then it is no rival);
     rival_advantage: how much better the rival fits, as a paired (McNemar) statistic on the one source sample
     both overlaps count: (b - c) / sqrt(b + c), b the points only the rival lands on the target, c those only
-    the pose does (0 without a rival or when b + c = 0; about N(0, 1) when the two fit alike).
+    the pose does (0 without a rival or when b + c = 0; about N(0, 1) when the two fit alike); alike: the verified
+    rival as an ``AlikePose`` when it is distinct and fits alike (|rival_advantage| <= ``ALIKE_MAX_Z``), else ().
     """
 
     verification: Verification | None
@@ -160,6 +181,7 @@ class PoseCheck:
     rival_overlap: float
     rival_distinct: bool = False
     rival_advantage: float = 0.0
+    alike: tuple[AlikePose, ...] = ()
 
 
 def check_pose(
@@ -176,8 +198,9 @@ def check_pose(
     if not cfg.enabled:  # the rival is distinct from the pose by construction (consensus.distinct_rival)
         rival = 0.0 if T_rival is None else aligned_overlap(sample, surface, T_rival, voxel)
         advantage = 0.0 if T_rival is None else _advantage(sample, surface, T_target_source, T_rival, voxel)
+        alike = () if T_rival is None else _alike(sample, T_target_source, T_rival, rival, advantage, voxel)
         return PoseCheck(None, aligned_overlap(sample, surface, T_target_source, voxel), rival, T_rival is not None,
-                         advantage)
+                         advantage, alike)
     verified = verify_pose(sample, surface, T_target_source, voxel, cfg)
     if T_rival is None:
         return PoseCheck(verified, verified.overlap, 0.0)
@@ -185,13 +208,25 @@ def check_pose(
     distinct = (rotation_error_deg(rival.T_target_source[:3, :3], verified.T_target_source[:3, :3]) > RIVAL_MIN_ROTATION_DEG
                 or median_displacement(sample, rival.T_target_source, verified.T_target_source) / voxel
                 > RIVAL_MIN_SHIFT_VOXELS)
-    return PoseCheck(verified, verified.overlap, rival.overlap, bool(distinct),
-                     _advantage(sample, surface, verified.T_target_source, rival.T_target_source, voxel))
+    advantage = _advantage(sample, surface, verified.T_target_source, rival.T_target_source, voxel)
+    alike = _alike(sample, verified.T_target_source, rival.T_target_source, rival.overlap, advantage, voxel) \
+        if distinct else ()
+    return PoseCheck(verified, verified.overlap, rival.overlap, bool(distinct), advantage, alike)
+
+
+def _alike(sample: np.ndarray, T: np.ndarray, T_rival: np.ndarray, rival_overlap: float, advantage: float,
+           voxel: float) -> tuple[AlikePose, ...]:
+    """PoseCheck.alike: the distinct rival T_rival (4, 4) as an AlikePose of the pose T (4, 4) when they fit alike."""
+    if abs(advantage) > ALIKE_MAX_Z:
+        return ()
+    return (AlikePose(np.asarray(T_rival, dtype=np.float64), float(rival_overlap),
+                      rotation_error_deg(T_rival[:3, :3], T[:3, :3]),
+                      median_displacement(sample, T_rival, T) / voxel, float(advantage)),)
 
 
 def _advantage(sample: np.ndarray, target: "TargetSurface", T: np.ndarray, T_rival: np.ndarray, voxel: float) -> float:
     """PoseCheck.rival_advantage: McNemar's statistic of the two poses' overlap masks on one sample."""
-    pose, rival = _overlap_mask(sample, target, T, voxel), _overlap_mask(sample, target, T_rival, voxel)
+    pose, rival = overlap_mask(sample, target, T, voxel), overlap_mask(sample, target, T_rival, voxel)
     only_rival, only_pose = int(np.sum(rival & ~pose)), int(np.sum(pose & ~rival))
     discordant = only_rival + only_pose
     return (only_rival - only_pose) / math.sqrt(discordant) if discordant else 0.0
@@ -232,10 +267,10 @@ def aligned_overlap(
 def _overlap(source_sample: np.ndarray, target: TargetSurface, T: np.ndarray, voxel: float) -> float:
     if len(source_sample) == 0:
         return 0.0
-    return float(np.mean(_overlap_mask(source_sample, target, T, voxel)))
+    return float(np.mean(overlap_mask(source_sample, target, T, voxel)))
 
 
-def _overlap_mask(source_sample: np.ndarray, target: TargetSurface, T: np.ndarray, voxel: float) -> np.ndarray:
+def overlap_mask(source_sample: np.ndarray, target: TargetSurface, T: np.ndarray, voxel: float) -> np.ndarray:
     """(S,) True where a sample point mapped by T (4, 4) has a target point within ``OVERLAP_RADIUS_VOXELS`` voxels."""
     mapped = source_sample @ T[:3, :3].T + T[:3, 3]
     distance, _ = target.tree.query(mapped, k=1, distance_upper_bound=OVERLAP_RADIUS_VOXELS * voxel)

@@ -89,6 +89,7 @@ def failed_result(task: Task, error: str) -> TaskResult:
     pair = task.pair
     row = {"case_id": pair.case_id, "domain": pair.domain, "method": task.method,
            "success": "0" if pair.T_target_source_gt is not None else "", "rte": "", "rre": "",
+           "success_sym": "0" if pair.T_target_source_gt is not None else "",
            "seconds": "", "num_inliers": "", "error": " ".join(str(error).split())[:MAX_ERROR_CHARS]}
     return TaskResult(row, {**_base_detail(task), "error": row["error"]})
 
@@ -100,20 +101,27 @@ def _checked_transform(T: Any) -> np.ndarray:
     return T
 
 
-def scored_result(task: Task, output, seconds: float, voxel: float | None, voxel_from: str | None) -> TaskResult:
-    """Score a method's output against the pair's ground truth -> CSV row + details."""
-    from .metrics import is_success, registration_errors, rmse_error
+def scored_result(task: Task, output, seconds: float, voxel: float | None, voxel_from: str | None,
+                  clouds: tuple[np.ndarray, np.ndarray] | None = None) -> TaskResult:
+    """Score a method's output against the pair's ground truth -> CSV row + details. clouds: the (source, target)
+    points, for the score up to symmetry (``metrics.fits_alike``; its cell stays empty without them)."""
+    from .metrics import fits_alike, is_success, registration_errors, rmse_error
 
     pair = task.pair
     T = _checked_transform(output.T_target_source)
     detail = {**_base_detail(task), "T_target_source": T.tolist(), "seconds": seconds,
               "voxel_size": voxel, "voxel_from": voxel_from, "extra": _jsonable(output.extra)}
     row = {"case_id": pair.case_id, "domain": pair.domain, "method": task.method, "success": "",
-           "rte": "", "rre": "", "seconds": f"{seconds:.6f}",
+           "success_sym": "", "rte": "", "rre": "", "seconds": f"{seconds:.6f}",
            "num_inliers": "" if output.num_inliers is None else str(int(output.num_inliers)), "error": ""}
     if pair.T_target_source_gt is not None:
         rte, rre = registration_errors(T, pair.T_target_source_gt)
         row.update(success="1" if is_success(rte, rre, pair.thresholds) else "0", rte=f"{rte:.6g}", rre=f"{rre:.6g}")
+        fit = None if clouds is None else fits_alike(*clouds, T, pair.T_target_source_gt)
+        if fit is not None:  # right up to symmetry: strictly right, or fits the target as closely as the truth
+            row["success_sym"] = "1" if row["success"] == "1" or fit.alike else "0"
+            detail["fit"] = {"estimate_distance": fit.estimate_distance, "truth_distance": fit.truth_distance,
+                             "spacing": fit.spacing, "truth_overlap": fit.truth_overlap, "quantile": fit.quantile}
         if pair.meta.get("info") is not None:
             detail["rmse_p"] = rmse_error(T, pair.T_target_source_gt, pair.meta["info"])
     return TaskResult(row, detail)
@@ -130,7 +138,7 @@ def run_task(task: Task) -> TaskResult:
         start = time.perf_counter()
         output = method.run(source, target, voxel_size=voxel, seed=task.seed)
         seconds = time.perf_counter() - start
-        return scored_result(task, output, seconds, voxel, voxel_from)
+        return scored_result(task, output, seconds, voxel, voxel_from, (source, target))
     except (Exception, SystemExit) as exc:  # a crash is a result, never the end of the run
         return failed_result(task, f"{type(exc).__name__}: {exc}")
 

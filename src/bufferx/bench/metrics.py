@@ -9,19 +9,29 @@
   with Sigma the gt.info information matrix; a pair is recalled when p <= 0.2^2.
   Only pairs with j - i > 1 count (consecutive fragments are excluded); recall
   is computed per scene and averaged over scenes.
+- Right up to symmetry (``fits_alike``, docs/ALGORITHM.md section 10.1): the estimate puts the source on the
+  target at least as closely as the ground truth does, so the data cannot prefer the truth (a symmetric
+  object turned about its axis). Reported beside the strict success, never merged into it.
 """
 from __future__ import annotations
 
 from collections import defaultdict
+from dataclasses import dataclass
 from typing import Any, Iterable
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..datasets.thresholds import is_success  # noqa: F401  (the one success rule, re-exported for the harness)
 from ..geometry import invert_transform, transform_errors
 
 __all__ = [
+    "FIT_MAX_POINTS",
+    "FIT_OVERLAP_SPACINGS",
+    "FIT_TOLERANCE_SPACINGS",
+    "FitComparison",
     "RMSE_RECALL_THRESHOLD",
+    "fits_alike",
     "is_success",
     "registration_errors",
     "rmse_error",
@@ -29,6 +39,60 @@ __all__ = [
 ]
 
 RMSE_RECALL_THRESHOLD = 0.2  # metres; compared as p <= 0.2 ** 2
+FIT_MAX_POINTS = 3000  # evenly strided source points (and target points for the spacing) the fit is measured on
+FIT_OVERLAP_SPACINGS = 3.0  # a source point lands on the target within this many target point spacings
+FIT_TOLERANCE_SPACINGS = 0.5  # the estimate's fit distance may exceed the truth's by this many spacings
+
+
+@dataclass(frozen=True)
+class FitComparison:
+    """How closely an estimate and the ground truth put the source on the target (``fits_alike``).
+
+    spacing: the target's median nearest-neighbour spacing s (cloud units); truth_overlap: share f of the source
+    points within ``FIT_OVERLAP_SPACINGS`` s of the target under the truth; quantile: q = min(1/2, 0.9 f), the
+    rank the fit distances are read at; estimate_distance / truth_distance: the q-quantile of the source points'
+    distances to the target under each pose; alike: estimate_distance <= truth_distance + ``FIT_TOLERANCE_SPACINGS`` s.
+    """
+
+    spacing: float
+    truth_overlap: float
+    quantile: float
+    estimate_distance: float
+    truth_distance: float
+    alike: bool
+
+
+def _strided(points: np.ndarray, count: int) -> np.ndarray:
+    return points if len(points) <= count else points[np.linspace(0, len(points) - 1, count).astype(np.int64)]
+
+
+def fits_alike(source: np.ndarray, target: np.ndarray, T_est: np.ndarray, T_gt: np.ndarray) -> FitComparison | None:
+    """Does the estimate (4, 4) fit the source (N, 3) to the target (M, 3) at least as well as the truth (4, 4)?
+
+    On up to ``FIT_MAX_POINTS`` evenly strided source points: the q-quantile of their distances to the nearest
+    target point under each pose, q = min(1/2, 0.9 f) with f the share the truth puts within 3 target spacings
+    (the median when the truth lands most of the source; for a partial overlap, a rank inside the share the truth
+    lands, so points that overlap nothing under the truth do not decide). None when the truth lands no point.
+    """
+    source = _strided(np.asarray(source, dtype=np.float64)[:, :3], FIT_MAX_POINTS)
+    target = np.asarray(target, dtype=np.float64)[:, :3]
+    if len(source) == 0 or len(target) < 2:
+        return None
+    tree = cKDTree(target)
+    spacing = float(np.median(tree.query(_strided(target, FIT_MAX_POINTS), k=2)[0][:, 1]))
+
+    def distances(T: np.ndarray) -> np.ndarray:
+        T = np.asarray(T, dtype=np.float64)
+        return tree.query(source @ T[:3, :3].T + T[:3, 3], k=1)[0]
+
+    truth, estimate = distances(T_gt), distances(T_est)
+    overlap = float(np.mean(truth <= FIT_OVERLAP_SPACINGS * spacing))
+    if overlap == 0.0:
+        return None
+    quantile = min(0.5, 0.9 * overlap)
+    truth_distance, estimate_distance = (float(np.quantile(d, quantile)) for d in (truth, estimate))
+    return FitComparison(spacing, overlap, quantile, estimate_distance, truth_distance,
+                         estimate_distance <= truth_distance + FIT_TOLERANCE_SPACINGS * spacing)
 
 
 def registration_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:

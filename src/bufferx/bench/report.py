@@ -1,5 +1,6 @@
-"""Summaries of a results folder: per (domain, method) success rate, mean RTE / RRE over successes,
-median seconds; console table (rich), Markdown, JSON and PNG plots (matplotlib, Agg)."""
+"""Summaries of a results folder: per (domain, method) success rate, the rate right up to symmetry beside it
+(``metrics.fits_alike``), mean RTE / RRE over successes, median seconds; console table (rich), Markdown, JSON and
+PNG plots (matplotlib, Agg)."""
 from __future__ import annotations
 
 import json
@@ -23,6 +24,9 @@ def _float(text: str) -> float | None:
 def _group_stats(rows: Sequence[dict[str, str]]) -> dict[str, Any]:
     with_gt = [r for r in rows if r["success"] != ""]
     successes = [r for r in with_gt if r["success"] == "1"]
+    # right up to symmetry: only rows that carry the score (a folder written before it resumes without it)
+    scored_sym = [r for r in with_gt if r.get("success_sym", "") != ""]
+    successes_sym = sum(1 for r in scored_sym if r["success_sym"] == "1")
     seconds = [float(r["seconds"]) for r in rows if r["seconds"] != "" and not r["error"]]
 
     def mean(key: str) -> float | None:
@@ -34,6 +38,9 @@ def _group_stats(rows: Sequence[dict[str, str]]) -> dict[str, Any]:
         "with_gt": len(with_gt),
         "successes": len(successes),
         "success_rate": len(successes) / len(with_gt) if with_gt else None,
+        "scored_sym": len(scored_sym),
+        "successes_sym": successes_sym,
+        "success_sym_rate": successes_sym / len(scored_sym) if scored_sym else None,
         "mean_rte": mean("rte"),
         "mean_rre": mean("rre"),
         "median_seconds": statistics.median(seconds) if seconds else None,
@@ -89,12 +96,13 @@ def _num(value: float | None, digits: int = 3) -> str:
     return "-" if value is None else f"{value:.{digits}g}"
 
 
-_HEADER = ("domain", "method", "pairs", "success %", "mean RTE", "mean RRE (deg)", "median s", "errors", "RMSE recall %")
+_HEADER = ("domain", "method", "pairs", "success %", "up to symmetry %", "mean RTE", "mean RRE (deg)", "median s",
+           "errors", "RMSE recall %")
 
 
 def _table_rows(summary: dict[str, Any]) -> list[tuple[str, ...]]:
-    return [(g["domain"], g["method"], str(g["pairs"]), _pct(g["success_rate"]), _num(g["mean_rte"]),
-             _num(g["mean_rre"]), _num(g["median_seconds"]), str(g["errors"]),
+    return [(g["domain"], g["method"], str(g["pairs"]), _pct(g["success_rate"]), _pct(g.get("success_sym_rate")),
+             _num(g["mean_rte"]), _num(g["mean_rre"]), _num(g["median_seconds"]), str(g["errors"]),
              _pct(g.get("rmse_recall"))) for g in summary["groups"]]
 
 
@@ -102,13 +110,17 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     """The Markdown report: per-domain table, per-method totals, notes."""
     lines = ["# Benchmark summary", "",
              "Success: RTE < tau_t and RRE < tau_r with the loader's thresholds; crashes and timeouts count as "
-             "failures. Mean RTE / RRE over successes; median seconds of the timed method call.", "",
+             "failures. Up to symmetry: strictly right, or the estimate puts the source on the target at least as "
+             "closely as the ground truth does (docs/ALGORITHM.md section 10.1), a separate count never merged into "
+             "the strict one. Mean RTE / RRE over successes; median seconds of the timed method call.", "",
              "| " + " | ".join(_HEADER) + " |", "|" + "---|" * len(_HEADER)]
     lines += ["| " + " | ".join(row) + " |" for row in _table_rows(summary)]
-    lines += ["", "## All domains", "", "| method | pairs | success % | mean RTE | mean RRE (deg) | median s | errors |",
-              "|---|---|---|---|---|---|---|"]
+    lines += ["", "## All domains", "",
+              "| method | pairs | success % | up to symmetry % | mean RTE | mean RRE (deg) | median s | errors |",
+              "|---|---|---|---|---|---|---|---|"]
     for m in summary["methods"]:
-        lines.append(f"| {m['method']} | {m['pairs']} | {_pct(m['success_rate'])} | {_num(m['mean_rte'])} | "
+        lines.append(f"| {m['method']} | {m['pairs']} | {_pct(m['success_rate'])} | {_pct(m.get('success_sym_rate'))} | "
+                     f"{_num(m['mean_rte'])} | "
                      f"{_num(m['mean_rre'])} | {_num(m['median_seconds'])} | {m['errors']} |")
     voxel = summary["peer_voxel"]
     lines += ["", "## Notes", "", f"- Peer voxel sizes: {voxel['note']}."]

@@ -33,8 +33,12 @@ __all__ = [
     "run_benchmark",
 ]
 
-CSV_COLUMNS = ("case_id", "domain", "method", "success", "rte", "rre", "seconds", "num_inliers", "error")
-RESULTS = ResultsCsv("results CSV of this harness", CSV_COLUMNS, key=("case_id", "method"), refusal=ConfigError)
+# success_sym: right up to symmetry (metrics.fits_alike), beside the strict success; a folder written before
+# it had this column resumes with the cell empty for its rows
+CSV_COLUMNS = ("case_id", "domain", "method", "success", "success_sym", "rte", "rre", "seconds", "num_inliers",
+               "error")
+RESULTS = ResultsCsv("results CSV of this harness", CSV_COLUMNS, key=("case_id", "method"),
+                     required=tuple(c for c in CSV_COLUMNS if c != "success_sym"), refusal=ConfigError)
 # Settings that make two runs' rows incomparable: a resumed run must match them.
 RESUME_KEYS = ("dataset", "seed", "peer_voxel")
 
