@@ -67,8 +67,9 @@ def _edge_from_row(row: dict, s: int, t: int, where: str) -> Edge:
         return Edge(s, t, np.full((4, 4), np.nan), 0.0, success=False, used=False,
                     reason=f"error: {row.get('error', '')}", origin=row.get("origin") or "registered")
     T = parse_transform_text(row.get("T_target_source", ""), where)
+    alternative = parse_transform_text(row["T_alternative"], where) if row.get("T_alternative") else None
     return Edge(s, t, T, float(row.get("confidence") or 0.0), success=row.get("success") == "1",
-                origin=row.get("origin") or "registered", reason=row.get("reason", ""))
+                origin=row.get("origin") or "registered", reason=row.get("reason", ""), alternative=alternative)
 
 
 def given_edges(extra: Iterable[Any], names: Sequence[str]) -> list[Edge]:
@@ -91,7 +92,8 @@ def final_rows(edges: Sequence[Edge], names: Sequence[str], rows: dict[tuple[str
     out = []
     for e in edges:
         key = (names[e.source], names[e.target])
-        extra = {k: v for k, v in rows.get(key, {}).items() if k in ("status", "num_inliers", "seconds", "error")}
+        extra = {k: v for k, v in rows.get(key, {}).items() if k in ("status", "num_inliers", "seconds", "error",
+                                                                       "T_alternative")}
         if e.origin == "given":
             extra["status"] = "ok"
         row = edge_row(e, names, extra)

@@ -62,6 +62,8 @@ class Edge:
     used: bool = True
     reason: str = ""
     origin: str = "registered"  # "registered" or "given" (an edge handed in by the caller)
+    # a distinct T_target_source (4, 4) the registration found to fit alike, or None (sequence.py may pick it)
+    alternative: np.ndarray | None = None
 
     @property
     def key(self) -> tuple[int, int]:
@@ -88,11 +90,20 @@ class GraphSettings:
     # has at least this many times the runner-up's share of points on the map; 0: never (reject them all)
     tie_map_ratio: float = 1.25
     backend: str = "auto"  # "auto" (gtsam if installed), "gtsam", "scipy"
+    # ``align(sequence=True)`` (sequence.py): the largest turn between consecutive scans, and the largest an edge
+    # may differ from the chain of consecutive edges; halfway to a half turn
+    sequence_turn_deg: float = 90.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.sequence_turn_deg < 180:
+            raise ConfigError("align: sequence_turn_deg (--max-step-turn) must be between 0 and 180 degrees "
+                              f"(exclusive), got {self.sequence_turn_deg:g}")
 
     def resolved(self, diagonal: float) -> "GraphSettings":
         tol = self.translation_tol if self.translation_tol is not None else 0.03 * diagonal
         if not tol > 0:
             raise ConfigError(f"align: translation tolerance must be positive, got {tol}")
+
         sigma = self.sigma_translation if self.sigma_translation is not None else tol / 6.0
         return replace(self, translation_tol=float(tol), sigma_translation=float(sigma))
 

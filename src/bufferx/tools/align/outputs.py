@@ -4,7 +4,9 @@
   the reference scan's frame). Only aligned scans have a row.
 * ``edges.csv``: one row per registered pair: ``source,target,T_target_source`` (16 numbers, maps the
   source scan's points into the target scan's frame), ``confidence,used,reason`` and the bookkeeping
-  a rerun needs (``status,success,num_inliers,seconds,origin,error``).
+  a rerun needs (``status,success,num_inliers,seconds,origin,error``); ``T_alternative``: a distinct pose
+  the registration found to fit alike (``RegistrationResult.alternatives``; empty when none), which
+  ``--sequence`` may pick instead (``sequence.py``).
 * ``map.ply``: every aligned scan in the world, voxel-downsampled, with a ``scan`` (int32) property
   holding the scan's index (its row in the summary's ``scans``).
 * ``align.html``: one self-contained page, one colour and one toggle per scan: the registration viewer's
@@ -29,7 +31,7 @@ __all__ = ["EDGE_COLUMNS", "read_edges_csv", "write_edges_csv", "write_poses_csv
 HTML_POINTS_PER_SCAN = 50_000  # align.html: each scan thinned to this many points (the page says so)
 
 EDGE_COLUMNS = ("source", "target", "T_target_source", "confidence", "used", "reason",
-                "status", "success", "num_inliers", "seconds", "origin", "error")
+                "status", "success", "num_inliers", "seconds", "origin", "error", "T_alternative")
 
 
 def format_matrix(T: np.ndarray) -> str:

@@ -47,10 +47,12 @@ def register_pair(pipeline: Any, store: ScanStore, source: int, target: int, see
     except Exception as exc:  # noqa: BLE001 - a failed pair is a row, never the end of the run
         message = str(exc) if isinstance(exc, BufferXError) else f"{type(exc).__name__}: {exc}"
         return _error_row(message, f"{time.perf_counter() - start:.3f}")
+    alternatives = getattr(result, "alternatives", ())  # poses that fit alike (a symmetric scene)
     return {"status": "ok", "T_target_source": format_matrix(result.T_target_source),
             "confidence": f"{result.confidence:.6f}", "success": "1" if result.success else "0",
             "num_inliers": str(int(result.num_inliers)), "seconds": f"{time.perf_counter() - start:.3f}",
-            "origin": "registered", "reason": result.failure_reason or ""}
+            "origin": "registered", "reason": result.failure_reason or "",
+            "T_alternative": format_matrix(alternatives[0].T_target_source) if alternatives else ""}
 
 
 def _error_row(message: str, seconds: str = "") -> dict[str, str]:

@@ -62,6 +62,7 @@ class AlignmentResult:
     timings: dict[str, float] = field(default_factory=dict)
     backend: str = ""
     triangles: dict[str, int] = field(default_factory=dict)
+    sequence: dict[str, int] | None = None  # sequence=True: what the sequence's judgement did (sequence.py)
 
     def pose(self, scan: int | str) -> np.ndarray | None:
         """T_world_scan of a scan (index or name), None when unaligned."""
@@ -83,6 +84,7 @@ class AlignmentResult:
             "feature_cache": self.feature_cache,
             "graph_backend": self.backend,
             "triangles": self.triangles,
+            "sequence": self.sequence,
             "settings": self.settings,
             "timings": {k: round(v, 3) for k, v in self.timings.items()},
             "out": str(self.out) if self.out else None,
@@ -113,6 +115,7 @@ def align(
     max_loops_per_scan: int = 2,
     loop_radius: float | None = None,
     graph: GraphSettings | None = None,
+    sequence: bool = False,
     extra_edges: Iterable[Any] = (),
     feature_cache_entries: int | None = None,
     map_voxel: float | None = None,
@@ -130,7 +133,8 @@ def align(
     writes nothing. ``refine="icp"``: GICP on the graph's edges, then the graph again (Open3D).
     ``workers`` processes or ``ray`` (an address, "local" for a fresh local cluster) register the
     pairs; features are then reused per process only. ``extra_edges``: known edges (source, target,
-    T_target_source, confidence) added to the graph and judged like the registered ones.
+    T_target_source, confidence) added to the graph and judged like the registered ones. ``sequence``: the scans
+    are a trajectory in order; consecutive edges judge the others before the graph (``sequence.py``).
     ``pipeline``: a ready ``BufferX`` (or anything with ``register(source, target, seed=)`` returning
     ``T_target_source``, ``confidence``, ``success``) used in this process instead of one built here.
     Candidate pairs and their cost: ``bufferx.tools.align.candidates``.
@@ -143,8 +147,8 @@ def align(
     ref_index = _reference_index(reference, name_list)
     if refine not in (None, "none", "icp"):
         raise ConfigError(f"align: refine must be 'icp' or 'none', got {refine!r}")
-    sequence = n > all_pairs_max
-    max_loaded = n if not sequence else neighbours + 3
+    long_set = n > all_pairs_max
+    max_loaded = n if not long_set else neighbours + 3
     store = ScanStore(refs, max_loaded=max_loaded)
     if any(r.bag for r in refs):
         store.preload_bag(range(n))  # one pass over each bag; bag scans then stay in memory
@@ -158,7 +162,7 @@ def align(
     timings["settings"] = time.perf_counter() - t0
     cfg = pair_config(base_cfg, settings)
     num_scales = len(cfg.scales)
-    cache_entries = feature_cache_entries or num_scales * (n if not sequence else neighbours + 3)
+    cache_entries = feature_cache_entries or num_scales * (n if not long_set else neighbours + 3)
 
     if pipeline is not None and (workers > 0 or ray):
         raise ConfigError("align: a given pipeline runs in this process only; leave workers / ray unset")
@@ -181,30 +185,41 @@ def align(
     gsettings = (graph or GraphSettings()).resolved(settings["median_diagonal"])
     given = given_edges(extra_edges, name_list)
     ties = _tie_breaker(n, store, gsettings, settings["voxel_size"])
+    sequence_counts: dict[str, int] = {}
+
+    def solve(edges: list[Edge]):
+        if not sequence:
+            return solve_graph(n, edges, ref_index, gsettings, ties)
+        from .sequence import solve_sequence
+
+        solved, counts = solve_sequence(n, edges, ref_index, gsettings, ties)
+        sequence_counts.update(counts.to_dict())
+        return solved
     with bar:
         t1 = time.perf_counter()
         register(cand.first_pass_pairs(n, all_pairs_max=all_pairs_max, neighbours=neighbours))
-        if sequence:
-            solution = solve_graph(n, book.edges() + given, ref_index, gsettings, ties)
+        if long_set:
+            solution = solve(book.edges() + given)
             centres = cand.scan_centres(solution.poses, [np.asarray(c) for c in settings["centres"]])
             radius = loop_radius if loop_radius is not None else 0.5 * settings["median_diagonal"]
             register(cand.loop_pairs(n, centres, book.done_pairs(), neighbours=neighbours, loop_radius=radius,
                                      max_loops_per_scan=max_loops_per_scan))
         timings["register"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-    solution = solve_graph(n, book.edges() + given, ref_index, gsettings, ties)
+    solution = solve(book.edges() + given)
     timings["graph"] = time.perf_counter() - t2
     if refine == "icp":
         t3 = time.perf_counter()
         refined = _refine_edges(solution, store, cfg, settings["voxel_size"])
-        solution = solve_graph(n, refined, ref_index, gsettings, ties)
+        solution = solve(refined)
         timings["refine"] = time.perf_counter() - t3
 
     result = AlignmentResult(
         names=name_list, poses=solution.poses, edges=solution.edges, reference=ref_index,
         unaligned=solution.unaligned, settings={k: v for k, v in settings.items() if k not in ("centres",)},
         out=out_dir, registrations={"pairs": len(book), "ran": book.ran, "resumed": book.resumed, "workers": workers},
-        feature_cache=sum_per_process(cache_stats), backend=solution.backend, triangles=solution.triangles)
+        feature_cache=sum_per_process(cache_stats), backend=solution.backend, triangles=solution.triangles,
+        sequence=sequence_counts if sequence else None)
     if out_dir is not None:
         t4 = time.perf_counter()
         _write_outputs(result, store, out_dir, book.rows, map_voxel or settings["voxel_size"], write_map, write_html,

@@ -30,6 +30,11 @@ def align_command(
     workers: WorkersOption = 0,
     ray: RayOption = None,
     neighbours: int = typer.Option(2, "--neighbours", help="sequences (> 12 scans): pair each scan with its next K"),
+    sequence: bool = typer.Option(False, "--sequence", help="the scans are a trajectory in order: consecutive "
+                                  "scans turn less than --max-step-turn, and the chain of consecutive edges judges "
+                                  "the others (picks a registration's alternative pose or drops the edge)"),
+    max_step_turn: float = typer.Option(90.0, "--max-step-turn", help="--sequence: the largest turn between "
+                                        "consecutive scans and between an edge and the chain (degrees)"),
     min_confidence: float = typer.Option(0.3, "--min-confidence", help="edges below this confidence are not used"),
     map_voxel: Optional[float] = typer.Option(None, "--map-voxel", help="voxel of map.ply (default: the set's voxel)"),
     kitti: Optional[Path] = typer.Option(None, "--kitti", help="also write the poses as a KITTI trajectory file"),
@@ -44,7 +49,8 @@ def align_command(
     cfg = load_config(preset, config_file, units=units)
     result = align(scans, out=out, config=cfg, seed=seed, weights=weights, device=device, reference=reference,
                    topic=topic, every=every, refine=refine,
-                   workers=workers, ray=ray, neighbours=neighbours, graph=GraphSettings(min_confidence=min_confidence),
+                   workers=workers, ray=ray, neighbours=neighbours, sequence=sequence,
+                   graph=GraphSettings(min_confidence=min_confidence, sequence_turn_deg=max_step_turn),
                    map_voxel=map_voxel, kitti=kitti, tum=tum, progress=not no_progress)
     summary = result.to_dict()
     if json_output:
