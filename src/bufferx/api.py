@@ -21,15 +21,18 @@ def register(
     device: str = "auto",
     refine: str | None = None,
     progress: Callable[[str], None] | None = None,
+    init: Any = None,
 ) -> RegistrationResult:
     """One call: ``T_target_source`` between two clouds (arrays, tensors, open3d clouds or paths).
 
     ``config`` overrides ``preset``; ``weights`` and ``device`` override the config's network section;
     ``refine`` ("icp" or "none") overrides ``config.refine.method`` (ICP needs ``bufferx[open3d]``).
-    ``progress``: called with each stage's name as it starts (``BufferX.register``).
+    ``progress``: called with each stage's name as it starts (``BufferX.register``). ``init``: a rough
+    ``T_target_source`` (4, 4) or (3, 4): registered locally from it (no network), globally only when that is not
+    judged a success; ``result.initial_pose`` says which (docs/ALGORITHM.md section 18).
     """
     cfg = resolve_config(preset, config, weights=weights, device=device, refine=refine)
-    return _cached_pipeline(cfg).register(source, target, seed=seed, progress=progress)
+    return _cached_pipeline(cfg).register(source, target, seed=seed, progress=progress, init=init)
 
 
 _PIPELINES: dict[str, "pipeline.BufferX"] = {}

@@ -33,6 +33,10 @@ def register_command(
     aligned: Optional[Path] = typer.Option(
         None, "--aligned", help="write the source moved into the target frame by T_target_source: all its "
                                 "points, in the input units (.ply, .pcd, .xyz, .txt, .npy)"),
+    init: Optional[Path] = typer.Option(
+        None, "--init", help="a rough T_target_source to start from (text: 4 rows of 4 numbers, 16 numbers on one "
+                             "line, or 3 rows of 4): local ICP from it, no network; the global registration only "
+                             "when the local result is not judged a success (a note says how far the pose was)"),
 ) -> None:
     """Register SOURCE to TARGET and print T_target_source (maps source points into the target frame).
 
@@ -55,10 +59,11 @@ def register_command(
 
     from ..progress import stage_spinner
 
+    T_init = None if init is None else read_initial_pose(init)  # a malformed file costs no registration
     cfg = load_config(preset, config_file, units=units)
     with stage_spinner(enabled=not json_output, label="bufferx register") as progress:  # a terminal only
         result = register_api(source, target, config=cfg, seed=seed, weights=weights, device=device, refine=refine,
-                              progress=progress)
+                              progress=progress, init=T_init)
     written = write_together(_writers(source, target, result, outputs, cfg))
     for path in written:
         sys.stderr.write(f"wrote {path}\n")  # plain write: a path is not rich markup
@@ -68,6 +73,37 @@ def register_command(
         _print_result(result)
     if strict and not result.success:
         raise typer.Exit(1)
+
+
+def read_initial_pose(path: Path):
+    """The ``--init`` file -> (4, 4) rigid transform: 16 numbers (4 rows of 4, or one line) or 12 (3 rows of 4, the
+    last row 0 0 0 1 implied), space or comma separated, '#' lines skipped. ``InputFileError`` (exit 2) for a
+    missing file, non-numeric text, another count or a matrix that is not rigid."""
+    import re
+
+    import numpy as np
+
+    from ...errors import InputFileError
+    from ...io import checked_rigid_transform
+    from ...io.common import check_readable_file
+
+    check_readable_file(path, "--init file")
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise InputFileError(f"{path}: cannot read the --init file: {exc}") from None
+    lines = [line.strip() for line in text.splitlines() if line.strip() and not line.strip().startswith("#")]
+    try:
+        values = [float(token) for line in lines for token in re.split(r"[,\s]+", line) if token]
+    except ValueError:
+        raise InputFileError(f"{path}: the --init file holds a non-numeric value; expected a 4 x 4 matrix") from None
+    if len(values) not in (12, 16):
+        raise InputFileError(f"{path}: the --init file holds {len(values)} numbers; expected a 4 x 4 matrix (16 "
+                             "numbers: 4 rows of 4 or one line) or 3 x 4 (12)")
+    T = np.array(values, dtype=np.float64).reshape(-1, 4)
+    if len(T) == 3:
+        T = np.vstack([T, [0.0, 0.0, 0.0, 1.0]])
+    return checked_rigid_transform(T, str(path), "the --init pose")
 
 
 def _writers(source: str, target: str, result, outputs: dict[str, Output], cfg) -> list:
@@ -127,11 +163,18 @@ def _print_result(result) -> None:
         table.add_row(*[f"{v: .6f}" for v in row])
     console.print(table)
     status = "[green]success[/green]" if result.success else "[red]not successful[/red]"
-    console.print(
-        f"{status}  confidence {result.confidence:.3f}  {inlier_summary(result)}  "
-        f"voxel {result.voxel_size:.4f}  mode {result.mode}  scales {','.join(result.scales_used)}  "
-        f"solver {result.solver}  {result.timings.get('total', 0.0):.2f} s"
-    )
+    start = result.initial_pose
+    if start is not None and start.path == "local":  # no matches, scales or solver inliers to report
+        console.print(
+            f"{status}  confidence {result.confidence:.3f}  registered locally from --init (no network): ICP moved it "
+            f"{start.rotation_deg:.2f} deg and {start.translation:.4g}, overlap {result.inlier_ratio:.2f}  "
+            f"voxel {result.voxel_size:.4f}  {result.timings.get('total', 0.0):.2f} s")
+    else:
+        console.print(
+            f"{status}  confidence {result.confidence:.3f}  {inlier_summary(result)}  "
+            f"voxel {result.voxel_size:.4f}  mode {result.mode}  scales {','.join(result.scales_used)}  "
+            f"solver {result.solver}  {result.timings.get('total', 0.0):.2f} s"
+        )
     if not result.success:
         console.print(f"why: {escape(plain_reason(result))}", highlight=False)
         if result.failure_reason:
