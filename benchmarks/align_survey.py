@@ -1,7 +1,7 @@
 """``bufferx align`` at survey length on a simulated set: make the set, align it, score it against the exact poses.
 
     python benchmarks/align_survey.py --n 60 [--kind street|loop|object] [--seed 0] [--preset lite]
-        [--sequence] [--workers 2 --ray local] [--out runs/align_survey] [--tag NAME]
+        [--sequence] [--refine icp] [--workers 2 --ray local] [--out runs/align_survey] [--tag NAME]
 
 Writes ``OUT/KIND{N}_s{SEED}`` (the set, from ``bufferx synth-set``) and ``.../align_TAG`` (the alignment; a
 rerun resumes from its edges.csv, so an interrupted run loses at most the pairs in flight), then prints one
@@ -75,6 +75,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--preset", default="lite")
     ap.add_argument("--sequence", action="store_true")
+    ap.add_argument("--refine", default=None, help="icp: GICP on every used edge, then the graph again")
     ap.add_argument("--workers", type=int, default=0)
     ap.add_argument("--ray", default=None)
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "align_survey")
@@ -90,6 +91,7 @@ def main() -> None:
         subprocess.run([bufferx, "synth-set", "--out", str(set_dir), "--n", str(args.n), "--kind", args.kind,
                         "--seed", str(args.seed)], check=True)
     tag = args.tag or "_".join([args.preset] + (["seq"] if args.sequence else [])
+                               + ([args.refine] if args.refine else [])
                                + ([f"w{args.workers}"] if args.workers else []) + (["ray"] if args.ray else []))
     out = set_dir / f"align_{tag}"
     if args.fresh and out.exists():
@@ -98,6 +100,8 @@ def main() -> None:
     command = [bufferx, "align", *scans, "--preset", args.preset, "--out", str(out), "--json", "--no-progress"]
     if args.sequence:
         command.append("--sequence")
+    if args.refine:
+        command += ["--refine", args.refine]
     if args.workers:
         command += ["--workers", str(args.workers)]
     if args.ray:

@@ -64,6 +64,7 @@ class Edge:
     origin: str = "registered"  # "registered" or "given" (an edge handed in by the caller)
     # a distinct T_target_source (4, 4) the registration found to fit alike, or None (sequence.py may pick it)
     alternative: np.ndarray | None = None
+    weight: float = 1.0  # information multiplier in the optimisation (sequence.py: consecutive edges)
 
     @property
     def key(self) -> tuple[int, int]:
@@ -93,6 +94,12 @@ class GraphSettings:
     # ``align(sequence=True)`` (sequence.py): the largest turn between consecutive scans, and the largest an edge
     # may differ from the chain of consecutive edges; halfway to a half turn
     sequence_turn_deg: float = 90.0
+    # ``align(sequence=True)``: an edge of at most ``neighbours`` steps may be this many voxels (times sqrt(steps))
+    # from the chain's translation; consecutive edges are the most accurate of a sequence
+    sequence_shift_voxels: float = 5.0
+    # ``align(sequence=True)``: information of a kept consecutive edge in the optimisation, as a multiple of an
+    # edge of its confidence (sigmas / sqrt of it)
+    sequence_weight: float = 16.0
 
     def __post_init__(self) -> None:
         if not 0 < self.sequence_turn_deg < 180:
@@ -299,7 +306,7 @@ def spanning_poses(n: int, edges: Sequence[Edge], reference: int) -> dict[int, n
 
 
 def _sigmas(e: Edge, settings: GraphSettings) -> tuple[float, float]:
-    c = max(float(e.confidence), 1e-3)
+    c = max(float(e.confidence), 1e-3) * max(float(e.weight), 1e-3)
     return math.radians(settings.sigma_rotation_deg) / math.sqrt(c), settings.sigma_translation / math.sqrt(c)
 
 

@@ -192,7 +192,8 @@ def align(
             return solve_graph(n, edges, ref_index, gsettings, ties)
         from .sequence import solve_sequence
 
-        solved, counts = solve_sequence(n, edges, ref_index, gsettings, ties)
+        solved, counts = solve_sequence(n, edges, ref_index, gsettings, ties, short_span=neighbours,
+                                        shift_per_step=gsettings.sequence_shift_voxels * settings["voxel_size"])
         sequence_counts.update(counts.to_dict())
         return solved
     with bar:

@@ -15,10 +15,14 @@ turned little from the one before it. Before the pose graph (``graph.solve_graph
 3. Every other edge whose two scans lie in one segment is compared with the chain between them: of its poses
    the one within ``turn_deg`` of the chain's rotation is kept (its own first), else the edge is not used.
    Drift along a chain is degrees, a wrong half turn about 180, so loop closures far along the sequence are
-   judged too. An edge between two adjacent segments is judged by the step it implies across the gap (so a
-   scan whose every edge is half-turned, with no alternative, is left unaligned, not placed turned round).
+   judged too. An edge of at most ``neighbours`` steps must also be within ``sequence_shift_voxels`` (5) voxels
+   times sqrt(steps) of the chain's translation: over a few steps the chain of consecutive edges is the more
+   accurate (on a simulated street, consecutive edges were off by millimetres, some two-step edges by 0.4-1.7 m
+   in height, which the set-wide tolerance, 3 % of a 120 m scan's diagonal, lets through). An edge between
+   two adjacent segments is judged by the step it implies across the gap (so a scan whose every edge is
+   half-turned, with no alternative, is left unaligned, not placed turned round).
 
-Edges across more than one gap, and every translation, are left to the graph's checks. Each decision is the
+Edges across more than one gap, and the translation of longer edges, are left to the graph's checks. Each decision is the
 edge's ``reason``.
 """
 from __future__ import annotations
@@ -41,6 +45,7 @@ class SequenceCounts:
     alternatives_picked: int = 0
     rejected: int = 0
     judged_by_chain: int = 0
+    consecutive: tuple[int, ...] = ()  # indices of the kept consecutive edges
 
     def to_dict(self) -> dict[str, int]:
         return {"alternatives_picked": self.alternatives_picked, "rejected": self.rejected,
@@ -48,22 +53,27 @@ class SequenceCounts:
 
 
 def _usable(e: Edge, min_confidence: float) -> bool:
+    """An edge the graph would use (``graph.select_edges``: a pose, confidence at least ``min_confidence``)."""
     T = np.asarray(e.T_target_source, dtype=np.float64)
-    return e.success and e.confidence >= min_confidence and T.shape == (4, 4) and bool(np.isfinite(T).all())
+    return e.confidence >= min_confidence and T.shape == (4, 4) and bool(np.isfinite(T).all())
 
 
-def _pick(e: Edge, turn_of: Callable[[np.ndarray], float], turn_deg: float, what: str) -> tuple[Edge, str]:
-    """Of the edge's poses, the one whose turn ``turn_of(T_target_source)`` (degrees) is at most ``turn_deg``, its
-    own first -> (edge, "kept" | "alternative" | "rejected")."""
-    own = turn_of(e.T_target_source)
-    if own <= turn_deg:
+def _pick(e: Edge, misfit: Callable[[np.ndarray], tuple[float, str]], what: str) -> tuple[Edge, str]:
+    """Of the edge's poses, the first that fits: ``misfit(T_target_source)`` -> (share of the bound, at most 1 when
+    it fits; "how far" in words); its own pose first -> (edge, "kept" | "alternative" | "rejected")."""
+    own, own_text = misfit(e.T_target_source)
+    if own <= 1.0:
         return e, "kept"
     if e.alternative is not None:
-        alt = turn_of(e.alternative)
-        if alt <= turn_deg:
-            why = f"sequence: the registration's alternative pose ({alt:.0f} deg {what}; its first pose {own:.0f} deg)"
+        alt, alt_text = misfit(e.alternative)
+        if alt <= 1.0:
+            why = f"sequence: the registration's alternative pose ({alt_text} {what}; its first pose {own_text})"
             return replace(e, T_target_source=e.alternative, alternative=e.T_target_source, reason=why), "alternative"
-    return replace(e, used=False, reason=f"sequence: {own:.0f} deg {what} (> {turn_deg:g} deg)"), "rejected"
+    return replace(e, used=False, reason=f"sequence: {own_text} {what}"), "rejected"
+
+
+def _turn_misfit(turn: float, turn_deg: float) -> tuple[float, str]:
+    return turn / turn_deg, f"{turn:.0f} deg" + (f" (> {turn_deg:g})" if turn > turn_deg else "")
 
 
 class _Chain:
@@ -94,10 +104,10 @@ class _Chain:
         step = invert_transform(self.pose[a_last]) @ T_A_B @ self.pose[b_first]
         return _rotation_deg(step[:3, :3])
 
-    def chain_turn(self, e: Edge, T_target_source: np.ndarray) -> float:
-        """Degrees between the edge's rotation and the chain's between its scans (one segment)."""
-        expected = invert_transform(self.pose[e.target]) @ self.pose[e.source]
-        return _rotation_deg(expected[:3, :3].T @ T_target_source[:3, :3])
+    def chain_difference(self, e: Edge, T_target_source: np.ndarray) -> tuple[float, float]:
+        """(degrees, shift) between the edge's pose and the chain's between its scans (one segment)."""
+        D = invert_transform(invert_transform(self.pose[e.target]) @ self.pose[e.source]) @ T_target_source
+        return _rotation_deg(D[:3, :3]), float(np.linalg.norm(D[:3, 3]))
 
     def merge(self, later: int, T_A_B: np.ndarray) -> None:
         """Join segment ``later`` to the one before it; T_A_B (4, 4) maps it into the earlier one's frame."""
@@ -114,9 +124,12 @@ def _toward(e: Edge, scan: int) -> np.ndarray:
     return e.T_target_source if e.target == scan else invert_transform(e.T_target_source)
 
 
-def sequence_edges(n: int, edges: Sequence[Edge], turn_deg: float, min_confidence: float
-                   ) -> tuple[list[Edge], SequenceCounts]:
-    """Edges judged by the trajectory (module docstring) -> (edges, counts). Only registered edges are touched."""
+def sequence_edges(n: int, edges: Sequence[Edge], turn_deg: float, min_confidence: float,
+                   shift_per_step: float | None = None, short_span: int = 2) -> tuple[list[Edge], SequenceCounts]:
+    """Edges judged by the trajectory (module docstring) -> (edges, counts). Only registered edges are touched.
+
+    shift_per_step: an edge at most ``short_span`` steps long may also be at most ``shift_per_step * sqrt(steps)``
+    from the chain's translation (None: no translation bound)."""
     edges = list(edges)
     verdicts: list[str] = []
     no_turn = np.eye(4)
@@ -124,7 +137,7 @@ def sequence_edges(n: int, edges: Sequence[Edge], turn_deg: float, min_confidenc
     for k, e in enumerate(edges):
         if e.origin != "registered" or abs(e.source - e.target) != 1 or not _usable(e, min_confidence):
             continue
-        edges[k], verdict = _pick(e, lambda T: _rotation_deg(no_turn[:3, :3].T @ T[:3, :3]), turn_deg,
+        edges[k], verdict = _pick(e, lambda T: _turn_misfit(_rotation_deg(no_turn[:3, :3].T @ T[:3, :3]), turn_deg),
                                   "of turn between scans next in the sequence")
         verdicts.append(verdict)
         low = min(e.source, e.target)
@@ -139,16 +152,29 @@ def sequence_edges(n: int, edges: Sequence[Edge], turn_deg: float, min_confidenc
         e = edges[k]
         sa, sb = sorted((chain.segment[e.source], chain.segment[e.target]))
         if sa == sb:
-            edges[k], verdict = _pick(e, lambda T, e=e: chain.chain_turn(e, T), turn_deg,
-                                      f"from the chain of consecutive edges ({abs(e.source - e.target)} steps)")
+            steps = abs(e.source - e.target)
+            shift_tol = shift_per_step * np.sqrt(steps) if shift_per_step and steps <= short_span else None
+            edges[k], verdict = _pick(e, lambda T, e=e, tol=shift_tol: _chain_misfit(chain.chain_difference(e, T),
+                                                                                      turn_deg, tol),
+                                      f"from the chain of consecutive edges ({steps} steps)")
         elif sb == sa + 1:
-            edges[k], verdict = _pick(e, lambda T, e=e: chain.step_turn(e, T), turn_deg,
+            edges[k], verdict = _pick(e, lambda T, e=e: _turn_misfit(chain.step_turn(e, T), turn_deg),
                                       "of turn it implies across a gap of the chain")
         else:
             continue
         judged += 1
         verdicts.append(verdict)
-    return edges, SequenceCounts(verdicts.count("alternative"), verdicts.count("rejected"), judged)
+    return edges, SequenceCounts(verdicts.count("alternative"), verdicts.count("rejected"), judged,
+                                 tuple(sorted(consecutive.values())))
+
+
+def _chain_misfit(difference: tuple[float, float], turn_deg: float, shift_tol: float | None) -> tuple[float, str]:
+    turn, shift = difference
+    ratio, text = _turn_misfit(turn, turn_deg)
+    if shift_tol is None:
+        return ratio, text
+    over = f" (> {shift_tol:.3g})" if shift > shift_tol else ""
+    return max(ratio, shift / shift_tol), f"{text} / {shift:.3g}{over}"
 
 
 def _bridge(chain: _Chain, edges: list[Edge], candidates: list[int], turn_deg: float) -> None:
@@ -175,12 +201,14 @@ def _bridge(chain: _Chain, edges: list[Edge], candidates: list[int], turn_deg: f
         chain.merge(later, chain.pose[a_scan] @ T_a_b @ invert_transform(chain.pose[b_scan]))
 
 
-def solve_sequence(n: int, edges: Sequence[Edge], reference: int, settings: GraphSettings, tie_breaker=None
-                   ) -> tuple[GraphSolution, SequenceCounts]:
+def solve_sequence(n: int, edges: Sequence[Edge], reference: int, settings: GraphSettings, tie_breaker=None, *,
+                   shift_per_step: float | None = None, short_span: int = 2) -> tuple[GraphSolution, SequenceCounts]:
     """``graph.solve_graph`` on the edges the sequence keeps; the ones it drops come back unused, with their reason,
     and a kept alternative pose says so in its edge's reason."""
-    judged, counts = sequence_edges(n, edges, settings.sequence_turn_deg, settings.min_confidence)
+    judged, counts = sequence_edges(n, edges, settings.sequence_turn_deg, settings.min_confidence,
+                                    shift_per_step, short_span)
     swapped = {e.key: e.reason for e in judged if e.used and e.reason.startswith("sequence:")}
+    judged = [replace(e, weight=settings.sequence_weight) if k in counts.consecutive else e for k, e in enumerate(judged)]
     solution = solve_graph(n, [e for e in judged if e.used], reference, settings, tie_breaker)
     solution.edges = [replace(e, reason=f"{e.reason} ({swapped[e.key]})") if e.used and e.key in swapped else e
                       for e in solution.edges] + [e for e in judged if not e.used]
