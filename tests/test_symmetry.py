@@ -127,3 +127,37 @@ def test_benchmark_counts_a_pose_turned_about_the_axis_right_up_to_symmetry_only
     assert rates == {"truth": (1.0, 1.0), "turned": (0.0, 1.0), "tipped": (0.0, 0.0)}
     markdown = (out / "summary.md").read_text()
     assert "| success % | up to symmetry % |" in markdown and "| turned | 1 | 0.0 | 100.0 |" in markdown
+
+
+def test_the_plain_reason_names_the_poses_that_fit_alike_first():
+    """An unsuccessful result with an alternative: the plain reason leads with it, in words and figures."""
+    from types import SimpleNamespace
+
+    from bufferx.result import AlternativePose
+    from bufferx.tools.explain import plain_reason
+
+    alternative = AlternativePose(about_axis(180.0), 0.80, 0.4, 180.0, np.array([0.0, 0.0, 1.0]), 0.02)
+    evidence = SimpleNamespace(overlap=0.81, rival_support=0.3, valid=True, num_correspondences=400,
+                               num_consensus=40, scale_agreement=1.0, num_scales=3, constraint=0.01)
+    result = SimpleNamespace(success=False, confidence=0.4, failure_reason="consensus margin 0.9", evidence=evidence,
+                             scales_used=("global", "middle", "local"), alternatives=(alternative,))
+    text = plain_reason(result)
+    assert text.startswith("2 poses fit alike (overlap 0.81 vs 0.80, 180 deg apart about the axis (0.00, 0.00, 1.00)")
+    assert "symmetric" in text and "also" in text  # the consensus margin's own sentence follows
+    assert "fit alike" not in plain_reason(SimpleNamespace(**{**vars(result), "alternatives": ()}))
+
+
+def test_the_identifiability_oracle_finds_the_candlesticks_turns_and_none_on_an_asymmetric_room():
+    from bufferx.synth.identifiability import identifiability, object_axes
+
+    source, target = candlestick_pair()
+    centre, axes = object_axes(target)
+    verdict = identifiability(source, target, T_GT, centre, axes, 0.004)
+    assert not verdict.identifiable and verdict.candidates == 33
+    assert all(a.rotation_deg > 10.0 and a.distance <= a.truth_distance + 0.005 for a in verdict.alike)
+    # the turns about the axis (11 of them) fit alike; those about the other two axes tip it over
+    assert len(verdict.alike) >= 8 and verdict.to_dict()["alike"][0]["rotation_deg"] == verdict.alike[0].rotation_deg
+    rng = np.random.default_rng(1)
+    room, room_again = box_scene(rng, 3000), box_scene(rng, 3000)
+    centre, axes = object_axes(room_again)
+    assert identifiability(room, room_again, np.eye(4), centre, axes, 0.05).identifiable

@@ -275,7 +275,7 @@ def test_write_pairs_writes_the_shared_csv_format_and_resumes(tmp_path):
         T = np.array([float(x) for x in row["T_target_source"].split(" ")])
         assert T.shape == (16,)
         T = T.reshape(4, 4)
-        pair = P.make_pair(P.case_seed(5, index), kind, resolution=0.2)
+        pair = P.make_pair(P.case_seed(5, index), kind, resolution=0.2, identifiable_only=True)
         np.testing.assert_allclose(T, pair.T_target_source, rtol=0, atol=1e-10)
         source = read_points(tmp_path / row["source"])
         target = read_points(tmp_path / row["target"])
@@ -283,6 +283,7 @@ def test_write_pairs_writes_the_shared_csv_format_and_resumes(tmp_path):
         np.testing.assert_array_equal(target, pair.target)
         assert row["gt_kind"] == "synthetic_exact" and row["domain"] == P.DOMAINS[kind]
         if kind == "object":
+            assert pair.meta["identifiability"]["identifiable"]
             diagonal = np.linalg.norm(pair.target.max(0) - pair.target.min(0))
             assert float(row["success_rte"]) == pytest.approx(0.05 * diagonal, rel=1e-5)
             assert float(row["success_rre_deg"]) == 15.0
@@ -297,3 +298,61 @@ def test_write_pairs_writes_the_shared_csv_format_and_resumes(tmp_path):
     assert kept.stat().st_mtime_ns == stamp
     assert (tmp_path / rows[1]["target"]).exists()
     assert csv_path.read_text() == before
+
+
+# --------------------------------------------------------------------------- low overlap, identifiability, set seeds
+
+
+@pytest.mark.parametrize("seed", [0, 1])  # seed 0: room fragments; 1: turntable views of an object
+def test_low_overlap_pairs_share_10_to_30_percent_and_are_scored_by_their_scene(seed):
+    pair = P.make_pair(seed, "low_overlap", resolution=FAST)
+    low, high = P.LOW_OVERLAP_RANGE
+    assert low <= pair.overlap <= high
+    assert P.overlap_fraction(pair.source, pair.target, pair.T_target_source, pair.meta["overlap_radius"]) \
+        == pair.overlap
+    scene = pair.meta["scene_kind"]
+    assert pair.domain == {"room": "synthetic_low_overlap_rgbd", "object": "synthetic_low_overlap_object"}[scene]
+    rte, rre = P.success_thresholds(pair)
+    if scene == "room":
+        assert (rte, rre) == (0.3, 15.0)
+    else:
+        diagonal = np.linalg.norm(pair.target.max(0) - pair.target.min(0))
+        assert (rte, rre) == (pytest.approx(0.05 * diagonal), 15.0)
+    assert seed != 0 or scene == "room"
+    assert seed != 1 or scene == "object"
+
+
+def test_the_low_overlap_kind_leaves_the_other_kinds_seeds_as_they_were():
+    """A set with the low-overlap kind gives every other kind's k-th case the seed index it had without it."""
+    def by_kind(cases):
+        out = {}
+        for kind, seed_index in cases:
+            out.setdefault(kind, []).append(seed_index)
+        return out
+
+    with_it, without = by_kind(P.set_cases(40)), by_kind(P.set_cases(40, P.PAIR_KINDS))
+    assert [kind for kind, _ in P.set_cases(10)] == list(P.SET_KINDS)
+    for kind, seeds in with_it.items():
+        if kind != "low_overlap":
+            assert seeds == without[kind][: len(seeds)]
+    assert with_it["low_overlap"] == [0, 1, 2, 3]
+    assert [s for _, s in P.set_cases(6, ["object", "object", "low_overlap"])] == [0, 1, 0, 2, 3, 1]
+    with pytest.raises(ConfigError, match="'forest' is unknown"):
+        P.set_cases(3, ["forest"])
+
+
+def test_identifiable_only_redraws_an_unidentifiable_object_pair_from_the_next_scene():
+    """make_pair(3, 'cad') at FAST is identifiable and kept as it is; seed 0's is not: it is redrawn from another
+    scene, and the kept pair's verdict says identifiable."""
+    plain = P.make_pair(3, "cad", resolution=FAST)
+    kept = P.make_pair(3, "cad", resolution=FAST, identifiable_only=True)
+    np.testing.assert_array_equal(plain.source, kept.source)
+    np.testing.assert_array_equal(plain.T_target_source, kept.T_target_source)
+    assert kept.meta["identifiability"]["identifiable"] and kept.meta["rejected"]["identifiability"] == 0
+    unidentifiable = P.make_pair(0, "cad", resolution=FAST)
+    assert not P.pair_identifiability(unidentifiable).identifiable
+    redrawn = P.make_pair(0, "cad", resolution=FAST, identifiable_only=True)
+    assert redrawn.meta["rejected"]["identifiability"] >= 1
+    assert redrawn.meta["scene_seed"] != unidentifiable.meta["scene_seed"]
+    assert redrawn.meta["identifiability"]["identifiable"] and P.pair_identifiability(redrawn).identifiable
+    assert P.pair_identifiability(P.make_pair(3, "rgbd", resolution=FAST)) is None  # rooms: no oracle

@@ -127,6 +127,8 @@ PEER_VOXEL_BY_DOMAIN: dict[str, float] = {
     "synthetic_object": 0.003,
     "synthetic_rig_lidar": 0.3,
     "synthetic_handheld_lidar": 0.1,  # rooms and streets: the indoor value
+    "synthetic_low_overlap_rgbd": 0.05,  # 3DLoMatch-like room fragments
+    "synthetic_low_overlap_object": 0.003,
     # "synthetic_cad" is left out on purpose: its objects vary in size and sampling (0.5-5k points), so
     # the peers get the extent rule below, as ModelNet-style pipelines tune a voxel to the normalised object
 }

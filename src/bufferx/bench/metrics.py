@@ -28,6 +28,7 @@ from ..geometry import invert_transform, transform_errors
 __all__ = [
     "FIT_MAX_POINTS",
     "FIT_OVERLAP_SPACINGS",
+    "FIT_SHARE",
     "FIT_TOLERANCE_SPACINGS",
     "FitComparison",
     "RMSE_RECALL_THRESHOLD",
@@ -42,6 +43,7 @@ RMSE_RECALL_THRESHOLD = 0.2  # metres; compared as p <= 0.2 ** 2
 FIT_MAX_POINTS = 3000  # evenly strided source points (and target points for the spacing) the fit is measured on
 FIT_OVERLAP_SPACINGS = 3.0  # a source point lands on the target within this many target point spacings
 FIT_TOLERANCE_SPACINGS = 0.5  # the estimate's fit distance may exceed the truth's by this many spacings
+FIT_SHARE = 0.9  # the fit distance is read at this share of the points the truth lands on the target
 
 
 @dataclass(frozen=True)
@@ -49,7 +51,7 @@ class FitComparison:
     """How closely an estimate and the ground truth put the source on the target (``fits_alike``).
 
     spacing: the target's median nearest-neighbour spacing s (cloud units); truth_overlap: share f of the source
-    points within ``FIT_OVERLAP_SPACINGS`` s of the target under the truth; quantile: q = min(1/2, 0.9 f), the
+    points within ``FIT_OVERLAP_SPACINGS`` s of the target under the truth; quantile: q = ``FIT_SHARE`` f, the
     rank the fit distances are read at; estimate_distance / truth_distance: the q-quantile of the source points'
     distances to the target under each pose; alike: estimate_distance <= truth_distance + ``FIT_TOLERANCE_SPACINGS`` s.
     """
@@ -70,9 +72,10 @@ def fits_alike(source: np.ndarray, target: np.ndarray, T_est: np.ndarray, T_gt: 
     """Does the estimate (4, 4) fit the source (N, 3) to the target (M, 3) at least as well as the truth (4, 4)?
 
     On up to ``FIT_MAX_POINTS`` evenly strided source points: the q-quantile of their distances to the nearest
-    target point under each pose, q = min(1/2, 0.9 f) with f the share the truth puts within 3 target spacings
-    (the median when the truth lands most of the source; for a partial overlap, a rank inside the share the truth
-    lands, so points that overlap nothing under the truth do not decide). None when the truth lands no point.
+    target point under each pose, q = 0.9 f with f the share the truth puts within 3 target spacings: the
+    estimate must land as many points as the truth does (all but a tenth, for noise), as closely, so points that
+    overlap nothing under the truth do not decide and a pose that lays half the source on a smooth stretch of the
+    target does not pass (a median would let it). None when the truth lands no point.
     """
     source = _strided(np.asarray(source, dtype=np.float64)[:, :3], FIT_MAX_POINTS)
     target = np.asarray(target, dtype=np.float64)[:, :3]
@@ -89,7 +92,7 @@ def fits_alike(source: np.ndarray, target: np.ndarray, T_est: np.ndarray, T_gt: 
     overlap = float(np.mean(truth <= FIT_OVERLAP_SPACINGS * spacing))
     if overlap == 0.0:
         return None
-    quantile = min(0.5, 0.9 * overlap)
+    quantile = FIT_SHARE * overlap
     truth_distance, estimate_distance = (float(np.quantile(d, quantile)) for d in (truth, estimate))
     return FitComparison(spacing, overlap, quantile, estimate_distance, truth_distance,
                          estimate_distance <= truth_distance + FIT_TOLERANCE_SPACINGS * spacing)

@@ -11,10 +11,12 @@ from __future__ import annotations
 from .pairs import (
     DOMAINS,
     PAIR_KINDS,
+    SET_KINDS,
     SyntheticPair,
     make_pair,
     overlap_fraction,
     overlap_radius,
+    pair_identifiability,
     pair_scene,
     success_thresholds,
     write_pairs,
@@ -39,7 +41,8 @@ from .sensors import (
 )
 
 __all__ = [
-    "DOMAINS", "PAIR_KINDS", "SyntheticPair", "make_pair", "overlap_fraction", "overlap_radius", "pair_scene",
+    "DOMAINS", "PAIR_KINDS", "SET_KINDS", "SyntheticPair", "make_pair", "overlap_fraction", "overlap_radius",
+    "pair_identifiability", "pair_scene",
     "success_thresholds", "write_pairs", "SCENE_KINDS", "Scene", "make_scene", "object_scene", "room_scene",
     "street_scene", "HDL32", "HDL64", "LIVOX_AVIA", "LIVOX_MID40", "OS128", "TILTING_LASER", "VLP16",
     "DepthCamera", "ObjectScanner", "SolidStateLidar", "SpinningLidar", "fused_views", "look_at",

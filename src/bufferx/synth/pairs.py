@@ -36,9 +36,13 @@ from ..config import BootstrapConfig
 from ..errors import ConfigError
 from ..geometry import invert_transform, make_transform, random_rotation, rotation_z, transform_points
 from . import sensors as S
+from .identifiability import Identifiability, identifiability, object_axes
 from .scenes import Scene, make_scene, rotation_x, rotation_y
 
 PAIR_KINDS = ("rgbd", "indoor_lidar", "outdoor_lidar", "solid_state", "object", "hetero", "rig", "handheld", "cad")
+# the kinds of ``bufferx synth`` sets: PAIR_KINDS (training and calibration draw from those alone) and the
+# low-overlap kind (3DLoMatch-like, 10-30 % overlap)
+SET_KINDS = PAIR_KINDS + ("low_overlap",)
 DOMAINS = {
     "rgbd": "synthetic_rgbd",
     "indoor_lidar": "synthetic_indoor_lidar",
@@ -49,8 +53,9 @@ DOMAINS = {
     "rig": "synthetic_rig_lidar",
     "handheld": "synthetic_handheld_lidar",
     "cad": "synthetic_cad",
+    "low_overlap": "synthetic_low_overlap",  # + "_rgbd" or "_object" by its scene (pair_domain)
 }
-_KIND_CODES = {kind: code for code, kind in enumerate(PAIR_KINDS)}
+_KIND_CODES = {kind: code for code, kind in enumerate(SET_KINDS)}
 MIN_POINTS = 2000
 MIN_POINTS_OF_KIND = {"cad": 400}  # ModelNet-style CAD samples are small by design (0.5-5k points)
 # a rig's top LiDAR returns next to nothing of its own car (drivers drop near returns): the shared Croon top scan
@@ -59,8 +64,13 @@ MIN_POINTS_OF_KIND = {"cad": 400}  # ModelNet-style CAD samples are small by des
 RIG_TOP_MIN_RANGE = 2.5
 MIN_OVERLAP = 0.10
 MAX_OVERLAP = 0.95  # nearly identical views teach nothing; redraw them too
+LOW_OVERLAP_RANGE = (0.10, 0.30)  # the overlap of a "low_overlap" pair (3DLoMatch: 10-30 %)
+OVERLAP_RANGE_OF_KIND = {"low_overlap": LOW_OVERLAP_RANGE}
 MAX_POINTS = 60_000
 MAX_ATTEMPTS = 60
+# a low-overlap pair is rejected far more often (its overlap window is narrow; object views that share little
+# surface are often unidentifiable, and those skip the rest of their scene's attempts)
+MAX_ATTEMPTS_OF_KIND = {"low_overlap": 400}
 ATTEMPTS_PER_SCENE = 4
 CSV_COLUMNS = ("case_id", "domain", "source", "target", "T_target_source", "gt_kind", "success_rte",
                "success_rre_deg", "note")
@@ -199,6 +209,14 @@ def _scan(sensor, scene, T_world_sensor: np.ndarray, rng: np.random.Generator,
 
 def _rgbd(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
     """Two fused depth-camera fragments in a room, 0-2 m apart, any change of heading."""
+    return _fragments(info, scene, rng, settings, (0.0, 2.0), lambda: (
+        rng.uniform(-np.pi, np.pi) if rng.random() < 0.5 else rng.normal(0, np.radians(35))))
+
+
+def _fragments(info: Scene, scene, rng: np.random.Generator, settings: _Settings, step_range: tuple[float, float],
+               turn: Callable[[], float]):
+    """Two fused depth-camera fragments (five views each) in a room, their starts ``step_range`` metres apart
+    (uniform), the second's heading turned by ``turn()`` radians from the first's."""
     camera = S.DepthCamera(noise=settings.noise, noise_k=rng.uniform(0.0015, 0.003), **_pixels(320, 240, settings))
     top = min(1.8, info.ceiling - 0.4)
 
@@ -209,9 +227,9 @@ def _rgbd(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
     start_src = _stand_point(info, rng, rng.uniform(1.0, top))
     yaw_src = rng.uniform(0, 2 * np.pi)
     step = rng.normal(size=2)
-    step *= rng.uniform(0.0, 2.0) / np.linalg.norm(step)
+    step *= rng.uniform(*step_range) / np.linalg.norm(step)
     start_tgt = _clip_stand(info, start_src[:2] + step, rng.uniform(1.0, top))
-    yaw_tgt = yaw_src + (rng.uniform(-np.pi, np.pi) if rng.random() < 0.5 else rng.normal(0, np.radians(35)))
+    yaw_tgt = yaw_src + turn()
     views = []
     for start, yaw in ((start_src, yaw_src), (start_tgt, yaw_tgt)):
         trajectory = S.short_trajectory(camera_pose(start, yaw), rng, num_views=5,
@@ -325,13 +343,28 @@ def object_scanner(info: Scene, rng: np.random.Generator, settings: _Settings) -
 
 def _object(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
     """Turntable laser scans of one object from two table angles 30-120 deg apart."""
+    return _turntable(info, scene, rng, settings, (30.0, 120.0))
+
+
+def _turntable(info: Scene, scene, rng: np.random.Generator, settings: _Settings, turn_range: tuple[float, float]):
+    """Turntable laser scans of one object from two table angles ``turn_range`` degrees apart (either way)."""
     scanner, distance = object_scanner(info, rng, settings)
     start = rng.uniform(0, 360)
-    turn = rng.uniform(30.0, 120.0) * (1 if rng.random() < 0.5 else -1)
+    turn = rng.uniform(*turn_range) * (1 if rng.random() < 0.5 else -1)
     elevation = rng.uniform(-10.0, 40.0)
     poses = S.turntable_poses(distance, elevation, [start, start + turn])
     captures = [_scan(scanner, scene, T, rng) for T in poses]
     return captures[0], captures[1], "object"
+
+
+def _low_overlap(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
+    """3DLoMatch-like: two views sharing little surface (the pair's overlap is kept in LOW_OVERLAP_RANGE): in a
+    room, two fused depth-camera fragments 1-3 m apart turned 50-130 deg either way; of an object, two turntable
+    scans 110-170 deg apart."""
+    if info.kind == "object":
+        return _turntable(info, scene, rng, settings, (110.0, 170.0))
+    return _fragments(info, scene, rng, settings, (1.0, 3.0), lambda: (
+        np.radians(rng.uniform(50.0, 130.0)) * (1 if rng.random() < 0.5 else -1)))
 
 
 def _hetero(info: Scene, scene, rng: np.random.Generator, settings: _Settings):
@@ -467,8 +500,9 @@ _KIND_BUILDERS: dict[str, tuple[Callable, Callable[[np.random.Generator], str]]]
     "rig": (_rig, lambda rng: "street"),
     "handheld": (_handheld, lambda rng: "street" if rng.random() < 0.5 else "room"),
     "cad": (_cad, lambda rng: "object"),
+    "low_overlap": (_low_overlap, lambda rng: "room" if rng.random() < 0.5 else "object"),
 }
-_FULL_ROTATION_KINDS = ("rgbd", "object", "cad")  # mode A data: any orientation; LiDAR kinds keep gravity
+_FULL_ROTATION_KINDS = ("rgbd", "object", "cad", "low_overlap")  # mode A data: any orientation; LiDAR kinds keep gravity
 
 
 # --------------------------------------------------------------------------- pairs
@@ -510,17 +544,29 @@ def resolve_kind(seed: int, kind: str | None) -> str:
     if kind is None:
         return PAIR_KINDS[int(seed) % len(PAIR_KINDS)]
     if kind not in _KIND_BUILDERS:
-        raise ConfigError(f"synthetic pair kind {kind!r} is unknown; choose one of {', '.join(PAIR_KINDS)}")
+        raise ConfigError(f"synthetic pair kind {kind!r} is unknown; choose one of {', '.join(SET_KINDS)}")
     return kind
 
 
-def make_pair(seed: int, kind: str | None = None, *, noise: bool = True, resolution: float = 1.0,
-              max_points: int = MAX_POINTS) -> SyntheticPair:
-    """One overlapping pair with exact GT, deterministic for (seed, kind, noise, resolution, max_points).
+def pair_domain(kind: str, scene_kind: str) -> str:
+    """The domain of a pair of ``kind`` scanned in a ``scene_kind`` scene: DOMAINS[kind], the low-overlap kind's
+    with its scene ("synthetic_low_overlap_rgbd" in a room, "_object" of an object: the peers' voxel differs)."""
+    if kind != "low_overlap":
+        return DOMAINS[kind]
+    return f"{DOMAINS[kind]}_{'object' if scene_kind == 'object' else 'rgbd'}"
 
-    kind: one of PAIR_KINDS (None: chosen from the seed). noise=False removes range/depth
+
+def make_pair(seed: int, kind: str | None = None, *, noise: bool = True, resolution: float = 1.0,
+              max_points: int = MAX_POINTS, identifiable_only: bool = False) -> SyntheticPair:
+    """One overlapping pair with exact GT, deterministic for (seed, kind, noise, resolution, max_points,
+    identifiable_only).
+
+    kind: one of SET_KINDS (None: chosen from the seed among PAIR_KINDS). noise=False removes range/depth
     noise so points lie on the mesh. resolution scales every sensor's ray count (tests
-    use ~0.2-0.3). Clouds are randomly subsampled to at most ``max_points``.
+    use ~0.2-0.3). Clouds are randomly subsampled to at most ``max_points``. identifiable_only: a pair of an
+    object scene whose true pose the data cannot tell from a symmetric one (``identifiability.identifiability``)
+    is redrawn, from the next scene (the next block of ATTEMPTS_PER_SCENE attempts: the same object would
+    likely be as symmetric from another view); ``meta["identifiability"]`` holds the verdict of the pair kept.
     """
     kind = resolve_kind(seed, kind)
     if not resolution > 0:
@@ -530,8 +576,13 @@ def make_pair(seed: int, kind: str | None = None, *, noise: bool = True, resolut
     settings = _Settings(noise=bool(noise), resolution=float(resolution))
     build, scene_kind_of = _KIND_BUILDERS[kind]
     cached: tuple[list[int], Scene, object] | None = None
-    rejected = {"pose": 0, "points": 0, "overlap": 0}
-    for attempt in range(MAX_ATTEMPTS):
+    rejected = {"pose": 0, "points": 0, "overlap": 0, **({"identifiability": 0} if identifiable_only else {})}
+    low, high = OVERLAP_RANGE_OF_KIND.get(kind, (MIN_OVERLAP, MAX_OVERLAP))
+    next_scene = 0  # attempts below this are skipped (an unidentifiable object's remaining attempts)
+    max_attempts = MAX_ATTEMPTS_OF_KIND.get(kind, MAX_ATTEMPTS)
+    for attempt in range(max_attempts):
+        if attempt < next_scene:
+            continue
         seeds = scene_seed(seed, kind, attempt)
         if cached is None or cached[0] != seeds:
             scene_rng = np.random.default_rng(seeds)
@@ -556,8 +607,14 @@ def make_pair(seed: int, kind: str | None = None, *, noise: bool = True, resolut
         T_target_source = invert_transform(target.T_world_cloud) @ T_world_source
         radius = overlap_radius(target_points, rng)
         overlap = overlap_fraction(source_points, target_points, T_target_source, radius)
-        if not MIN_OVERLAP <= overlap <= MAX_OVERLAP:
+        if not low <= overlap <= high:
             rejected["overlap"] += 1
+            continue
+        verdict = _object_identifiability(info, source_points, target_points, T_target_source, target.T_world_cloud,
+                                          radius) if identifiable_only and info.kind == "object" else None
+        if verdict is not None and not verdict.identifiable:
+            rejected["identifiability"] += 1
+            next_scene = (attempt // ATTEMPTS_PER_SCENE + 1) * ATTEMPTS_PER_SCENE
             continue
         meta = {
             "seed": int(seed),
@@ -577,11 +634,36 @@ def make_pair(seed: int, kind: str | None = None, *, noise: bool = True, resolut
             "T_world_source": T_world_source.tolist(),
             "T_world_target": target.T_world_cloud.tolist(),
             **(extra[0] if extra else {}),
+            **({} if verdict is None else {"identifiability": verdict.to_dict()}),
         }
         return SyntheticPair(source_points, np.array(target_points, dtype=np.float64), T_target_source,
-                             DOMAINS[kind], overlap, meta)
-    raise RuntimeError(f"make_pair(seed={seed}, kind={kind!r}): no acceptable pair in {MAX_ATTEMPTS} attempts "
+                             pair_domain(kind, scene_kind), overlap, meta)
+    raise RuntimeError(f"make_pair(seed={seed}, kind={kind!r}): no acceptable pair in {max_attempts} attempts "
                        f"(rejected: {rejected})")
+
+
+# --------------------------------------------------------------------------- identifiability
+
+
+IDENTIFIABILITY_SURFACE_POINTS = 20_000  # mesh surface samples the object's centre and axes are read from
+
+
+def _object_identifiability(info: Scene, source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray,
+                            T_world_target: np.ndarray, radius: float) -> Identifiability:
+    """``identifiability.identifiability`` of an object pair: the object's centre and principal axes from its mesh
+    (an even surface sample, its own fixed stream), in the target frame; the voxel half the overlap radius."""
+    surface = sample_surface(info.mesh, IDENTIFIABILITY_SURFACE_POINTS, np.random.default_rng(0))
+    centre, axes = object_axes(transform_points(invert_transform(T_world_target), surface))
+    return identifiability(source, target, T_target_source, centre, axes, 0.5 * radius)
+
+
+def pair_identifiability(pair: SyntheticPair) -> Identifiability | None:
+    """The identifiability oracle's verdict on a simulated pair of an object scene; None for rooms and streets."""
+    info = pair_scene(pair)
+    if info.kind != "object":
+        return None
+    return _object_identifiability(info, pair.source, pair.target, pair.T_target_source,
+                                   np.asarray(pair.meta["T_world_target"]), float(pair.meta["overlap_radius"]))
 
 
 # --------------------------------------------------------------------------- writing a data set
@@ -589,10 +671,11 @@ def make_pair(seed: int, kind: str | None = None, *, noise: bool = True, resolut
 
 def success_thresholds(pair: SyntheticPair) -> tuple[float, float]:
     """(RTE metres, RRE degrees) by the usual protocol: RGB-D 0.3 / 15, LiDAR 2 / 5,
-    objects 5 % of the target's bounding-box diagonal / 15."""
-    if pair.meta["kind"] == "rgbd":
+    objects 5 % of the target's bounding-box diagonal / 15 (low-overlap pairs: by their scene)."""
+    low_overlap_object = pair.meta["kind"] == "low_overlap" and pair.meta["scene_kind"] == "object"
+    if pair.meta["kind"] in ("rgbd", "low_overlap") and not low_overlap_object:
         return 0.3, 15.0
-    if pair.meta["kind"] in ("object", "cad"):
+    if pair.meta["kind"] in ("object", "cad") or low_overlap_object:
         diagonal = float(np.linalg.norm(pair.target.max(axis=0) - pair.target.min(axis=0)))
         return 0.05 * diagonal, 15.0
     return 2.0, 5.0
@@ -629,29 +712,48 @@ def case_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
 
 
+def set_cases(n: int, kinds: Iterable[str] | None = None) -> list[tuple[str, int]]:
+    """(kind, seed index) of each of the n cases of a set: the kinds take turns in order (default SET_KINDS).
+    The seed index of a kind's k-th case is what it was in the same set without the low-overlap kind
+    (k * (kinds other than it) + its place among them), so adding that kind leaves the other pairs as they were;
+    the low-overlap kind's k-th case has seed index k (its own streams: its kind code differs)."""
+    kinds = [resolve_kind(0, k) for k in (kinds or SET_KINDS)]
+    others = [k for k in kinds if k != "low_overlap"]
+    cases = []
+    for index in range(n):
+        place, turn = index % len(kinds), index // len(kinds)
+        kind = kinds[place]
+        seed_index = turn if kind == "low_overlap" else \
+            turn * len(others) + sum(1 for k in kinds[:place] if k != "low_overlap")
+        cases.append((kind, seed_index))
+    return cases
+
+
 def write_pairs(out_dir: Path, n: int, seed: int = 0, kinds: Iterable[str] | None = None,
                 progress: bool = True, *, resolution: float = 1.0, max_points: int = MAX_POINTS) -> Path:
     """Write n pairs as ``clouds/<case_id>/source.ply|target.ply`` (float64 binary PLY) plus
-    ``pairs.csv`` (the format of the shared evaluation data, gt_kind "synthetic_exact");
-    kinds cycle in order. Resumable: a case folder with its ``case.json`` (written last) is
-    kept as it is. Returns the CSV path."""
+    ``pairs.csv`` (the format of the shared evaluation data, gt_kind "synthetic_exact"; the note states each
+    pair's overlap, ``case.json`` holds it with the pair's meta); kinds take turns in order (``set_cases``).
+    Object pairs whose true pose cannot be told from the data are redrawn (``make_pair(identifiable_only=True)``).
+    Resumable: a case folder with its ``case.json`` (written last) is kept as it is. Returns the CSV path."""
     from ..io import atomic_write, write_points
 
-    kinds = [resolve_kind(0, k) for k in (kinds or PAIR_KINDS)]
     if n < 0:
         raise ConfigError(f"write_pairs n must be >= 0, got {n!r}")
+    cases = set_cases(n, kinds)
     out_dir = Path(out_dir)
     (out_dir / "clouds").mkdir(parents=True, exist_ok=True)
     rows = []
 
     def one_case(index: int) -> dict:
-        kind = kinds[index % len(kinds)]
-        case_id = f"synth_s{seed}_{index:05d}_{kind}"
+        kind, seed_index = cases[index]
+        case_id = f"synth_s{seed}_{seed_index:05d}_{kind}"
         folder = out_dir / "clouds" / case_id
         record = folder / "case.json"
         if record.exists() and (folder / "source.ply").exists() and (folder / "target.ply").exists():
             return json.loads(record.read_text())["row"]
-        pair = make_pair(case_seed(seed, index), kind, resolution=resolution, max_points=max_points)
+        pair = make_pair(case_seed(seed, seed_index), kind, resolution=resolution, max_points=max_points,
+                         identifiable_only=True)
         folder.mkdir(parents=True, exist_ok=True)
         write_points(folder / "source.ply", pair.source, dtype=np.float64)
         write_points(folder / "target.ply", pair.target, dtype=np.float64)

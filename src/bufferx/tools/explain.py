@@ -77,6 +77,11 @@ def _flat(e: Any, result: Any) -> str:
 
 
 def _ambiguous(e: Any, result: Any) -> str:
+    alternatives = getattr(result, "alternatives", ()) or ()
+    if alternatives:  # the verification measured them: say how alike and how far apart
+        return (f"{len(alternatives) + 1} poses fit alike ({alternatives[0].describe(_number(e, 'overlap'))}): the "
+                f"shape looks symmetric or repetitive, so the data cannot tell them apart; crop to a distinctive part "
+                f"or add context (result.alternatives lists the other)")
     support = _number(e, "rival_support")
     share = "" if support is None else f" (it has {_percent(support)} of the answer's support)"
     return (f"a quite different pose fits almost as well{share}: the scene may be symmetric or repetitive "
@@ -106,7 +111,7 @@ def _no_gravity(e: Any, result: Any) -> str:
 _FINDINGS = (
     _Finding(r"no valid solution|no (mutual )?matches|no correspondences", lambda e: getattr(e, "valid", None) is False
              or _number(e, "num_correspondences") == 0, _no_matches),
-    _Finding(r"ambiguous|different pose", lambda e: _higher_than("rival_support", 0.85)(e)
+    _Finding(r"ambiguous|different pose|fit alike", lambda e: _higher_than("rival_support", 0.85)(e)
              or _higher_than("rival_overlap", 0.8)(e), _ambiguous),
     _Finding(r"(low|small) overlap|overlap \d", _lower_than("overlap", 0.15), _overlap),
     _Finding(r"scales? disagree|per-scale|one scale", _lower_than("scale_agreement", 0.34), _scales),
@@ -161,6 +166,9 @@ def plain_reason(result: Any, limit: int = 2) -> str:
     chosen = [finding for _, finding in sorted(named, key=lambda pair: pair[0])]
     if not chosen:  # a reason this module does not know: fall back on the evidence itself
         chosen = [finding for finding in _FINDINGS if finding.weak(evidence)]
+    ambiguous = _FINDINGS[1]
+    if getattr(result, "alternatives", ()) and ambiguous not in chosen:  # poses that fit alike explain the rest
+        chosen.insert(0, ambiguous)
     if _FINDINGS[0] in chosen:  # no pose at all: the rest of the evidence says nothing more
         chosen = [_FINDINGS[0]]
     units = units_problem(result)  # first: it spoils the rest of the evidence

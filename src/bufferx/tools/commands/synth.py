@@ -13,8 +13,9 @@ def synth_command(
     n: int = typer.Option(12, "--n", help="number of pairs"),
     seed: int = typer.Option(0, "--seed", help="random seed; the same seed writes the same pairs"),
     kinds: Optional[str] = typer.Option(None, "--kinds", help="comma-separated pair kinds: rgbd, indoor_lidar, "
-                                                              "outdoor_lidar, solid_state, object, hetero "
-                                                              "(default: all; they take turns)"),
+                                                              "outdoor_lidar, solid_state, object, hetero, rig, "
+                                                              "handheld, cad, low_overlap (default: all; they take "
+                                                              "turns)"),
 ) -> None:
     """Write simulated scan pairs with exact ground truth (T_target_source) as pairs.csv + clouds."""
     from ...synth.pairs import write_pairs
