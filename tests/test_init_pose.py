@@ -87,6 +87,26 @@ def test_the_initial_pose_is_read_in_the_input_frames_and_units(lidar_pair):
     assert rre < 1.0 and rte < 0.01 * _radius(pair.source), (rte, rre)
 
 
+def test_the_local_path_loads_no_network_runtime():
+    """Neither torch nor ONNX Runtime is imported when the local registration is judged a success."""
+    from test_lazy_torch import run_without_torch
+
+    out = run_without_torch("""
+        import sys
+        import numpy as np
+        from bufferx.pipeline import BufferX
+        from bufferx.synth.pairs import make_pair
+
+        pair = make_pair(2, kind="outdoor_lidar")
+        result = BufferX().register(pair.source, pair.target, init=pair.T_target_source)
+        loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "onnxruntime"))
+        assert result.initial_pose.path == "local" and result.success, result.initial_pose
+        assert not loaded, loaded
+        print("ok")
+    """)
+    assert out.strip() == "ok"
+
+
 def test_a_far_off_pose_falls_back_to_the_global_registration_with_a_note(lidar_pair):
     pair = lidar_pair
     T_init = offset_pose(pair.T_target_source, 90.0, 0.5 * _radius(pair.source), seed=1)

@@ -26,11 +26,13 @@ coarse-to-fine robust point-to-plane ICP from T:
 - ``confidence`` of a local result is not a calibrated probability: the smallest margin of the checks to their
   bounds, in [0, 1] (0 when a check fails).
 
-Why NumPy rather than Open3D's ICP: Open3D is an optional extra (the base install must register from an initial
-pose too), and the verification's point-to-plane machinery is already here; measured on the KITTI pair 10 -> 0
-from a pose 4 deg and 1.3 m off, the local path returns the right pose in under a third of the global
-registration's time (``benchmarks/init_pose.py``). No randomness beyond the input stage's and the voxel's
-draws, the pipeline's own (same seed, same voxel as a global registration).
+Why NumPy rather than Open3D's ICP (``refinement.py``): Open3D is an optional extra, and the base install must
+register from an initial pose too; and measured (AMD EPYC, 2 shared cores, medians of 5, same process) on the
+KITTI pair 10 -> 0 from a pose 4 deg and 1.3 m off, Open3D's point-to-plane ICP (Tukey loss) over the same
+cut-off schedule on the whole downsampled clouds took 14.2 s and ended 0.40 m / 1.57 deg off, this module's
+two runs 1.10 s and 0.05 m / 0.03 deg (3DMatch 4 -> 0 from 4 deg and 0.10 m: 2.46 s against 0.49 s, both right).
+No randomness beyond the input stage's and the voxel's draws, the pipeline's own (same seed, same voxel as a
+global registration).
 """
 from __future__ import annotations
 
