@@ -59,8 +59,8 @@ def _score(result, pair) -> dict:
 
 
 def speed(pairs: dict, pipeline: BufferX, repeats: int) -> list[str]:
-    lines = ["| pair | initial offset | global s | init s | init / global | global RTE / RRE | init RTE / RRE | init path |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| pair | initial offset | global s | init s | init / global | global RTE / RRE | init RTE / RRE | "
+             "init path |", "|---|---|---|---|---|---|---|---|"]
     for case, degrees, translation in SPEED_CASES:
         pair = pairs[case]
         source, target = load_cloud(pair.source), load_cloud(pair.target)

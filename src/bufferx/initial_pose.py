@@ -15,14 +15,14 @@ coarse-to-fine robust point-to-plane ICP from T:
 - The fine stages are the local verification of section 12 (``verification.verify_pose``, cut-offs 3, 2, 1.5 v
   on 3,000 source points): the pose comes out verified like a global one.
 - The judgement (``judge_local``) cannot use the calibrated model of section 13, which reads match evidence. It
-  runs the same ICP a second time from T with twice the reach (the levels are shared), a differently scheduled
-  start: from inside the right basin both runs reach the same pose; from too far, ICP lands where its schedule
-  leads it, so the two disagree. Success needs: the two verified poses within ``AGREE_ROTATION_DEG`` and
-  ``AGREE_SHIFT_VOXELS`` v (median displacement of the sample), the second not fitting significantly better
-  (the rival statistic of section 12), the fine stages settled (moved at most ``SETTLED_ROTATION_DEG`` and
-  ``SETTLED_SHIFT_VOXELS`` v), an overlap of at least ``MIN_OVERLAP`` and a ``constraint`` of at least
-  ``MIN_CONSTRAINT`` (section 12: one aligned plane leaves the pose free). Measured on random initial poses
-  over the shared pairs (``benchmarks/init_pose.py``): no wrong pose judged a success.
+  runs the coarse levels a second time from T, one level wider (twice the reach; the levels are shared), a
+  differently scheduled start: from inside the right basin both runs reach the same pose; from too far, ICP
+  lands where its schedule leads it, so the two disagree. Success needs: the two coarse poses within
+  ``AGREE_ROTATION_DEG`` and ``AGREE_SHIFT_VOXELS`` v (median displacement of the fine sample), the fine stages
+  settled (kept the coarse pose's overlap, moved it at most ``SETTLED_ROTATION_DEG`` and ``SETTLED_SHIFT_VOXELS``
+  v), an overlap of at least ``MIN_OVERLAP`` and a ``constraint`` of at least ``MIN_CONSTRAINT`` (section 12:
+  one aligned plane leaves the pose free). Measured on random initial poses over the shared pairs
+  (``benchmarks/init_pose.py``): no wrong pose judged a success.
 - ``confidence`` of a local result is not a calibrated probability: the smallest margin of the checks to their
   bounds, in [0, 1] (0 when a check fails).
 
@@ -61,8 +61,7 @@ __all__ = ["LocalFit", "checked_initial_pose", "judge_local", "local_fit", "regi
 
 REACH_OF_RADIUS = 0.1  # first cut-off: this share of the source's RMS radius (about 6 deg of rotation at it)
 MIN_REACH_VOXELS = 4.0  # ... and at least this many voxels (small objects: 0.1 r can be under 3 v)
-SECOND_REACH_FACTOR = 2.0  # the judging run starts with this many times the reach (= CUTOFF_SHRINK: one more level)
-CUTOFF_SHRINK = 2.0  # each coarse level divides the cut-off by this
+CUTOFF_SHRINK = 2.0  # each coarse level divides the cut-off by this; the judging run starts one level wider
 FINE_CUTOFF_VOXELS = 3.0  # coarse levels run while the cut-off is above this; the verification's stages follow
 LEVEL_VOXEL_OF_CUTOFF = 0.25  # a coarse level's clouds are downsampled at this share of its cut-off (>= v)
 COARSE_SAMPLE_POINTS = 1500  # strided source points per coarse level
@@ -107,8 +106,8 @@ class _Level:
 
 
 class _Levels:
-    """The coarse levels of both runs, shared (the second run's reach is a power of ``CUTOFF_SHRINK`` times the
-    first's). One strided source sample serves every level (the downsampled source is in voxel order, so a stride
+    """The coarse levels of both runs, shared: cut-offs from ``reach`` (the judging run's, one level wider than the
+    first run's), divided by ``CUTOFF_SHRINK`` while above ``FINE_CUTOFF_VOXELS`` v. One strided source sample serves every level (the downsampled source is in voxel order, so a stride
     spreads it); each level's target is downsampled from the next finer level's (cheaper than from the full
     cloud, the same centroids up to the nesting of the cells)."""
 
@@ -149,7 +148,8 @@ def _coarse_icp(levels: list[_Level], T: np.ndarray, voxel: float) -> tuple[np.n
             step = point_to_plane_step(p, q, n, weight)
             T = step @ T
             steps += 1
-            if np.linalg.norm(step[:3, 3]) < settled and rotation_error_deg(step[:3, :3], np.eye(3)) < COARSE_SETTLED_DEG:
+            turned = rotation_error_deg(step[:3, :3], np.eye(3))
+            if np.linalg.norm(step[:3, 3]) < settled and turned < COARSE_SETTLED_DEG:
                 break
     return T, steps
 
@@ -187,7 +187,7 @@ def local_fit(source_down: np.ndarray, target_down: np.ndarray, T_init: np.ndarr
     centred = source_down - source_down.mean(axis=0)
     rms_radius = math.sqrt(float(np.mean(np.einsum("ni,ni->n", centred, centred))))
     reach = max(REACH_OF_RADIUS * rms_radius, MIN_REACH_VOXELS * voxel)
-    levels = _Levels(source_down, target_down, voxel, SECOND_REACH_FACTOR * reach)
+    levels = _Levels(source_down, target_down, voxel, CUTOFF_SHRINK * reach)
     surface = TargetSurface(target_down, cfg.verify.normal_neighbours)
     sample = strided_sample(source_down, cfg.verify.max_points)
     T_coarse, steps = _coarse_icp(levels.schedule(skip=1), T_init, voxel)
@@ -205,13 +205,14 @@ def judge_local(fit: LocalFit) -> tuple[bool, float, str | None]:
     v = fit.verification
     checks = [  # (margin: 1 far inside the bound, <= 0 outside; the reason when outside)
         (1.0 - fit.agreement_rotation_deg / AGREE_ROTATION_DEG,
-         f"a second run with twice the reach ended {fit.agreement_rotation_deg:.2f} deg from the pose (bound "
+         f"a second run one level wider ended {fit.agreement_rotation_deg:.2f} deg from the pose (bound "
          f"{AGREE_ROTATION_DEG:g}): the initial pose is not in one basin"),
         (1.0 - fit.agreement_shift_voxels / AGREE_SHIFT_VOXELS,
-         f"a second run with twice the reach ended {fit.agreement_shift_voxels:.1f} voxels from the pose (bound "
+         f"a second run one level wider ended {fit.agreement_shift_voxels:.1f} voxels from the pose (bound "
          f"{AGREE_SHIFT_VOXELS:g}): the initial pose is not in one basin"),
         (1.0 - v.rotation_deg / SETTLED_ROTATION_DEG,
-         f"the fine stages still turned the pose {v.rotation_deg:.2f} deg (bound {SETTLED_ROTATION_DEG:g}): not settled"),
+         f"the fine stages still turned the pose {v.rotation_deg:.2f} deg (bound {SETTLED_ROTATION_DEG:g}): "
+         "not settled"),
         (1.0 - v.shift_voxels / SETTLED_SHIFT_VOXELS,
          f"the fine stages still moved the pose {v.shift_voxels:.1f} voxels (bound {SETTLED_SHIFT_VOXELS:g}): "
          "not settled"),
@@ -279,7 +280,8 @@ def register_from_init(source: Any, target: Any, init: Any, cfg: BufferXConfig, 
                 f"globally instead: the initial pose is {rotation:.1f} deg and {translation:.3g} (input units) from "
                 f"the pose found")
         timings = {**result.timings, "local": local_seconds, "total": run.elapsed()}
-        report = dataclasses.replace(report, path="global", global_rotation_deg=rotation, global_translation=translation)
+        report = dataclasses.replace(report, path="global", global_rotation_deg=rotation,
+                                     global_translation=translation)
         return dataclasses.replace(result, notes=result.notes + (note,), timings=timings, initial_pose=report)
     return _local_result(prepared, fit, success, confidence, report, cfg, run, source_down, target_down)
 
