@@ -145,6 +145,18 @@ def test_a_3x4_initial_pose_is_the_4x4_with_its_last_row(lidar_pair):
     np.testing.assert_array_equal(full.T_target_source, short.T_target_source)
 
 
+def test_the_optional_refinement_runs_after_the_local_pose(lidar_pair):
+    pytest.importorskip("open3d")
+    pair = lidar_pair
+    T_init = offset_pose(pair.T_target_source, 3.0, 0.02 * _radius(pair.source))
+    config = BufferXConfig().replace(refine={"method": "icp"})
+    result = BufferX(config).register(pair.source, pair.target, init=T_init)
+    assert result.initial_pose.path == "local" and result.refinement is not None
+    np.testing.assert_allclose(result.refinement.T_target_source_global, result.initial_pose.local_T_target_source)
+    assert "refine" in result.timings
+    assert transform_errors(result.T_target_source, pair.T_target_source)[1] < 1.0
+
+
 def _kitti() -> tuple[str, str, np.ndarray]:
     import csv
 

@@ -51,7 +51,7 @@ from .evidence import Evidence
 from .geometry import make_transform, median_displacement, rotation_error_deg, strided_sample, translate_frames
 from .inputs import PreparedPair, prepare_pair
 from .io.transforms import checked_rigid_transform
-from .result import InitialPoseReport, RegistrationResult, VerificationReport
+from .result import InitialPoseReport, Refinement, RegistrationResult, VerificationReport
 from .run_log import Progress, RunLog
 from .sampling import voxel_downsample
 from .verification import TargetSurface, Verification, verify_pose
@@ -283,7 +283,18 @@ def register_from_init(source: Any, target: Any, init: Any, cfg: BufferXConfig, 
         report = dataclasses.replace(report, path="global", global_rotation_deg=rotation,
                                      global_translation=translation)
         return dataclasses.replace(result, notes=result.notes + (note,), timings=timings, initial_pose=report)
-    return _local_result(prepared, fit, success, confidence, report, cfg, run, source_down, target_down)
+    refinement, T_found = None, report.local_T_target_source
+    if cfg.refine.method != "none":  # the optional dense refinement (section 14), after the pose as on the global path
+        from .refinement import refine_icp
+
+        with run.stage("refine"):
+            out = refine_icp(source_down, target_down, fit.T_target_source, voxel, cfg.refine)
+        refinement = Refinement.of(out, method=cfg.refine.method, variant=cfg.refine.icp_variant,
+                                   T_target_source_global=T_found)  # the pose before
+        T_found, prepared = prepared.to_input_frame(out.T_target_source), dataclasses.replace(
+            prepared, warnings=prepared.warnings + out.warnings)
+    result = _local_result(prepared, fit, success, confidence, report, cfg, run, source_down, target_down)
+    return dataclasses.replace(result, T_target_source=T_found, refinement=refinement)
 
 
 def _local_result(prepared: PreparedPair, fit: LocalFit, success: bool, confidence: float, report: InitialPoseReport,
