@@ -1,4 +1,4 @@
-"""``scale="estimate"`` on pairs at different scales (docs/ALGORITHM.md section 18).
+"""``scale="estimate"`` on pairs at different scales (docs/ALGORITHM.md section 19).
 
     python benchmarks/scale_pairs.py --pairs ../shared/data/pairs.csv --out runs/scale/bench.json \
         [--parts shared,equal,synth] [--seed 0] [--synth-n 6] [--synth-dir runs/scale/synth]

@@ -1,5 +1,5 @@
 """``scale="estimate"``: the per-cloud bootstrap, the similarity solver, the pipeline and the CLI
-(docs/ALGORITHM.md section 18); ``scale="fixed"`` (the default) unchanged."""
+(docs/ALGORITHM.md section 19); ``scale="fixed"`` (the default) unchanged."""
 from __future__ import annotations
 
 import json
@@ -239,3 +239,9 @@ def test_alignment_of_many_scans_refuses_the_scale_estimate():
 
     with pytest.raises(ConfigError, match="align needs config.scale = 'fixed'"):
         load_pipeline(BufferXConfig().replace(scale="estimate"), 1)
+
+
+def test_a_rough_rigid_pose_and_the_scale_estimate_do_not_mix():
+    points = box_scene(np.random.default_rng(0), 500)
+    with pytest.raises(ConfigError, match="init= .* needs config.scale = 'fixed'"):
+        bufferx.register(points, points, scale="estimate", init=np.eye(4))

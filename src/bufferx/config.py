@@ -288,7 +288,7 @@ class SolverConfig:
     refit_iterations: int = 20
     # [ours] scale "estimate": features run again on the source rescaled by the consensus's residual scale while it is
     # off by more than this share, at most scale_passes runs; when none is judged a success, they start again from the
-    # prior times each scale_search factor in turn; > 0, >= 1, each > 0 (docs/ALGORITHM.md section 18)
+    # prior times each scale_search factor in turn; > 0, >= 1, each > 0 (docs/ALGORITHM.md section 19)
     scale_rerun_above: float = 0.02
     scale_passes: int = 3
     scale_search: tuple[float, ...] = (1.25, 0.8, 1.5625, 0.64)
@@ -426,7 +426,7 @@ class BufferXConfig:
     # the scales run, in this order: a non-empty subset of SCALE_NAMES (the reference code's order); the early
     # exit moves its first scale to the front (docs/ALGORITHM.md section 6.2)
     scales: tuple[str, ...] = SCALE_NAMES
-    # "fixed" (reference): a rigid pose; [ours] "estimate": a similarity [s R | t] (docs/ALGORITHM.md section 18)
+    # "fixed" (reference): a rigid pose; [ours] "estimate": a similarity [s R | t] (docs/ALGORITHM.md section 19)
     scale: Literal["fixed", "estimate"] = "fixed"
 
     def __post_init__(self) -> None:

@@ -1,4 +1,4 @@
-"""The similarity steps of ``scale="estimate"`` (docs/ALGORITHM.md section 18): a least-squares similarity
+"""The similarity steps of ``scale="estimate"`` (docs/ALGORITHM.md section 19): a least-squares similarity
 (Umeyama), its robust consensus on matches, and the frames of a source rescaled by s.
 
 Frames: ``T_target_source = [s R | t]`` maps source points into the target frame, q = s R p + t. The
@@ -192,7 +192,7 @@ def similarity_parts(T_target_source: np.ndarray) -> tuple[float, np.ndarray, np
 
 def register_similarity(prepared: PreparedPair, solve_rigid: Callable[[PreparedPair], RegistrationResult],
                         cfg: BufferXConfig, rng: np.random.Generator, run: RunLog) -> RegistrationResult:
-    """``scale="estimate"`` (docs/ALGORITHM.md section 18): the rigid steps on the source rescaled into the target's
+    """``scale="estimate"`` (docs/ALGORITHM.md section 19): the rigid steps on the source rescaled into the target's
     units, the residual scale from each pass's consensus, a search over starting scales when none succeeds.
 
     prepared: the pair in the working frame; solve_rigid: the rigid steps (bootstrap to judgement) on a pair ->
@@ -253,7 +253,8 @@ def _to_working(prepared: PreparedPair, T_input: np.ndarray) -> np.ndarray:
 def _with_source_rescaled(result: RegistrationResult, S_pass: np.ndarray, T_final: np.ndarray, s: float,
                           estimate: ScaleEstimate, note: str) -> RegistrationResult:
     """A pass's result with T_final (4, 4, input frames) as its pose and the poses it reports (verification,
-    refinement, trace) taken from the rescaled source back to the input source by S_pass (4, 4)."""
+    refinement, trace, alternatives) taken from the rescaled source back to the input source by S_pass (4, 4);
+    the alternatives' rotations and shifts from the returned pose are the pass's (a rescaling changes neither)."""
     verification, refinement = result.verification, result.refinement
     if verification is not None:
         verification = dataclasses.replace(verification,
@@ -262,6 +263,8 @@ def _with_source_rescaled(result: RegistrationResult, S_pass: np.ndarray, T_fina
         refinement = dataclasses.replace(refinement, T_target_source_global=refinement.T_target_source_global @ S_pass)
     trace = tuple(step if step.T_target_source is None else
                   dataclasses.replace(step, T_target_source=step.T_target_source @ S_pass) for step in result.trace)
+    alternatives = tuple(dataclasses.replace(alternative, T_target_source=alternative.T_target_source @ S_pass)
+                         for alternative in result.alternatives)
     return dataclasses.replace(result, T_target_source=T_final, scale=s,
                                scale_estimate=estimate, verification=verification, refinement=refinement,
-                               trace=trace, notes=result.notes + (note,))
+                               trace=trace, alternatives=alternatives, notes=result.notes + (note,))

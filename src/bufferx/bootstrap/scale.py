@@ -1,4 +1,4 @@
-"""The per-cloud bootstrap of ``scale="estimate"`` (docs/ALGORITHM.md section 18.1): each cloud's own
+"""The per-cloud bootstrap of ``scale="estimate"`` (docs/ALGORITHM.md section 19.1): each cloud's own
 voxel and patch radii, in its own units, and the prior scale between the two clouds.
 
 Every length here is a function of the cloud's own geometry with no length constant, so scaling a cloud

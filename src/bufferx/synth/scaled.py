@@ -1,5 +1,5 @@
 """Simulated pairs at different scales: a photogrammetry-like source against a metric scan (``bufferx synth
---scaled``; docs/ALGORITHM.md section 18.5).
+--scaled``; docs/ALGORITHM.md section 19.5).
 
 A pair of ``pairs.make_pair`` (kinds ``SCALED_KINDS``, taking turns) gives the scene and the target scan as
 they are. The source becomes what structure-from-motion or a splat reconstruction would give of the part of

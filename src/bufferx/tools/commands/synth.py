@@ -13,8 +13,9 @@ def synth_command(
     n: int = typer.Option(12, "--n", help="number of pairs"),
     seed: int = typer.Option(0, "--seed", help="random seed; the same seed writes the same pairs"),
     kinds: Optional[str] = typer.Option(None, "--kinds", help="comma-separated pair kinds: rgbd, indoor_lidar, "
-                                                              "outdoor_lidar, solid_state, object, hetero "
-                                                              "(default: all; they take turns)"),
+                                                              "outdoor_lidar, solid_state, object, hetero, rig, "
+                                                              "handheld, cad, low_overlap (default: all; they take "
+                                                              "turns)"),
     scaled: bool = typer.Option(False, "--scaled", help="photogrammetry-like sources at a random scale in [1/4, 4] "
                                                         "against object, RGB-D and indoor LiDAR scans; the CSV's "
                                                         "scale column holds the true s (register --scale estimate)"),
