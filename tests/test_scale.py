@@ -231,7 +231,7 @@ def test_the_surface_fit_recovers_a_few_percent_of_scale_and_refuses_a_collapse(
     plane = np.c_[np.random.default_rng(2).uniform(0, 1, (20000, 2)), np.zeros(20000)]
     blob = np.random.default_rng(3).normal(0.5, 0.3, (2000, 3))
     refused = similarity_icp(blob, TargetSurface(plane), np.eye(4), 0.2, (3.0, 2.0, 1.5), 50)
-    assert 1 / 1.15 <= similarity_parts(refused)[0] <= 1.15
+    assert similarity_parts(refused)[0] == 1.0
 
 
 def test_alignment_of_many_scans_refuses_the_scale_estimate():

@@ -29,9 +29,12 @@ SIMILARITY_DRAWS = 1000
 SAMPLE_REACH = 3.0
 # least-squares re-fits on the inliers after the best sample
 REFIT_ROUNDS = 10
-# the surface fit's scale: at most this change per Gauss-Newton step and, from its start, in all
+# the surface fit's scale: at most this change per Gauss-Newton step, and within [1 / MAX_ICP_SCALE,
+# MAX_ICP_SCALE] of the frame its pose is given in (a pass's: the source already at the target's scale)
 MAX_ICP_STEP_GROWTH = 0.02
-MAX_ICP_GROWTH = 1.15
+MAX_ICP_SCALE = 1.5
+# the confidence of a pose whose scale no pass confirmed (no pass ran its features at it) is at most this
+UNSETTLED_CAP = 0.5
 # a sample whose scale is outside [1 / MAX_RESIDUAL, MAX_RESIDUAL] of the rigid pose's is no candidate: the
 # source was already brought to the target's scale, what is left is the prior's error
 MAX_RESIDUAL = 2.0
@@ -138,9 +141,10 @@ def similarity_icp(source: np.ndarray, target: TargetSurface, T_target_source: n
 
     The verification's schedule (docs/ALGORITHM.md section 12) with one more unknown: each Gauss-Newton step
     solves rotation, translation and scale about the paired points' centroid (Cauchy weights of scale d / 2 for
-    the cut-off d). Dense surfaces pin the scale where sparse keypoint matches only bound it. A step changes the
-    scale by at most MAX_ICP_STEP_GROWTH; a fit whose scale ends more than MAX_ICP_GROWTH from its start has
-    shrunk the source onto a patch of the target, and the input pose is returned instead.
+    the cut-off d). Dense surfaces pin the scale where sparse keypoint matches only bound it (a keypoint's
+    consensus threshold of a few voxels lets a 20 % scale error pass on an object). A step changes the scale by
+    at most MAX_ICP_STEP_GROWTH; a fit whose scale ends outside [1 / MAX_ICP_SCALE, MAX_ICP_SCALE] has shrunk
+    (or grown) the source onto a patch of the target, and the input pose is returned instead.
     """
     T = np.asarray(T_target_source, dtype=np.float64).copy()
     for distance_voxels in distances_voxels:
@@ -169,8 +173,7 @@ def similarity_icp(source: np.ndarray, target: TargetSurface, T_target_source: n
             T = step @ T
             if np.linalg.norm(shift) < 1e-3 * voxel and angle < 1e-5 and abs(growth) < 1e-5:
                 break
-    start = similarity_parts(T_target_source)[0]
-    if not 1.0 / MAX_ICP_GROWTH <= similarity_parts(T)[0] / start <= MAX_ICP_GROWTH:
+    if not 1.0 / MAX_ICP_SCALE <= similarity_parts(T)[0] <= MAX_ICP_SCALE:
         return np.asarray(T_target_source, dtype=np.float64).copy()  # shrunk onto a patch: no fit of the surfaces
     return T
 
@@ -239,7 +242,15 @@ def register_similarity(prepared: PreparedPair, solve_rigid: Callable[[PreparedP
                              tuple(r / prepared.scale for r in own[1].radii), tuple(passes), kept)
     note = (f"scale estimated: s = {s:.5g} (prior {prior:.4g} from the clouds' own patch radii; {len(passes)} "
             f"pass(es), pass {kept + 1} kept)")
-    return _with_source_rescaled(result, S_pass, prepared.to_input_frame(poses[kept]), s, estimate, note)
+    result = _with_source_rescaled(result, S_pass, prepared.to_input_frame(poses[kept]), s, estimate, note)
+    tolerance = cfg.solver.scale_rerun_above
+    # settled: a pass whose features ran at the kept scale (its residual within the tolerance) agrees with it
+    if result.success and not any(abs(p.residual - 1.0) <= tolerance and abs(p.applied * p.residual / s - 1.0)
+                                  <= 2 * tolerance for p in passes):
+        finals = ", ".join(f"{p.applied * p.residual:.4g}" for p in passes)
+        result = dataclasses.replace(result, success=False, confidence=min(result.confidence, UNSETTLED_CAP),
+                                     failure_reason=f"the scale did not settle: the passes gave s = {finals}")
+    return result
 
 
 def _to_working(prepared: PreparedPair, T_input: np.ndarray) -> np.ndarray:
