@@ -245,3 +245,11 @@ def test_a_rough_rigid_pose_and_the_scale_estimate_do_not_mix():
     points = box_scene(np.random.default_rng(0), 500)
     with pytest.raises(ConfigError, match="init= .* needs config.scale = 'fixed'"):
         bufferx.register(points, points, scale="estimate", init=np.eye(4))
+
+
+def test_the_cli_choices_are_the_configs_own():
+    from typing import get_args, get_type_hints
+
+    from bufferx.tools.options import ScaleName
+
+    assert set(get_args(ScaleName)) == set(get_args(get_type_hints(BufferXConfig)["scale"]))
