@@ -203,9 +203,10 @@ def register_similarity(prepared: PreparedPair, solve_rigid: Callable[[PreparedP
     source by the prior (``bootstrap.scale``); while a pass's residual is off by more than
     ``solver.scale_rerun_above`` the next pass rescales by the corrected scale, at most ``solver.scale_passes``
     passes; when no pass is judged a success, the passes start again from the prior times each
-    ``solver.scale_search`` factor in turn, until one is. The most confident pass is kept (the later on a
-    tie); its pose, composed with its scale times its residual, maps the input source into the target frame,
-    and so does every pose it reports.
+    ``solver.scale_search`` factor in turn, until one is. The most confident settled pass is kept (settled:
+    a pass ran its features at its final scale; the later on a tie; an unsettled one is no success); its pose,
+    composed with its scale times its residual, maps the input source into the target frame, and so does
+    every pose it reports.
     """
     with run.stage("scale"):  # each cloud's own voxel and radii, in its own units
         own = [cloud_scale(points, cfg.bootstrap, rng, role)
@@ -234,7 +235,8 @@ def register_similarity(prepared: PreparedPair, solve_rigid: Callable[[PreparedP
             if abs(residual - 1.0) <= cfg.solver.scale_rerun_above:
                 break
             scale *= residual
-    kept = max(range(len(passes)), key=lambda k: (passes[k].confidence, k))
+    settled = [_settled(step.applied * step.residual, passes, cfg.solver.scale_rerun_above) for step in passes]
+    kept = max(range(len(passes)), key=lambda k: (settled[k], passes[k].confidence, k))
     result, step = results[kept], passes[kept]
     s = step.applied * step.residual
     S_pass = rescale_about(step.applied, prepared.offset + centre / prepared.scale)  # input source -> rescaled
@@ -243,14 +245,18 @@ def register_similarity(prepared: PreparedPair, solve_rigid: Callable[[PreparedP
     note = (f"scale estimated: s = {s:.5g} (prior {prior:.4g} from the clouds' own patch radii; {len(passes)} "
             f"pass(es), pass {kept + 1} kept)")
     result = _with_source_rescaled(result, S_pass, prepared.to_input_frame(poses[kept]), s, estimate, note)
-    tolerance = cfg.solver.scale_rerun_above
-    # settled: a pass whose features ran at the kept scale (its residual within the tolerance) agrees with it
-    if result.success and not any(abs(p.residual - 1.0) <= tolerance and abs(p.applied * p.residual / s - 1.0)
-                                  <= 2 * tolerance for p in passes):
+    if result.success and not settled[kept]:
         finals = ", ".join(f"{p.applied * p.residual:.4g}" for p in passes)
         result = dataclasses.replace(result, success=False, confidence=min(result.confidence, UNSETTLED_CAP),
                                      failure_reason=f"the scale did not settle: the passes gave s = {finals}")
     return result
+
+
+def _settled(scale: float, passes: list[ScalePass], tolerance: float) -> bool:
+    """Did a pass run its features at ``scale``: its residual within ``tolerance`` and its own final scale within
+    twice that of ``scale``?"""
+    return any(abs(p.residual - 1.0) <= tolerance and abs(p.applied * p.residual / scale - 1.0) <= 2 * tolerance
+               for p in passes)
 
 
 def _to_working(prepared: PreparedPair, T_input: np.ndarray) -> np.ndarray:
