@@ -203,8 +203,11 @@ def align(
             solution = solve(book.edges() + given)
             centres = cand.scan_centres(solution.poses, [np.asarray(c) for c in settings["centres"]])
             radius = loop_radius if loop_radius is not None else 0.5 * settings["median_diagonal"]
-            register(cand.loop_pairs(n, centres, book.done_pairs(), neighbours=neighbours, loop_radius=radius,
-                                     max_loops_per_scan=max_loops_per_scan))
+            loops = cand.loop_pairs(n, centres, book.done_pairs(), neighbours=neighbours, loop_radius=radius,
+                                    max_loops_per_scan=max_loops_per_scan)
+            # in scan order (target, then source), not nearest first: a scan's features are then still in the
+            # cache (an LRU of k + 3 scans) for its next pair
+            register(sorted(loops, key=lambda pair: (pair[1], pair[0])))
         timings["register"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     solution = solve(book.edges() + given)
