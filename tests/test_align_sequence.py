@@ -129,7 +129,8 @@ def test_sequence_errors_are_one_line(tmp_path, capsys):
 # --------------------------------------------------------------------------- a loop
 def test_synth_set_loop_meets_its_start_and_refuses_a_loop_too_short(tmp_path, capsys):
     pytest.importorskip("open3d")
-    assert main(["synth-set", "--out", str(tmp_path / "loop"), "--n", "16", "--kind", "loop", "--seed", "1"]) == 0
+    assert main(["synth-set", "--out", str(tmp_path / "loop"), "--n", "16", "--kind", "loop", "--seed", "1",
+                 "--resolution", "0.3"]) == 0
     truth = list(read_poses_csv(tmp_path / "loop" / "poses.csv").values())
     steps = [np.linalg.norm(truth[k + 1][:3, 3] - truth[k][:3, 3]) for k in range(15)]
     closing = np.linalg.norm(truth[0][:3, 3] - truth[-1][:3, 3])
