@@ -29,6 +29,10 @@ __all__ = ["EDGE_COLUMNS", "read_edges_csv", "write_edges_csv", "write_poses_csv
            "write_tum", "write_map_ply", "read_map_ply", "format_matrix", "HTML_POINTS_PER_SCAN"]
 
 HTML_POINTS_PER_SCAN = 50_000  # align.html: each scan thinned to this many points (the page says so)
+# align.html: at most this many points in all, so a long survey's page (and the memory that builds it) does not
+# grow with the number of scans: each scan gets min(HTML_POINTS_PER_SCAN, HTML_POINTS_TOTAL / scans)
+HTML_POINTS_TOTAL = 3_000_000
+MAP_BATCH_POINTS = 4_000_000  # map.ply: scans merged into the map in batches of about this many points
 
 EDGE_COLUMNS = ("source", "target", "T_target_source", "confidence", "used", "reason",
                 "status", "success", "num_inliers", "seconds", "origin", "error", "T_alternative")
@@ -95,14 +99,46 @@ def write_tum(path: Path, poses: dict[int, np.ndarray], stamps: dict[int, float]
 # --------------------------------------------------------------------------- #
 # the merged map
 # --------------------------------------------------------------------------- #
-def voxel_first(points: np.ndarray, labels: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """One point per occupied voxel (the first one, in order) and its label."""
+def voxel_first(points: np.ndarray, labels: np.ndarray, voxel: float,
+                origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One point per occupied voxel (the first one, in order) and its label; the grid starts at ``origin`` (3,)
+    (None: the points' minimum)."""
     if len(points) == 0:
         return points, labels
-    keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
+    keys = np.floor((points - (points.min(axis=0) if origin is None else origin)) / voxel).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
     first.sort()
     return points[first], labels[first]
+
+
+class VoxelMap:
+    """Many scans' world points merged into one point per voxel (the earliest scan's), on a fixed grid, merged in
+    batches of ``batch_points``: memory is the map's plus one batch, whatever the number of scans."""
+
+    def __init__(self, voxel: float, batch_points: int = MAP_BATCH_POINTS) -> None:
+        self.voxel, self.batch_points = float(voxel), int(batch_points)
+        self.points, self.labels = np.zeros((0, 3)), np.zeros(0, dtype=np.int32)
+        self._batch: list[tuple[np.ndarray, np.ndarray]] = []
+        self._pending = 0
+
+    def add(self, points: np.ndarray, label: int) -> None:
+        """(N, 3) world points of scan ``label``."""
+        self._batch.append((points, np.full(len(points), label, dtype=np.int32)))
+        self._pending += len(points)
+        if self._pending >= self.batch_points:
+            self._merge()
+
+    def _merge(self) -> None:
+        if self._batch:
+            points = np.concatenate([self.points, *(p for p, _ in self._batch)])
+            labels = np.concatenate([self.labels, *(lab for _, lab in self._batch)])
+            self.points, self.labels = voxel_first(points, labels, self.voxel, origin=np.zeros(3))
+            self._batch, self._pending = [], 0
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 3) map points and their scan labels (M,)."""
+        self._merge()
+        return self.points, self.labels
 
 
 def write_map_ply(path: Path, points: np.ndarray, scan_index: np.ndarray) -> None:

@@ -299,8 +299,8 @@ def _refine_edges(solution, store: ScanStore, cfg: BufferXConfig, voxel: float) 
 # --------------------------------------------------------------------------- #
 def _write_outputs(result: AlignmentResult, store: ScanStore, out_dir: Path, rows: dict, map_voxel: float,
                    write_map: bool, write_html: bool, kitti, tum) -> None:
-    from .outputs import HTML_POINTS_PER_SCAN, voxel_first, write_edges_csv, write_kitti, write_map_ply, \
-        write_poses_csv, write_tum
+    from .outputs import HTML_POINTS_PER_SCAN, HTML_POINTS_TOTAL, VoxelMap, voxel_first, write_edges_csv, \
+        write_kitti, write_map_ply, write_poses_csv, write_tum
 
     names = result.names
     write_edges_csv(out_dir / "edges.csv", final_rows(result.edges, names, rows))
@@ -310,23 +310,26 @@ def _write_outputs(result: AlignmentResult, store: ScanStore, out_dir: Path, row
     if tum:
         write_tum(Path(tum), result.poses, {i: r.stamp for i, r in enumerate(store.refs) if r.stamp is not None})
     if write_map or write_html:
-        pts, labels, per_scan = [], [], []
+        # one scan in memory at a time, the map merged in batches, the page's points capped in all: memory that
+        # does not grow with the number of scans (beyond the map itself)
+        html_cap = max(1_000, min(HTML_POINTS_PER_SCAN, HTML_POINTS_TOTAL // max(1, len(result.poses))))
+        rng = np.random.default_rng(0)
+        voxel_map, per_scan = VoxelMap(map_voxel), []
         for i in sorted(result.poses):
             world = transform_points(result.poses[i], store.load(i))
             down, _ = voxel_first(world, np.zeros(len(world), dtype=np.int32), map_voxel)
-            pts.append(down)
-            labels.append(np.full(len(down), i, dtype=np.int32))
-            per_scan.append((names[i], down))
-        points = np.concatenate(pts) if pts else np.zeros((0, 3))
-        label = np.concatenate(labels) if labels else np.zeros(0, dtype=np.int32)
+            if write_map:
+                voxel_map.add(down, i)
+            if write_html:
+                keep = np.sort(rng.choice(len(down), html_cap, replace=False)) if len(down) > html_cap else slice(None)
+                per_scan.append((names[i], down[keep]))
         if write_map:
-            merged, merged_label = voxel_first(points, label, map_voxel)
-            write_map_ply(out_dir / "map.ply", merged, merged_label)
+            write_map_ply(out_dir / "map.ply", *voxel_map.result())
         if write_html:
             from ..viewer import short_labels, write_clouds_viewer
 
             reference = short_labels(names)[result.reference]  # the page labels scans by file name, as this
             title = f"bufferx align: {len(result.poses)} of {len(names)} scans in {reference}'s frame"
-            write_clouds_viewer(out_dir / "align.html", per_scan, title=title, max_points_per_cloud=HTML_POINTS_PER_SCAN,
+            write_clouds_viewer(out_dir / "align.html", per_scan, title=title, max_points_per_cloud=html_cap,
                                 frame=f"the reference scan {names[result.reference]}'s frame")
 
