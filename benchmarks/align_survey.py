@@ -9,7 +9,8 @@ JSON line and writes it to ``.../align_TAG/survey.json``:
 
 * ``wall_s``, ``pairs`` (registered), ``seconds_per_pair`` (wall / pairs run in this process; 0 pairs on a full
   resume), ``timings`` (align's own stages), ``peak_rss_gb`` (``/usr/bin/time -v``'s maximum resident set of
-  the align process, the largest single process; with ``--workers`` also each worker's is its own),
+  the align process), ``tree_peak_rss_gb`` (the largest sum over the align process and all its descendants:
+  worker processes, a local Ray cluster; sampled every 2 s),
   ``children_max_rss_gb`` (``resource.getrusage(RUSAGE_CHILDREN)``: the largest of this driver's children);
 * accuracy: scans within ``--max-rotation-deg`` (5) / ``--max-translation`` (2 m) of the set's exact poses in
   scan 0's frame (a scan align left unaligned counts as outside), and the same for the poses chained along the
@@ -31,6 +32,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -109,9 +111,12 @@ def main() -> None:
     timed = (["/usr/bin/time", "-v"] if Path("/usr/bin/time").exists() else []) + command
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    proc = subprocess.run(timed, capture_output=True, text=True)
+    with open(out / "align_stderr.log", "w") as stderr, open(out / "align_stdout.log", "w") as stdout:
+        child = subprocess.Popen(timed, stdout=stdout, stderr=stderr, text=True)
+        tree_peak = _sample_tree_rss(child)
     wall = time.perf_counter() - start
-    (out / "align_stderr.log").write_text(proc.stderr)
+    proc = SimpleNamespace(returncode=child.returncode, stdout=(out / "align_stdout.log").read_text(),
+                           stderr=(out / "align_stderr.log").read_text())
     if proc.returncode != 0:
         sys.exit(f"align failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -137,6 +142,7 @@ def main() -> None:
         "timings": summary["timings"],
         "peak_rss_gb": round(int(peak.group(1)) / 1e6, 3) if peak else None,
         "children_max_rss_gb": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1e6, 3),
+        "tree_peak_rss_gb": round(tree_peak / 1e9, 3),
         "edges_used": summary["edges"]["used"], "edges_total": summary["edges"]["total"],
         "accuracy": _score(found, truth, args.max_rotation_deg, args.max_translation),
         "chained": _score(chained, truth, args.max_rotation_deg, args.max_translation),
@@ -159,6 +165,31 @@ def _loop_report(rows, index, n, found, chained, truth) -> dict:
     return {"closing_edges": closing, "closing_used": sum(c["used"] for c in closing),
             "last_scan_error_aligned": _errors(found[last], truth[last]) if last in found else None,
             "last_scan_error_chained": _errors(chained[last], truth[last]) if last in chained else None}
+
+
+def _sample_tree_rss(child: subprocess.Popen, every: float = 2.0) -> int:
+    """Wait for ``child``; the largest sum of resident memory (bytes) of it and all its descendants (worker
+    processes, a local Ray cluster's raylet and actors), sampled every ``every`` seconds."""
+    try:
+        import psutil
+    except ImportError:
+        child.wait()
+        return 0
+    peak = 0
+    root = psutil.Process(child.pid)
+    while child.poll() is None:
+        total = 0
+        try:
+            for proc in [root, *root.children(recursive=True)]:
+                try:
+                    total += proc.memory_info().rss
+                except psutil.Error:
+                    pass
+        except psutil.Error:
+            pass
+        peak = max(peak, total)
+        time.sleep(every)
+    return peak
 
 
 def _cpu() -> str:
