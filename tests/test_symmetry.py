@@ -153,9 +153,9 @@ def test_the_identifiability_oracle_finds_the_candlesticks_turns_and_none_on_an_
     source, target = candlestick_pair()
     centre, axes = object_axes(target)
     verdict = identifiability(source, target, T_GT, centre, axes, 0.004)
-    assert not verdict.identifiable and verdict.candidates == 33
+    assert not verdict.identifiable and verdict.candidates == 33 + 59  # principal-axis turns, icosahedral group
     assert all(a.rotation_deg > 10.0 and a.distance <= a.truth_distance + 0.005 for a in verdict.alike)
-    # the turns about the axis (11 of them) fit alike; those about the other two axes tip it over
+    # the turns about the axis (11 of them) fit alike, and group turns that refine onto one
     assert len(verdict.alike) >= 8 and verdict.to_dict()["alike"][0]["rotation_deg"] == verdict.alike[0].rotation_deg
     rng = np.random.default_rng(1)
     room, room_again = box_scene(rng, 3000), box_scene(rng, 3000)

@@ -2,8 +2,10 @@
 
 A pair is *unidentifiable* when a pose distinct from the truth fits the target alike: no method can prefer
 the truth from the two clouds (a solid of revolution turned about its axis, a near-sphere, an ellipsoid
-turned 180 deg). The oracle knows the object (its mesh) and tries its symmetries: turns about each of the
-object's principal axes through its centre (``TURN_STEP_DEG`` apart), applied on top of the true pose in the
+turned 180 deg). The oracle knows the object (its mesh) and tries its likely symmetries: turns about each of
+the object's principal axes through its centre (``TURN_STEP_DEG`` apart) and the 59 turns of the icosahedral
+group about its centre (rotations spread over all of SO(3), within about 45 deg of any rotation: for
+symmetries about other axes, as a 180 deg flip about a diagonal), applied on top of the true pose in the
 target frame, each refined by the pipeline's own local verification (``verification.verify_pose``: a short
 robust point-to-plane ICP) so a near-symmetry settles into its best fit. A refined candidate is *distinct*
 when it is more than the verification's rival bounds from the truth (10 deg, or 10 voxels of median
@@ -85,17 +87,26 @@ def identifiability(source: np.ndarray, target: np.ndarray, T_target_source: np.
     sample = strided_sample(np.asarray(source, dtype=np.float64), cfg.max_points)
     T_true = np.asarray(T_target_source, dtype=np.float64)
     alike: list[AlikeTruth] = []
-    candidates = 0
-    for axis in np.asarray(axes, dtype=np.float64):
-        for degrees in np.arange(TURN_STEP_DEG, 360.0 - 1e-9, TURN_STEP_DEG):
-            candidates += 1
-            T = verify_pose(sample, surface, _turn(centre, axis, float(degrees)) @ T_true, voxel, cfg).T_target_source
-            rotation = rotation_error_deg(T[:3, :3], T_true[:3, :3])
-            shift = median_displacement(sample, T, T_true) / voxel
-            if rotation <= RIVAL_MIN_ROTATION_DEG and shift <= RIVAL_MIN_SHIFT_VOXELS:
-                continue  # the refinement went back to the truth
-            fit = fits_alike(sample, target, T, T_true)
-            if fit is not None and fit.alike:
-                alike.append(AlikeTruth(T, rotation, shift, fit.estimate_distance, fit.truth_distance))
+    turns = [_turn(centre, axis, float(degrees)) for axis in np.asarray(axes, dtype=np.float64)
+             for degrees in np.arange(TURN_STEP_DEG, 360.0 - 1e-9, TURN_STEP_DEG)]
+    turns += [_turn(centre, rotvec / np.linalg.norm(rotvec), math.degrees(np.linalg.norm(rotvec)))
+              for rotvec in _icosahedral_rotvecs()]
+    for turn in turns:
+        T = verify_pose(sample, surface, turn @ T_true, voxel, cfg).T_target_source
+        rotation = rotation_error_deg(T[:3, :3], T_true[:3, :3])
+        shift = median_displacement(sample, T, T_true) / voxel
+        if rotation <= RIVAL_MIN_ROTATION_DEG and shift <= RIVAL_MIN_SHIFT_VOXELS:
+            continue  # the refinement went back to the truth
+        fit = fits_alike(sample, target, T, T_true)
+        if fit is not None and fit.alike:
+            alike.append(AlikeTruth(T, rotation, shift, fit.estimate_distance, fit.truth_distance))
     alike.sort(key=lambda a: a.distance)
-    return Identifiability(not alike, tuple(alike), candidates, float(voxel))
+    return Identifiability(not alike, tuple(alike), len(turns), float(voxel))
+
+
+def _icosahedral_rotvecs() -> np.ndarray:
+    """(59, 3): the rotation vectors of the icosahedral group's 59 turns other than the identity."""
+    from scipy.spatial.transform import Rotation
+
+    rotvecs = Rotation.create_group("I").as_rotvec()
+    return rotvecs[np.linalg.norm(rotvecs, axis=1) > 1e-6]
