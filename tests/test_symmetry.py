@@ -145,6 +145,8 @@ def test_the_plain_reason_names_the_poses_that_fit_alike_first():
     assert text.startswith("2 poses fit alike (overlap 0.81 vs 0.80, 180 deg apart about the axis (0.00, 0.00, 1.00)")
     assert "symmetric" in text and "also" in text  # the consensus margin's own sentence follows
     assert "fit alike" not in plain_reason(SimpleNamespace(**{**vars(result), "alternatives": ()}))
+    named = SimpleNamespace(**{**vars(result), "failure_reason": "the scales disagree; ambiguous: a different pose"})
+    assert plain_reason(named).startswith("2 poses fit alike")  # first even when the reason names it second
 
 
 def test_the_identifiability_oracle_finds_the_candlesticks_turns_and_none_on_an_asymmetric_room():

@@ -166,9 +166,8 @@ def plain_reason(result: Any, limit: int = 2) -> str:
     chosen = [finding for _, finding in sorted(named, key=lambda pair: pair[0])]
     if not chosen:  # a reason this module does not know: fall back on the evidence itself
         chosen = [finding for finding in _FINDINGS if finding.weak(evidence)]
-    ambiguous = _FINDINGS[1]
-    if getattr(result, "alternatives", ()) and ambiguous not in chosen:  # poses that fit alike explain the rest
-        chosen.insert(0, ambiguous)
+    if getattr(result, "alternatives", ()):  # poses the verification found to fit alike explain the rest: first
+        chosen = [_FINDINGS[1]] + [finding for finding in chosen if finding is not _FINDINGS[1]]
     if _FINDINGS[0] in chosen:  # no pose at all: the rest of the evidence says nothing more
         chosen = [_FINDINGS[0]]
     units = units_problem(result)  # first: it spoils the rest of the evidence
