@@ -284,7 +284,11 @@ def _ray_session(address: str):
     started_here = not ray.is_initialized()
     if started_here:
         try:
-            ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False)
+            # a local cluster's workers at the caller's priority: Ray's default niceness 15 lets every other process
+            # on a shared machine starve them (measured: an align worker got under 10 % of a core at load 10)
+            local = {"_system_config": {"worker_niceness": 0}} if address == "local" else {}
+            ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False,
+                     **local)
         except Exception as exc:  # noqa: BLE001 - ConnectionError, RuntimeError, ValueError, ...
             raise ConfigError(f"--ray {address}: cannot start or reach a Ray cluster: {exc}") from None
     try:
