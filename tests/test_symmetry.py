@@ -145,6 +145,8 @@ def test_the_plain_reason_names_the_poses_that_fit_alike_first():
     assert text.startswith("2 poses fit alike (overlap 0.81 vs 0.80, 180 deg apart about the axis (0.00, 0.00, 1.00)")
     assert "symmetric" in text and "also" in text  # the consensus margin's own sentence follows
     assert "fit alike" not in plain_reason(SimpleNamespace(**{**vars(result), "alternatives": ()}))
+    named = SimpleNamespace(**{**vars(result), "failure_reason": "the scales disagree; ambiguous: a different pose"})
+    assert plain_reason(named).startswith("2 poses fit alike")  # first even when the reason names it second
 
 
 def test_the_identifiability_oracle_finds_the_candlesticks_turns_and_none_on_an_asymmetric_room():
@@ -153,9 +155,9 @@ def test_the_identifiability_oracle_finds_the_candlesticks_turns_and_none_on_an_
     source, target = candlestick_pair()
     centre, axes = object_axes(target)
     verdict = identifiability(source, target, T_GT, centre, axes, 0.004)
-    assert not verdict.identifiable and verdict.candidates == 33
+    assert not verdict.identifiable and verdict.candidates == 33 + 59  # principal-axis turns, icosahedral group
     assert all(a.rotation_deg > 10.0 and a.distance <= a.truth_distance + 0.005 for a in verdict.alike)
-    # the turns about the axis (11 of them) fit alike; those about the other two axes tip it over
+    # the turns about the axis (11 of them) fit alike, and group turns that refine onto one
     assert len(verdict.alike) >= 8 and verdict.to_dict()["alike"][0]["rotation_deg"] == verdict.alike[0].rotation_deg
     rng = np.random.default_rng(1)
     room, room_again = box_scene(rng, 3000), box_scene(rng, 3000)
