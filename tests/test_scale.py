@@ -253,3 +253,34 @@ def test_the_cli_choices_are_the_configs_own():
     from bufferx.tools.options import ScaleName
 
     assert set(get_args(ScaleName)) == set(get_args(get_type_hints(BufferXConfig)["scale"]))
+
+
+def test_a_scale_no_pass_confirms_is_no_success():
+    """The passes with a stand-in for the rigid steps whose consensus always reports a residual of 0.8 on a plane
+    (where the surfaces cannot tell the scale): the scale never settles, so the confident pose is no success."""
+    import dataclasses
+
+    from bufferx.inputs import prepare_pair
+    from bufferx.result import RegistrationResult
+    from bufferx.run_log import RunLog
+    from bufferx.similarity import UNSETTLED_CAP, register_similarity
+
+    plane = np.c_[np.random.default_rng(0).uniform(0, 2, (4000, 2)), np.zeros(4000)]
+    cfg = BufferXConfig().replace(scale="estimate", solver={"scale_search": []})
+    prepared = prepare_pair(plane, plane, cfg.input, np.random.default_rng(0), units_from_target=True)
+    seen = []
+
+    def solve_rigid(pair):
+        seen.append(float(np.ptp(pair.source[:, 0])))
+        return RegistrationResult(np.eye(4), True, 100, 0.5, 200, 0.05, {}, "lrf", ("global",), "ransac", {},
+                                  confidence=0.95, scale=0.8)
+
+    result = register_similarity(prepared, solve_rigid, cfg, np.random.default_rng(0), RunLog(None))
+    assert len(seen) == cfg.solver.scale_passes and seen[1] == pytest.approx(0.8 * seen[0], rel=1e-6)
+    assert [round(p.residual, 6) for p in result.scale_estimate.passes] == [0.8] * cfg.solver.scale_passes
+    assert not result.success and result.confidence == UNSETTLED_CAP
+    assert "did not settle" in result.failure_reason
+    # the same stand-in reporting no residual settles at once and keeps its judgement
+    settled = register_similarity(prepared, lambda pair: dataclasses.replace(solve_rigid(pair), scale=1.0), cfg,
+                                  np.random.default_rng(0), RunLog(None))
+    assert settled.success and settled.confidence == 0.95 and len(settled.scale_estimate.passes) == 1
