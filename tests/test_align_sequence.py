@@ -167,3 +167,17 @@ def test_the_loop_edge_is_found_used_and_corrects_the_drift(tmp_path, monkeypatc
     _, rre_chained = transform_errors(chained, truth[-1])
     _, rre_found = transform_errors(found, truth[-1])
     assert rre_chained > 10 and rre_found < 0.3 * rre_chained
+
+
+def test_a_resumed_sequence_registers_no_new_loop_pairs(tmp_path, monkeypatch):
+    """More than 12 scans: neighbours, then loop candidates; a rerun finds every pair done and adds none."""
+    files, _ = _scans(tmp_path, 16)
+    poses = _walk(16, step=1.0)  # scans 1 m apart: more loop candidates than the 2 a scan takes
+    stand = Stand([np.load(f) for f in files], poses)
+    _stand_in(monkeypatch, stand)
+    first = _align(files, tmp_path / "out", "--sequence")
+    assert any(i - j > 2 for i, j in stand.calls)  # loop candidates were registered
+    stand.calls.clear()
+    again = _align(files, tmp_path / "out", "--sequence")
+    assert stand.calls == [] and again["registrations"]["ran"] == 0
+    assert again["registrations"]["pairs"] == first["registrations"]["pairs"]

@@ -8,7 +8,8 @@ Rule (N scans, in the order given):
 * Then loop candidates: the first-pass graph gives every scan a position (the centre of its points
   in the world); each scan is paired with the scans more than k apart in order whose centre lies
   within ``loop_radius`` (default: half the scans' median bounding-box diagonal), nearest first, at
-  most ``max_loops_per_scan`` (2) per scan — at most N more registrations, and none that ever ran.
+  most ``max_loops_per_scan`` (2) per scan, those registered before (a resumed run) included — at most N
+  more registrations, and none that ever ran.
   Scans the first pass left unaligned get a ``loop_stride`` fallback: paired with every
   ``loop_stride``-th aligned scan (at most N / stride each).
 
@@ -47,6 +48,10 @@ def loop_pairs(
     """Loop-closure candidates (module docstring) from first-pass world centres {scan: (3,)}."""
     seen = {tuple(sorted(p)) for p in done}
     count = {i: 0 for i in range(n)}
+    for i, j in seen:  # loop pairs of an earlier run count toward the limit: a resumed run adds none
+        if j - i > neighbours:
+            count[i] += 1
+            count[j] += 1
     out: list[tuple[int, int]] = []
     aligned = sorted(centres)
     if len(aligned) >= 2:
