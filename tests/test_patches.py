@@ -9,6 +9,7 @@ from bufferx.geometry import random_rotation, rotation_taking_to_z, rotation_z
 from bufferx.patches import (
     CELL_RADIUS,
     build_patch_tensor,
+    canonical_yaw,
     cell_centres,
     gather_patches,
     gather_patches_with_counts,
@@ -183,11 +184,15 @@ def test_build_patch_tensor_chains_the_stages():
     lrf = build_patch_tensor(points, keypoints, 0.5, 64, "lrf", origin, np.random.default_rng(0))
     offsets = gather_patches(points, keypoints, 0.5, 64, np.random.default_rng(0))
     A = lrf_rotations(offsets, keypoints - origin)
-    np.testing.assert_allclose(lrf.frames, A)
-    assert torch.equal(lrf.binned, spherical_binning(rotate_patches(offsets, A)))
+    framed = rotate_patches(offsets, A)
+    yaw = canonical_yaw(framed)
+    np.testing.assert_allclose(lrf.frames, yaw @ A)
+    assert torch.equal(lrf.binned, spherical_binning(rotate_patches(framed, yaw)))
     gravity = build_patch_tensor(points, keypoints, 0.5, 64, "gravity", origin, np.random.default_rng(0))
-    np.testing.assert_array_equal(gravity.frames, np.tile(np.eye(3), (5, 1, 1)))
-    assert torch.equal(gravity.binned, spherical_binning(offsets))
+    yaw = canonical_yaw(offsets)
+    np.testing.assert_allclose(gravity.frames, yaw)  # gravity mode: the canonical yaw about the vertical only
+    np.testing.assert_allclose(gravity.frames[:, 2], np.tile([0.0, 0.0, 1.0], (5, 1)), atol=1e-15)
+    assert torch.equal(gravity.binned, spherical_binning(rotate_patches(offsets, yaw)))
     with pytest.raises(PointCloudError, match="mode"):
         build_patch_tensor(points, keypoints, 0.5, 64, "other", origin, np.random.default_rng(0))
 

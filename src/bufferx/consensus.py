@@ -40,7 +40,7 @@ def hypotheses_from_matches(
     """One rigid hypothesis per match: R = A_q^T Rz(theta) A_p, t = q - R p.
 
     p, q (L, 3) matched keypoints (source, target); A_p, A_q (L, 3, 3) the local
-    frame rotations taking each patch's z axis to +Z (identity in gravity mode);
+    frame rotations taking each patch's z axis to +Z, then about +Z by the patch's canonical yaw (patches.framed_patches; gravity mode: that yaw only);
     theta (L,) yaw in radians. Returns R (L, 3, 3), t (L, 3), float64.
     """
     p = np.asarray(p, dtype=np.float64).reshape(-1, 3)

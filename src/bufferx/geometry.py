@@ -99,6 +99,25 @@ def pca(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return values[order], vectors[:, order]
 
 
+def canonical_frame(points: np.ndarray, max_points: int = 100_000) -> tuple[np.ndarray, np.ndarray]:
+    """A frame that moves with the cloud: (centre (3,), axes (3, 3) as columns), docs/ALGORITHM.md section 1.7.
+
+    centre: the centroid of an evenly strided sample of at most ``max_points`` rows (the stride reads the row
+    order only, so a moved copy samples the same rows); axes: that sample's principal axes, largest first, each
+    signed so the sample's third moment along it is >= 0, the last one their cross product (right-handed).
+    For any rigid motion M of the cloud, the frame of M(points) is M applied to this one (exactly, up to
+    rounding, where the eigenvalues and the third moments are distinct from each other and from 0), so a grid
+    laid out in it covers the same points however the cloud was placed.
+    """
+    sample = strided_sample(np.asarray(points, dtype=np.float64), max_points)
+    centre = sample.mean(axis=0)
+    _, axes = pca(sample)
+    skew = np.sum(((sample - centre) @ axes[:, :2]) ** 3, axis=0)
+    axes[:, :2] *= np.where(skew < 0.0, -1.0, 1.0)
+    axes[:, 2] = np.cross(axes[:, 0], axes[:, 1])
+    return centre, axes
+
+
 def strided_sample(points: np.ndarray, max_points: int) -> np.ndarray:
     """At most ``max_points`` evenly strided rows of points (N, 3): deterministic, spread over the cloud's
     storage order (voxel order after downsampling)."""

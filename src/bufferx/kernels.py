@@ -189,20 +189,13 @@ def bin_point_features(
 
 @numba.njit(inline="always")
 def _splitmix64(state: np.uint64) -> tuple[np.uint64, np.uint64]:
-    """One step of splitmix64: (new state, 64 random bits). A counter-based stream per keypoint
-    keeps the parallel gather deterministic whatever the thread count."""
+    """One step of splitmix64: (new state, 64 random bits). Hashing (keypoint seed, point index) keeps the
+    parallel gather deterministic whatever the thread count and the grid."""
     state = state + np.uint64(0x9E3779B97F4A7C15)
     z = state
     z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
     z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
     return state, z ^ (z >> np.uint64(31))
-
-
-@numba.njit(inline="always")
-def _below(state: np.uint64, bound: int) -> tuple[np.uint64, int]:
-    """(new state, uniform integer in [0, bound)); the modulo bias is below 2^-40 for bound < 2^24."""
-    state, bits = _splitmix64(state)
-    return state, int(bits % np.uint64(bound))
 
 
 @numba.njit(inline="always")
@@ -254,17 +247,23 @@ def gather_ball_samples(
     ``cell_starts`` (K + 1,) their ranges in ``order``; key = ((ix - lx) * dy + (iy - ly)) * dz + (iz - lz)
     with (lx, ly, lz) = cell_low and (dx, dy, dz) = cell_dims. For keypoint m, every point with
     0 < |p - k_m| < radius is a member; a uniformly random min(count, P - 1) of them, in random
-    order (reservoir sampling, then a shuffle, from the splitmix64 stream seeds[m]), go to
-    offsets[m, :len] as (p - k_m) / radius. offsets (M, P, 3) must be zero on entry; counts (M,)
+    order, go to offsets[m, :len] as (p - k_m) / radius. offsets (M, P, 3) must be zero on entry; counts (M,)
     receives the member counts.
+
+    The draw gives each point a priority that is a hash of (seeds[m], its index) and keeps the members of
+    lowest priority, in priority order (a bottom-k sample): it depends on which points are members and on
+    their indices, not on the order the grid walk visits them in, so a moved copy of the cloud (whose grid
+    cells are others) gets the same patch (docs/ALGORITHM.md section 1.7).
     """
     m = keypoints.shape[0]
     keep = offsets.shape[1] - 1
     radius_sq = radius * radius
     for row in numba.prange(m):
         kx, ky, kz = keypoints[row, 0], keypoints[row, 1], keypoints[row, 2]
-        state = np.uint64(seeds[row])
-        reservoir = np.empty(max(keep, 1), dtype=np.int64)
+        seed = np.uint64(seeds[row])
+        heap_priority = np.empty(max(keep, 1), dtype=np.uint64)  # a max-heap of the lowest priorities so far
+        heap_index = np.empty(max(keep, 1), dtype=np.int64)
+        size = 0
         seen = 0
         slots = np.empty(27, dtype=np.int64)
         found = _ball_cells(keypoints[row], cell_size, cell_low, cell_dims, cell_keys, slots)
@@ -278,20 +277,37 @@ def gather_ball_samples(
                 d_sq = dx * dx + dy * dy + dz * dz
                 if d_sq >= radius_sq or d_sq == 0.0:
                     continue
-                if seen < keep:
-                    reservoir[seen] = index
-                elif keep > 0:
-                    state, j = _below(state, seen + 1)
-                    if j < keep:
-                        reservoir[j] = index
                 seen += 1
+                if keep == 0:
+                    continue
+                _, priority = _splitmix64(seed ^ (np.uint64(index) * np.uint64(0xD1B54A32D192ED03)))
+                if size < keep:  # push, sift up
+                    j = size
+                    size += 1
+                    while j > 0:
+                        parent = (j - 1) // 2
+                        if heap_priority[parent] >= priority:
+                            break
+                        heap_priority[j], heap_index[j] = heap_priority[parent], heap_index[parent]
+                        j = parent
+                    heap_priority[j], heap_index[j] = priority, index
+                elif priority < heap_priority[0]:  # replace the largest, sift down
+                    j = 0
+                    while True:
+                        child = 2 * j + 1
+                        if child >= size:
+                            break
+                        if child + 1 < size and heap_priority[child + 1] > heap_priority[child]:
+                            child += 1
+                        if heap_priority[child] <= priority:
+                            break
+                        heap_priority[j], heap_index[j] = heap_priority[child], heap_index[child]
+                        j = child
+                    heap_priority[j], heap_index[j] = priority, index
         counts[row] = seen
-        taken = min(seen, keep)
-        for i in range(taken - 1, 0, -1):  # Fisher-Yates: the reservoir's order is not random
-            state, j = _below(state, i + 1)
-            reservoir[i], reservoir[j] = reservoir[j], reservoir[i]
-        for i in range(taken):
-            index = reservoir[i]
+        ranked = np.argsort(heap_priority[:size])
+        for i in range(size):
+            index = heap_index[ranked[i]]
             offsets[row, i, 0] = (points[index, 0] - kx) / radius
             offsets[row, i, 1] = (points[index, 1] - ky) / radius
             offsets[row, i, 2] = (points[index, 2] - kz) / radius

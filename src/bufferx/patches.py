@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from .errors import PointCloudError
-from .geometry import rotation_taking_to_z
+from .geometry import rotation_taking_to_z, rotation_z
 from .kernels import bin_patches, bin_point_features, gather_ball_samples, hash_grid
 
 if TYPE_CHECKING:  # torch is imported only by the functions that return torch tensors
@@ -214,7 +214,7 @@ def _binning_arguments() -> tuple:
 
 class FramedPatches(NamedTuple):
     """offsets (M, P, 3): unit-ball patches in their local frames (the binning's input);
-    frames (M, 3, 3) the rotations A taking each local z to +Z (identity in gravity mode);
+    frames (M, 3, 3) the rotations A taking each local z to +Z, then about +Z by the patch's canonical yaw (patches.framed_patches; gravity mode: that yaw only);
     neighbour_counts (M,) as in Patches."""
 
     offsets: np.ndarray
@@ -231,17 +231,33 @@ def framed_patches(
     sensor_origin: np.ndarray,
     rng: np.random.Generator,
 ) -> FramedPatches:
-    """gather -> frame ('lrf': PCA LRF; 'gravity': identity) -> rotate, for M keypoints."""
+    """gather -> frame ('lrf': PCA LRF; 'gravity': the vertical) -> canonical yaw -> rotate, for M keypoints."""
     patches = gather_patches_with_counts(points, keypoints, radius, points_per_patch, rng)
     if mode == "lrf":
         frames = lrf_rotations(patches.offsets, np.asarray(keypoints) - np.asarray(sensor_origin))
-        offsets = rotate_patches(patches.offsets, frames)
     elif mode == "gravity":
         frames = np.repeat(np.eye(3)[None], len(keypoints), axis=0)
-        offsets = patches.offsets
     else:
         raise PointCloudError(f"framed_patches: mode must be 'lrf' or 'gravity', got {mode!r}")
-    return FramedPatches(offsets, frames, patches.neighbour_counts)
+    framed = rotate_patches(patches.offsets, frames)
+    yaw = canonical_yaw(framed)  # then the whole frame follows from the patch (docs/ALGORITHM.md section 1.7)
+    return FramedPatches(rotate_patches(framed, yaw), yaw @ frames, patches.neighbour_counts)
+
+
+def canonical_yaw(framed: np.ndarray) -> np.ndarray:
+    """The yaw that takes each patch's weighted centre to the +x half-plane: (M, P, 3) patches already in their
+    z-up frames -> (M, 3, 3) rotations about +z (docs/ALGORITHM.md section 1.7).
+
+    Centre: the sum of the points' (x, y) weighted by 1 - |offset| (near points count most; the ball's rim,
+    where sampling changes which points are in, least). The frame then depends on the patch alone, not on the
+    orientation of the input axes, so the descriptors of a moved cloud are the same, not only alike up to the
+    network's yaw bins. A patch whose centre is at the axis (a symmetric patch) gets whatever yaw its points
+    give: still the same for a moved copy, and the descriptor is yaw-invariant by design either way.
+    """
+    framed = np.asarray(framed, dtype=np.float64)
+    weight = np.clip(1.0 - np.linalg.norm(framed, axis=2), 0.0, None)  # (M, P); the zero padding weighs 1 at 0
+    yaw = np.arctan2(np.einsum("mp,mp->m", weight, framed[:, :, 1]), np.einsum("mp,mp->m", weight, framed[:, :, 0]))
+    return rotation_z(-yaw).reshape(-1, 3, 3)
 
 
 class PatchTensor(NamedTuple):

@@ -53,11 +53,14 @@ def _voxel_groups(keys: np.ndarray) -> tuple[int, np.ndarray]:
     return len(unique), inverse.reshape(-1)
 
 
-def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+def voxel_downsample(points: np.ndarray, voxel_size: float,
+                     frame: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Centroid of the points in each occupied voxel of edge ``voxel_size``.
 
     points (N, 3) float -> (K, 3) float64, K = occupied voxels, ordered by voxel key
-    (x, then y, then z of floor(p / v)). Memory is O(N): no dense grid.
+    (x, then y, then z of floor(p / v)). Memory is O(N): no dense grid. frame: (centre (3,), axes (3, 3)) to lay
+    the grid out in (``geometry.canonical_frame``: then a moved copy of the cloud gives the moved centroids, in
+    the same order); None: the input axes from the origin. The centroids are means of the input coordinates.
     """
     points = _as_points(points, "voxel_downsample points")
     if not (math.isfinite(voxel_size) and voxel_size > 0):
@@ -66,7 +69,8 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
         return np.empty((0, 3))
     if not np.all(np.isfinite(points)):
         raise PointCloudError("voxel_downsample: points contain NaN or infinite coordinates")
-    count, group = _voxel_groups(voxel_keys(points, voxel_size))
+    local = points if frame is None else (points - frame[0]) @ frame[1]
+    count, group = _voxel_groups(voxel_keys(local, voxel_size))
     occupancy = np.bincount(group, minlength=count).astype(np.float64)
     sums = np.stack([np.bincount(group, weights=points[:, axis], minlength=count) for axis in range(3)], axis=1)
     return sums / occupancy[:, None]

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..config import BootstrapConfig
 from ..errors import ConfigError, PointCloudError
-from ..geometry import bounds, pca
+from ..geometry import pca
 from ..patch_radii import check_cloud
 
 Mode = Literal["lrf", "gravity"]
@@ -26,7 +26,7 @@ class CloudShape:
 
     eigenvalues (3,) descending l1 >= l2 >= l3 of the sample's covariance; v3 (3,) the
     unit axis of l3; extent_v3 = max - min of ALL points projected on v3;
-    bounding_box_diagonal of all points (for the voxel cap).
+    bounding_box_diagonal of all points in the box along the sample's principal axes (for the voxel cap).
     """
 
     num_points: int
@@ -62,8 +62,9 @@ def analyse_shape(points: np.ndarray, sample_ratio: float, rng: np.random.Genera
         raise PointCloudError(f"{name}: degenerate cloud, all sampled points coincide")
     v3 = eigenvectors[:, 2].copy()
     projection = points @ v3
-    low, high = bounds(points)
-    bbox = high - low
+    # the box along the principal axes: unlike the axis-aligned one, its diagonal does not change with the pose
+    along_axes = points @ eigenvectors
+    bbox = along_axes.max(axis=0) - along_axes.min(axis=0)
     eigenvalues = np.maximum(eigenvalues, 0.0)  # eigh can return -1e-19 for flat clouds
     eigenvalues.flags.writeable = False
     v3.flags.writeable = False

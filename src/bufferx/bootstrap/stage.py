@@ -15,6 +15,7 @@ import numpy as np
 
 from ..config import SCALE_NAMES, BootstrapConfig
 from ..errors import ConfigError
+from ..geometry import canonical_frame
 from ..patch_radii import check_cloud
 from ..sampling import voxel_downsample
 from .estimate import BootstrapEstimate
@@ -37,6 +38,7 @@ class _Shapes:
     ups: dict[str, np.ndarray]
     disagreement: float
     mode: Mode
+    frames: dict[str, tuple[np.ndarray, np.ndarray]]  # per role: geometry.canonical_frame of its cloud
 
 
 def run_bootstrap(
@@ -84,7 +86,9 @@ def _analyse(clouds: dict[str, np.ndarray], cfg: BootstrapConfig, rng: np.random
     shapes = {role: analyse_shape(points, cfg.sample_ratio, rng, name=role) for role, points in clouds.items()}
     reference = reference_role(len(clouds["source"]), len(clouds["target"]))
     voxel = pinned_voxel if pinned_voxel is not None else voxel_size_from_shape(shapes[reference], cfg)
-    downs = {role: voxel_downsample(points, voxel) for role, points in clouds.items()}
+    # grids laid out in each cloud's own frame: how the cloud was placed does not change what they keep
+    frames = {role: canonical_frame(points) for role, points in clouds.items()}
+    downs = {role: voxel_downsample(points, voxel, frames[role]) for role, points in clouds.items()}
     # the up-direction guard of mode B: deterministic, no draws (the other stages' draws are unchanged)
     disc_like = sum(shape.is_disc_like(cfg.sphericity_threshold) for shape in shapes.values())
     ground_normals = ups_decide(disc_like, cfg)  # else the ups are only reported: the cheap start will do
@@ -92,13 +96,13 @@ def _analyse(clouds: dict[str, np.ndarray], cfg: BootstrapConfig, rng: np.random
            for role, down in downs.items()}
     disagreement = up_disagreement_deg(ups["source"], ups["target"])
     mode = choose_mode(shapes["source"], shapes["target"], cfg, disagreement)
-    return _Shapes(shapes, reference, voxel, downs, disc_like, ups, disagreement, mode)
+    return _Shapes(shapes, reference, voxel, downs, disc_like, ups, disagreement, mode, frames)
 
 
 def _estimate(clouds: dict[str, np.ndarray], first: _Shapes, cfg: BootstrapConfig, rng: np.random.Generator,
               pinned_voxel: float | None, pinned: tuple[float, ...] | None) -> BootstrapEstimate:
     """The second half: view points, overlap region, radii (draws: the FPS start of the radius queries)."""
-    viewpoint = {role: estimate_viewpoint(points) for role, points in clouds.items()}
+    viewpoint = {role: estimate_viewpoint(points, first.frames[role]) for role, points in clouds.items()}
     for point in viewpoint.values():
         if point is not None:
             point.flags.writeable = False

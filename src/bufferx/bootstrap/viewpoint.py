@@ -16,7 +16,7 @@ VIEWPOINT_CELLS = 5  # the viewpoint: the median of the raw points in this many 
 VIEWPOINT_MIN_SHARE = 0.25  # a scanner's cloud: its densest cells hold at least this share of the points
 
 
-def estimate_viewpoint(points: np.ndarray) -> np.ndarray | None:
+def estimate_viewpoint(points: np.ndarray, frame: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
     """Where a scanning sensor stood, from its raw points alone: (N, 3) -> (3,), or None for a cloud of
     even density (no single scanner: fused RGB-D, CAD, an object merged from views).
 
@@ -25,20 +25,24 @@ def estimate_viewpoint(points: np.ndarray) -> np.ndarray | None:
     the bounding-box diagonal, when those cells hold at least ``VIEWPOINT_MIN_SHARE`` of the points. Reads no
     frame origin, so it moves with the cloud (any pose). Measured on the 25 shared clouds: the 14 LiDAR scans'
     densest 5 cells hold 41-73 % of their points and the estimate lies 0.2-5.8 m (at most 1.3 % of the
-    diagonal) from the true sensor; the bunny, CAD and RGB-D clouds' hold 5-7 %.
+    diagonal) from the true sensor; the bunny, CAD and RGB-D clouds' hold 5-7 %. frame: (centre, axes) to lay
+    the grid out in (``geometry.canonical_frame``: the estimate then moves with the cloud exactly); None: the
+    input axes.
     """
     points = np.asarray(points, dtype=np.float64)
-    low, high = bounds(points)
+    local = points if frame is None else (points - frame[0]) @ frame[1]
+    low, high = bounds(local)
     diagonal = float(np.linalg.norm(high - low))
     if not diagonal > 0.0:
         return None
-    keys = np.floor((points - low) / (VIEWPOINT_CELL_FRACTION * diagonal)).astype(np.int64)
+    keys = np.floor((local - low) / (VIEWPOINT_CELL_FRACTION * diagonal)).astype(np.int64)
     cell = (keys[:, 0] * 32 + keys[:, 1]) * 32 + keys[:, 2]  # cells per axis <= 1 / fraction + 1 = 21
     counts = np.bincount(cell, minlength=32**3)
     densest = np.argsort(-counts, kind="stable")[:VIEWPOINT_CELLS]
     if counts[densest].sum() < VIEWPOINT_MIN_SHARE * len(points):
         return None
-    return np.median(points[np.isin(cell, densest)], axis=0)
+    median = np.median(local[np.isin(cell, densest)], axis=0)  # per axis of the grid's frame, so it moves too
+    return median if frame is None else frame[0] + frame[1] @ median
 
 
 @dataclass(frozen=True)

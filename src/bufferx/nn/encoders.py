@@ -44,7 +44,7 @@ class PatchBatch:
 
     offsets: (M, P, 3) unit-ball patches in their local frames (patches.framed_patches).
     keypoints: (M, 3) keypoints in the working frame.
-    frames: (M, 3, 3) rotations A taking each local z to +Z (identity in gravity mode).
+    frames: (M, 3, 3) rotations A taking each local z to +Z, then about +Z by the patch's canonical yaw (patches.framed_patches; gravity mode: that yaw only).
     role: "source" or "target", for oracles that know the true pose. A ``FeatureCache`` shares a cloud's
     features between its roles, so an encoder used with one must not depend on it.
     """
