@@ -24,8 +24,8 @@ def estimate_viewpoint(points: np.ndarray, frame: tuple[np.ndarray, np.ndarray] 
     median of the points in the ``VIEWPOINT_CELLS`` fullest cells of a grid of ``VIEWPOINT_CELL_FRACTION`` x
     the bounding-box diagonal, when those cells hold at least ``VIEWPOINT_MIN_SHARE`` of the points. Reads no
     frame origin, so it moves with the cloud (any pose). Measured on the 25 shared clouds: the 14 LiDAR scans'
-    densest 5 cells hold 41-73 % of their points and the estimate lies 0.2-5.8 m (at most 1.3 % of the
-    diagonal) from the true sensor; the bunny, CAD and RGB-D clouds' hold 5-7 %. frame: (centre, axes) to lay
+    densest 5 cells hold 41-73 % of their points and the estimate (canonical frame) lies 0.25-4.1 m from the
+    sensor; the bunny, CAD and RGB-D clouds' hold 5-7 %. frame: (centre, axes) to lay
     the grid out in (``geometry.canonical_frame``: the estimate then moves with the cloud exactly); None: the
     input axes.
     """
