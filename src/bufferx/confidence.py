@@ -53,6 +53,7 @@ VERIFY_ROTATION_OFFSET_DEG = 0.25
 # constraint outweighed the overlaps of a heterogeneous LiDAR pair (shared, source moved by motion 3) and
 # flagged a pose 4.1 m off at 0.90 whose rival, 0.26 m off, overlapped 0.191 against its 0.085
 RIVAL_FITS_BETTER_CAP = 0.5
+RIVAL_Z_CLIP = 20.0  # the rival_advantage feature's range: beyond |z| = 20 the two fits differ beyond doubt
 
 
 class ConfidenceModelError(BufferXError):
@@ -117,6 +118,14 @@ FEATURES: dict[str, tuple[Callable[[Evidence, dict], float | None], Callable[[Ev
     "rival_overlap": (
         lambda e, _: e.rival_overlap,
         lambda e, _: f"ambiguous: a different pose also overlaps {e.rival_overlap or 0.0:.2f} of the aligned clouds",
+    ),
+    # the paired z of the verified rival against the pose (verification.check_pose), clipped to
+    # [-RIVAL_Z_CLIP, RIVAL_Z_CLIP / 2]; no distinct rival left after the verification counts as the clip's low end
+    "rival_advantage": (
+        lambda e, _: None if e.rival_distinct is None else (
+            -RIVAL_Z_CLIP if not e.rival_distinct else min(max(float(e.rival_advantage or 0.0), -RIVAL_Z_CLIP),
+                                                         RIVAL_Z_CLIP / 2)),
+        lambda e, _: f"ambiguous: a different pose fits the target about as well (paired z {e.rival_advantage or 0.0:+.1f})",
     ),
     # the local verification (verification.py); None (imputed) when it did not run
     "log_verify_rotation": (

@@ -77,6 +77,7 @@ FEATURE_SIGNS = {
     "single_scale": 0,
     "rival_support": -1,
     "rival_overlap": -1,
+    "rival_advantage": -1,
     "log_verify_rotation": -1,
     "log_constraint": +1,
     "lrf_mode": 0,
