@@ -132,12 +132,11 @@ def sequence_edges(n: int, edges: Sequence[Edge], turn_deg: float, min_confidenc
     from the chain's translation (None: no translation bound)."""
     edges = list(edges)
     verdicts: list[str] = []
-    no_turn = np.eye(4)
     consecutive: dict[int, int] = {}  # i -> index of the kept edge between scans i + 1 and i
     for k, e in enumerate(edges):
         if e.origin != "registered" or abs(e.source - e.target) != 1 or not _usable(e, min_confidence):
             continue
-        edges[k], verdict = _pick(e, lambda T: _turn_misfit(_rotation_deg(no_turn[:3, :3].T @ T[:3, :3]), turn_deg),
+        edges[k], verdict = _pick(e, lambda T: _turn_misfit(_rotation_deg(T[:3, :3]), turn_deg),
                                   "of turn between scans next in the sequence")
         verdicts.append(verdict)
         low = min(e.source, e.target)
