@@ -54,8 +54,7 @@ from .io.transforms import checked_rigid_transform
 from .result import InitialPoseReport, Refinement, RegistrationResult, VerificationReport
 from .run_log import Progress, RunLog
 from .sampling import voxel_downsample
-from .verification import TargetSurface, Verification, verify_pose
-from .verification import _point_to_plane_step as point_to_plane_step  # the verification's step, not written twice
+from .verification import TargetSurface, Verification, point_to_plane_step, verify_pose
 
 __all__ = ["LocalFit", "checked_initial_pose", "judge_local", "local_fit", "register_from_init"]
 

@@ -38,7 +38,7 @@ from .evidence import AGREEMENT_MAX_ROTATION_DEG, AGREEMENT_MAX_SHIFT_VOXELS, RI
 from .geometry import local_normals, median_displacement, rotation_error_deg, strided_sample
 
 __all__ = ["ALIKE_MAX_Z", "AlikePose", "OVERLAP_RADIUS_VOXELS", "PoseCheck", "TargetSurface", "Verification",
-           "aligned_overlap", "check_pose", "overlap_mask", "strided_sample", "verify_pose"]
+           "aligned_overlap", "check_pose", "overlap_mask", "point_to_plane_step", "strided_sample", "verify_pose"]
 
 OVERLAP_RADIUS_VOXELS = 2.5  # a source point overlaps when a target point lies within this many voxels
 OVERLAP_MAX_POINTS = 3000  # source points (evenly strided) in aligned_overlap
@@ -121,7 +121,7 @@ def verify_pose(
             q, n = target.points[j], target.normals(j)
             residual = np.einsum("ni,ni->n", p - q, n)
             weight = 1.0 / (1.0 + (residual / (0.5 * cutoff)) ** 2)
-            step = _point_to_plane_step(p, q, n, weight)
+            step = point_to_plane_step(p, q, n, weight)
             T = step @ T
             iterations += 1
             moved = np.linalg.norm(step[:3, 3]) / voxel
@@ -232,7 +232,7 @@ def _advantage(sample: np.ndarray, target: "TargetSurface", T: np.ndarray, T_riv
     return (only_rival - only_pose) / math.sqrt(discordant) if discordant else 0.0
 
 
-def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, w: np.ndarray) -> np.ndarray:
+def point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, w: np.ndarray) -> np.ndarray:
     """One weighted Gauss-Newton step (4, 4) minimising sum w ((R p + t - q) . n)^2, linearised about the
     pairs' centroid (better conditioned than about the origin for far-from-origin clouds)."""
     c = p.mean(axis=0)
