@@ -181,3 +181,25 @@ def test_a_resumed_sequence_registers_no_new_loop_pairs(tmp_path, monkeypatch):
     again = _align(files, tmp_path / "out", "--sequence")
     assert stand.calls == [] and again["registrations"]["ran"] == 0
     assert again["registrations"]["pairs"] == first["registrations"]["pairs"]
+
+
+@pytest.mark.slow
+def test_lite_closes_a_simulated_loop(tmp_path):
+    """The real pipeline (lite) on a small simulated loop with --sequence: the edge back to the start is found
+    and used, and every scan is within 2 m / 5 deg of its exact pose."""
+    pytest.importorskip("open3d")
+    set_dir = tmp_path / "loop"
+    assert main(["synth-set", "--out", str(set_dir), "--n", "16", "--kind", "loop", "--seed", "0",
+                 "--resolution", "0.5"]) == 0
+    files = sorted(str(p) for p in (set_dir / "clouds").glob("*.ply"))
+    truth = [read_poses_csv(set_dir / "poses.csv")[f"clouds/{Path(f).name}"] for f in files]
+    assert main(["align", *files, "--out", str(tmp_path / "out"), "--preset", "lite", "--sequence", "--json",
+                 "--no-progress"]) == 0
+    names = {f: k for k, f in enumerate(files)}
+    rows = read_edges_csv(tmp_path / "out" / "edges.csv")
+    assert any(names[r["source"]] >= 13 and names[r["target"]] <= 2 and r["used"] == "1" for r in rows)
+    found = read_poses_csv(tmp_path / "out" / "poses.csv")
+    assert len(found) == 16
+    for name, T in found.items():
+        rte, rre = transform_errors(T, truth[names[name]])
+        assert rte < 2.0 and rre < 5.0, (name, rte, rre)
