@@ -115,8 +115,10 @@ def test_a_far_off_pose_falls_back_to_the_global_registration_with_a_note(lidar_
     start = result.initial_pose
     assert start.path == "global" and not start.local_success and start.local_failure_reason
     assert result.mode != "local" and result.scales_used  # the global registration's result
-    rte, rre = transform_errors(result.T_target_source, pair.T_target_source)
-    assert rre < 2.0 and rte < 0.1 * _radius(pair.source), (rte, rre)  # the oracle's global pose, not the start
+    # exactly the global registration's pose (same seed), not the start
+    plain = oracle_pipeline(pair, config).register(pair.source, pair.target)
+    np.testing.assert_array_equal(result.T_target_source, plain.T_target_source)
+    assert result.confidence == plain.confidence and result.success == plain.success
     note = next(note for note in result.notes if "registered globally instead" in note)
     assert "not judged a success by the local registration" in note
     assert start.global_rotation_deg == pytest.approx(transform_errors(result.T_target_source, T_init)[1], abs=1e-6)

@@ -136,14 +136,10 @@ def _coarse_icp(levels: list[_Level], T: np.ndarray, voxel: float) -> tuple[np.n
     for level in levels:
         settled = max(voxel, LEVEL_VOXEL_OF_CUTOFF * level.cutoff) * COARSE_SETTLED_OF_VOXEL
         for _ in range(COARSE_ITERATIONS):
-            mapped = level.sample @ T[:3, :3].T + T[:3, 3]
-            distance, index = level.surface.tree.query(mapped, k=1, distance_upper_bound=level.cutoff)
-            near = np.isfinite(distance)
-            if near.sum() < 6:
+            pairs = level.surface.robust_pairs(level.sample, T, level.cutoff)
+            if pairs is None:
                 break
-            p, j = mapped[near], index[near]
-            q, n = level.surface.points[j], level.surface.normals(j)
-            weight = 1.0 / (1.0 + (np.einsum("ni,ni->n", p - q, n) / (0.5 * level.cutoff)) ** 2)
+            p, q, n, _, weight = pairs
             step = point_to_plane_step(p, q, n, weight)
             T = step @ T
             steps += 1

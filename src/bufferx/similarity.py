@@ -150,17 +150,12 @@ def similarity_icp(source: np.ndarray, target: TargetSurface, T_target_source: n
     for distance_voxels in distances_voxels:
         cutoff = float(distance_voxels) * voxel
         for _ in range(iterations):
-            mapped = source @ T[:3, :3].T + T[:3, 3]
-            distance, index = target.tree.query(mapped, k=1, distance_upper_bound=cutoff)
-            near = np.isfinite(distance)
-            if near.sum() < 7:
+            pairs = target.robust_pairs(source, T, cutoff, min_pairs=7)  # seven unknowns
+            if pairs is None:
                 break
-            p, j = mapped[near], index[near]
-            q, n = target.points[j], target.normals(j)
+            p, _, n, residual, weight = pairs
             centre = p.mean(axis=0)
             arm = p - centre
-            residual = np.einsum("ni,ni->n", p - q, n)
-            weight = 1.0 / (1.0 + (residual / (0.5 * cutoff)) ** 2)
             J = np.column_stack([np.cross(arm, n), n, np.einsum("ni,ni->n", arm, n)])  # (K, 7): rotation, shift, scale
             x = np.linalg.lstsq((J * weight[:, None]).T @ J, -(J * weight[:, None]).T @ residual, rcond=None)[0]
             w, shift, growth = x[:3], x[3:6], float(np.clip(x[6], -MAX_ICP_STEP_GROWTH, MAX_ICP_STEP_GROWTH))

@@ -83,6 +83,21 @@ class TargetSurface:
         self.neighbours = max(3, min(int(neighbours), len(self.points)))
         self._normals = np.full((len(self.points), 3), np.nan)
 
+    def robust_pairs(self, points: np.ndarray, T: np.ndarray, cutoff: float, min_pairs: int = 6
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """One point-to-plane ICP step's pairs: points (S, 3) mapped by T (4, 4), each with its nearest target point
+        closer than ``cutoff`` -> (mapped p (K, 3), target q (K, 3), normals n (K, 3), signed residuals (K,),
+        Cauchy weights of scale cutoff / 2 (K,)), or None when fewer than ``min_pairs`` pairs are left."""
+        mapped = points @ T[:3, :3].T + T[:3, 3]
+        distance, index = self.tree.query(mapped, k=1, distance_upper_bound=cutoff)
+        near = np.isfinite(distance)
+        if near.sum() < min_pairs:
+            return None
+        p, j = mapped[near], index[near]
+        q, n = self.points[j], self.normals(j)
+        residual = np.einsum("ni,ni->n", p - q, n)
+        return p, q, n, residual, 1.0 / (1.0 + (residual / (0.5 * cutoff)) ** 2)
+
     def normals(self, index: np.ndarray) -> np.ndarray:
         """(len(index), 3) unit normals of the target points ``index`` (sign arbitrary)."""
         missing = np.unique(index[np.isnan(self._normals[index, 0])])
@@ -112,15 +127,10 @@ def verify_pose(
     for distance_voxels in cfg.distances_voxels:
         cutoff = float(distance_voxels) * voxel
         for _ in range(cfg.iterations):
-            mapped = source_sample @ T[:3, :3].T + T[:3, 3]
-            distance, index = target.tree.query(mapped, k=1, distance_upper_bound=cutoff)
-            near = np.isfinite(distance)
-            if near.sum() < 6:
+            pairs = target.robust_pairs(source_sample, T, cutoff)
+            if pairs is None:
                 break
-            p, j = mapped[near], index[near]
-            q, n = target.points[j], target.normals(j)
-            residual = np.einsum("ni,ni->n", p - q, n)
-            weight = 1.0 / (1.0 + (residual / (0.5 * cutoff)) ** 2)
+            p, q, n, _, weight = pairs
             step = point_to_plane_step(p, q, n, weight)
             T = step @ T
             iterations += 1
