@@ -9,7 +9,7 @@ the network (it runs inside the encoder, fused with the first point layer): this
 ``patches.spherical_point_features_array`` to time it, which changes no result. Groups as the speed budgets
 read them: patches + binning; matching + yaw + consensus + solver (+ the evidence, "confidence");
 verification. Parallel fraction f per stage from Amdahl's law with two threads: t2 / t1 = 1 - f / 2.
-Prints Markdown tables for BENCHMARKS.md ("Speed", "Threads").
+Prints Markdown tables for BENCHMARKS.md ("Speed", "Threads and memory").
 """
 from __future__ import annotations
 

@@ -6,7 +6,7 @@ For every LiDAR-like pair (object, RGB-D and CAD cases skipped): each cloud's ti
 from its own z), its ``ground_flatness`` (l3 / l2 of its lowest 20 % of downsampled points) and the
 up error: the angle between the source's up mapped by the ground-truth rotation and the target's up.
 The bootstrap runs as the pipeline's does (``tilt_rule="lrf"``, so the clouds are not levelled first).
-Prints a Markdown table (BENCHMARKS.md, "Levelling tilted scanners").
+Prints a Markdown table (BENCHMARKS.md, "Tilted sensors").
 """
 from __future__ import annotations
 

@@ -32,7 +32,7 @@ class InputConfig:
     # Why: clouds in far-from-origin frames (UTM, ECEF) keep their float precision (docs/ALGORITHM.md section 0)
     subtract_offset: bool = True
     # each cloud is capped at this many points by a uniform random subset, as the first step (a warning says
-    # so); >= 1. Why: bounds memory on huge inputs (BENCHMARKS.md "Memory")
+    # so); >= 1. Why: bounds memory on huge inputs (BENCHMARKS.md "Threads and memory")
     max_points: int = 2_000_000
     # the clouds' unit. "auto" (default): the unit their point spacing suggests (inputs.check_units; a note
     # says which); "m", "cm", "mm" pin it ("m": metres, nothing guessed), scaled to metres inside, the pose
@@ -109,14 +109,14 @@ class BootstrapConfig:
     # [ours] where estimate_up starts: "ground_normals": the most common surface normal within level_max_tilt_deg
     # of the cloud's +z (bootstrap.ground_normal_direction), else v3; "v3": the smallest principal axis.
     # Why: a near-field scanner's v3 can lie far off up, its ground normal does not (docs/ALGORITHM.md section 3.4;
-    # BENCHMARKS.md "Ground-normal levelling")
+    # BENCHMARKS.md "Tilted sensors")
     up_start: Literal["ground_normals", "v3"] = "ground_normals"
     # [ours] tilted scanners: "level": when mode B is refused only for the clouds' tilt (a cloud not level, or the
     # up-direction guard), or passes with a cloud tilted more than level_above_tilt_deg, rotate each cloud about
     # the sensor origin so its own up (estimate_up) is +z and solve the levelled pair in mode B (the pose is
     # composed back; a note says so); clouds tilted more than level_max_tilt_deg stay in mode A. "lrf": such
     # pairs go to mode A. Why: a tilted scanner's ground still gives its up (docs/ALGORITHM.md section 3.5;
-    # BENCHMARKS.md "Levelling tilted scanners")
+    # BENCHMARKS.md "Tilted sensors")
     tilt_rule: Literal["level", "lrf"] = "level"
     # largest tilt of a cloud (degrees between its up and its own +z) for levelling, and the cone in which
     # up_start looks for the ground normal; (0, 90]. Why: beyond it a cloud is no tilted scanner (a wall, a
@@ -124,12 +124,12 @@ class BootstrapConfig:
     level_max_tilt_deg: float = 60.0
     # a cloud is levelled only when its lowest points are flat: bootstrap.ground_flatness (l3 / l2 of their
     # covariance) <= this; >= 0. Why: a LiDAR's ground lies under it, lowest points that are no ground (whose
-    # normal is far off up) above it (docs/ALGORITHM.md section 3.5; BENCHMARKS.md "Levelling tilted scanners")
+    # normal is far off up) above it (docs/ALGORITHM.md section 3.5; BENCHMARKS.md "Tilted sensors")
     level_max_ground_flatness: float = 0.005
     # [ours] how many of the two clouds must be disc-like for levelling; 0, 1 or 2 (each cloud needs its flat
     # ground either way). Why: a near-field or wide-field scanner is not disc-like (it sees walls, its own vehicle)
     # yet has a flat ground beside a ground vehicle's LiDAR (docs/ALGORITHM.md section 3.5; BENCHMARKS.md
-    # "Ground-normal levelling")
+    # "Tilted sensors")
     level_min_disc_like: int = 1
     # [ours] a pair that passes the mode B test is levelled too when a cloud is tilted more than this many
     # degrees; None: only pairs refused mode B are levelled; degrees >= 0. Why: the guard compares tilts from z,
@@ -200,7 +200,7 @@ class NetworkConfig:
     yaw_expectation: Literal["linear", "circular"] = "circular"
     # threads of the network and the kernels; None: 1 or all cores, whichever a short probe finds faster
     # (threads.py, checked again every few seconds); >= 1 pins it. Why: threads that wait for each other stall
-    # when another process shares the cores (BENCHMARKS.md "Threads")
+    # when another process shares the cores (BENCHMARKS.md "Threads and memory")
     num_threads: int | None = None
     # network arithmetic: "auto": bfloat16 where the device runs it natively (CPUs with AVX512-BF16 / AMX,
     # recent GPUs), else float32; "float32"; "bfloat16". Why: the same successes with a faster Mini-SpinNet;

@@ -4,7 +4,7 @@ more threads slower.
 PyTorch and numba default to one thread per core. When another process keeps the cores busy,
 threads that wait for each other at every parallel step stall: measured on this project's 2-core
 CPU with a second CPU-heavy process running, Mini-SpinNet took 8x longer at 2 threads than at 1
-(BENCHMARKS.md, "Threads"). ``ThreadPolicy`` times a tiny network call at 1 thread and at the
+(BENCHMARKS.md, "Threads and memory"). ``ThreadPolicy`` times a tiny network call at 1 thread and at the
 maximum, keeps the faster for a few seconds, and sets numba's thread count, and torch's when torch
 is loaded, only for the duration of a registration (the caller's settings come back afterwards).
 Torch-free: torch is touched only when something else imported it (the torch encoders); the ONNX

@@ -90,7 +90,7 @@ def ground_flatness(points: np.ndarray, up: np.ndarray, lowest_share: float = 0.
     points (N, 3), the voxel-downsampled cloud; up (3,) from ``estimate_up``. A LiDAR's ground gives
     under 0.004 (shared LiDAR scans, level or tilted); lowest points that are no ground (a slope, a wall,
     a near-field shell) give 0.01-0.07, and then their normal is no up direction (measured: 13-39 deg off
-    the target's up under the ground truth; BENCHMARKS.md "Levelling tilted scanners").
+    the target's up under the ground truth; BENCHMARKS.md "Tilted sensors").
     """
     lowest = _lowest_points(np.asarray(points, dtype=np.float64), up, lowest_share)
     if lowest is None:
