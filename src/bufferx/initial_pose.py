@@ -54,7 +54,7 @@ from .io.transforms import checked_rigid_transform
 from .result import InitialPoseReport, Refinement, RegistrationResult, VerificationReport
 from .run_log import Progress, RunLog
 from .sampling import voxel_downsample
-from .verification import TargetSurface, Verification, point_to_plane_step, verify_pose
+from .verification import TargetSurface, Verification, verify_pose
 
 __all__ = ["LocalFit", "checked_initial_pose", "judge_local", "local_fit", "register_from_init"]
 
@@ -136,11 +136,9 @@ def _coarse_icp(levels: list[_Level], T: np.ndarray, voxel: float) -> tuple[np.n
     for level in levels:
         settled = max(voxel, LEVEL_VOXEL_OF_CUTOFF * level.cutoff) * COARSE_SETTLED_OF_VOXEL
         for _ in range(COARSE_ITERATIONS):
-            pairs = level.surface.robust_pairs(level.sample, T, level.cutoff)
-            if pairs is None:
+            step = level.surface.icp_step(level.sample, T, level.cutoff)
+            if step is None:
                 break
-            p, q, n, _, weight = pairs
-            step = point_to_plane_step(p, q, n, weight)
             T = step @ T
             steps += 1
             turned = rotation_error_deg(step[:3, :3], np.eye(3))

@@ -98,6 +98,15 @@ class TargetSurface:
         residual = np.einsum("ni,ni->n", p - q, n)
         return p, q, n, residual, 1.0 / (1.0 + (residual / (0.5 * cutoff)) ** 2)
 
+    def icp_step(self, points: np.ndarray, T: np.ndarray, cutoff: float) -> np.ndarray | None:
+        """One robust point-to-plane Gauss-Newton step (4, 4) for points (S, 3) at pose T (4, 4) on the pairs of
+        ``robust_pairs`` (None when too few are left): the step of the verification and of the local registration."""
+        pairs = self.robust_pairs(points, T, cutoff)
+        if pairs is None:
+            return None
+        p, q, n, _, weight = pairs
+        return point_to_plane_step(p, q, n, weight)
+
     def normals(self, index: np.ndarray) -> np.ndarray:
         """(len(index), 3) unit normals of the target points ``index`` (sign arbitrary)."""
         missing = np.unique(index[np.isnan(self._normals[index, 0])])
@@ -127,11 +136,9 @@ def verify_pose(
     for distance_voxels in cfg.distances_voxels:
         cutoff = float(distance_voxels) * voxel
         for _ in range(cfg.iterations):
-            pairs = target.robust_pairs(source_sample, T, cutoff)
-            if pairs is None:
+            step = target.icp_step(source_sample, T, cutoff)
+            if step is None:
                 break
-            p, q, n, _, weight = pairs
-            step = point_to_plane_step(p, q, n, weight)
             T = step @ T
             iterations += 1
             moved = np.linalg.norm(step[:3, 3]) / voxel
