@@ -315,16 +315,19 @@ def _source_keypoints_and_frame_z(source: np.ndarray, target: np.ndarray, bootst
 @pytest.mark.parametrize("rule", ["origin", "estimated"])
 def test_local_frames_face_the_view_point_of_bootstrap_viewpoint(rule):
     from bufferx.bootstrap import estimate_viewpoint
-    from bufferx.geometry import random_rotation
+    from bufferx.geometry import canonical_frame, random_rotation
 
     scan = ring_scan((0.0, 0.0), 30.0, 6, per_ring=600)
     R, t = random_rotation(np.random.default_rng(4)), np.array([25.0, -30.0, 12.0])
     source = scan @ R.T + t  # the scan given in another pose: its sensor is no longer at the origin
     keypoints, z = _source_keypoints_and_frame_z(source, scan, {"viewpoint": rule})
-    view = estimate_viewpoint(source) if rule == "estimated" else np.zeros(3)
+    # as the bootstrap estimates it: in the working frame (minus the target's centroid), on the cloud's own grid
+    offset = scan.mean(axis=0)
+    estimated = estimate_viewpoint(source - offset, canonical_frame(source - offset)) + offset
+    view = estimated if rule == "estimated" else np.zeros(3)
     facing = np.einsum("mi,mi->m", z, keypoints - view)
     assert np.all(facing <= 1e-9)
-    assert np.linalg.norm(estimate_viewpoint(source) - t) < 0.05 * 80  # the true sensor: R @ 0 + t
+    assert np.linalg.norm(estimated - t) < 0.05 * 80  # the true sensor: R @ 0 + t
 
 
 @pytest.mark.parametrize("fallback", ["origin", "centroid"])

@@ -702,7 +702,7 @@ def _csv_rows(path: Path) -> list[dict[str, str]]:
 
 @pytest.mark.parametrize("signal_name, workers", [("SIGKILL", 0), pytest.param("SIGINT", 1, marks=pytest.mark.slow)])
 def test_benchmark_killed_midway_resumes_without_redoing_finished_pairs(tmp_path, signal_name, workers):
-    (tmp_path / "bench_sleeper.py").write_text(SLEEPER_PLUGIN.format(seconds=0.6))  # >> the 0.1 s poll below
+    (tmp_path / "bench_sleeper.py").write_text(SLEEPER_PLUGIN.format(seconds=2.0))  # >> the 0.1 s poll below, on a loaded machine too
     out, log = tmp_path / "results", tmp_path / "calls.log"
     script = BENCH_SCRIPT.format(out=str(out), workers=workers)
     env = {**helpers_env(tmp_path), "SLEEPER_LOG": str(log)}  # tmp_path: the plugin
