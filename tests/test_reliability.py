@@ -702,11 +702,13 @@ def _csv_rows(path: Path) -> list[dict[str, str]]:
 
 @pytest.mark.parametrize("signal_name, workers", [("SIGKILL", 0), pytest.param("SIGINT", 1, marks=pytest.mark.slow)])
 def test_benchmark_killed_midway_resumes_without_redoing_finished_pairs(tmp_path, signal_name, workers):
-    (tmp_path / "bench_sleeper.py").write_text(SLEEPER_PLUGIN.format(seconds=2.0))  # >> the 0.1 s poll below, on a loaded machine too
+    (tmp_path / "bench_sleeper.py").write_text(SLEEPER_PLUGIN.format(seconds=0.6))  # >> the 0.1 s poll below
     out, log = tmp_path / "results", tmp_path / "calls.log"
     script = BENCH_SCRIPT.format(out=str(out), workers=workers)
     env = {**helpers_env(tmp_path), "SLEEPER_LOG": str(log)}  # tmp_path: the plugin
-    proc = subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # SIGINT as a user's Ctrl-C delivers it, also when this suite runs as a background job (which ignores it)
+    proc = subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 300
     while not _csv_rows(out / "results.csv") and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.1)
