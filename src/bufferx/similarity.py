@@ -12,11 +12,12 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .bootstrap.scale import cloud_scale, prior_scale
 from .config import BufferXConfig
 from .errors import ConfigError
-from .geometry import strided_sample, translate_frames
+from .geometry import rotation_z, strided_sample, translate_frames
 from .inputs import PreparedPair
 from .result import RegistrationResult, ScaleEstimate, ScalePass
 from .run_log import RunLog
@@ -73,8 +74,7 @@ def umeyama(p: np.ndarray, q: np.ndarray, yaw_only: bool = False) -> tuple[float
     if yaw_only:  # the xy-plane's rotation by its angle; z enters the scale only
         c = float(np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
         d = float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
-        angle = np.arctan2(d, c)
-        R = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+        R = rotation_z(np.arctan2(d, c))
         s = (np.hypot(c, d) + float(np.sum(a[:, 2] * b[:, 2]))) / variance
     else:
         U, D, Vt = np.linalg.svd(b.T @ a)  # the cross-covariance, target x source
@@ -160,8 +160,7 @@ def similarity_icp(source: np.ndarray, target: TargetSurface, T_target_source: n
             x = np.linalg.lstsq((J * weight[:, None]).T @ J, -(J * weight[:, None]).T @ residual, rcond=None)[0]
             w, shift, growth = x[:3], x[3:6], float(np.clip(x[6], -MAX_ICP_STEP_GROWTH, MAX_ICP_STEP_GROWTH))
             angle = float(np.linalg.norm(w))
-            K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]]) / max(angle, 1e-300)
-            R = np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * K @ K
+            R = Rotation.from_rotvec(w).as_matrix()  # as the rigid step (verification.point_to_plane_step)
             step = np.eye(4)
             step[:3, :3] = (1.0 + growth) * R
             step[:3, 3] = centre + shift - step[:3, :3] @ centre
