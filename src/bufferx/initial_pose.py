@@ -48,7 +48,7 @@ from .config import BufferXConfig
 from .confidence import evidence_report
 from .errors import ConfigError, InputFileError
 from .evidence import Evidence
-from .geometry import make_transform, median_displacement, rotation_error_deg, strided_sample, translate_frames
+from .geometry import median_displacement, rotation_error_deg, strided_sample
 from .inputs import PreparedPair, prepare_pair
 from .io.transforms import checked_rigid_transform
 from .result import InitialPoseReport, Refinement, RegistrationResult, VerificationReport
@@ -231,13 +231,6 @@ def local_voxel(prepared: PreparedPair, cfg: BufferXConfig, rng: np.random.Gener
     return voxel_size_from_shape(analyse_shape(points, cfg.bootstrap.sample_ratio, rng, name=reference), cfg.bootstrap)
 
 
-def to_working_frame(prepared: PreparedPair, T_input: np.ndarray) -> np.ndarray:
-    """A pose (4, 4) between the input frames -> between the working frames (the inverse of
-    ``PreparedPair.to_input_frame``: the common offset subtracted, the translation scaled to metres)."""
-    T = translate_frames(np.asarray(T_input, dtype=np.float64), -prepared.offset)
-    return make_transform(T[:3, :3], T[:3, 3] * prepared.scale)
-
-
 def pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """(rotation degrees, translation length) between two poses (4, 4) in one frame."""
     return rotation_error_deg(T_a[:3, :3], T_b[:3, :3]), float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
@@ -258,7 +251,7 @@ def register_from_init(source: Any, target: Any, init: Any, cfg: BufferXConfig, 
         source_down, target_down = voxel_downsample(prepared.source, voxel), voxel_downsample(prepared.target, voxel)
     run.announce("local")
     with run.timed("local"):
-        fit = local_fit(source_down, target_down, to_working_frame(prepared, T_init), voxel, cfg)
+        fit = local_fit(source_down, target_down, prepared.to_working_frame(T_init), voxel, cfg)
         success, confidence, reason = judge_local(fit)
     T_found = prepared.to_input_frame(fit.T_target_source)
     rotation, translation = pose_difference(T_found, T_init)

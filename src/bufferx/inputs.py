@@ -341,6 +341,12 @@ class PreparedPair:
             return translate_frames(T_work, self.offset)
         return translate_frames(make_transform(T_work[:3, :3], T_work[:3, 3] / self.scale), self.offset)
 
+    def to_working_frame(self, T_input: np.ndarray) -> np.ndarray:
+        """The inverse of ``to_input_frame``: a pose (4, 4) between the input frames -> between the working
+        frames (the common offset subtracted, the translation scaled to metres)."""
+        T = translate_frames(np.asarray(T_input, dtype=np.float64), -self.offset)
+        return make_transform(T[:3, :3], T[:3, 3] * self.scale)
+
     def to_input_length(self, length: float) -> float:
         """A length in the working frame (a voxel, a radius) -> input units."""
         return float(length) / self.scale

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from .bootstrap.scale import cloud_scale, prior_scale
 from .config import BufferXConfig
 from .errors import ConfigError
-from .geometry import rotation_z, strided_sample, translate_frames
+from .geometry import rotation_z, strided_sample
 from .inputs import PreparedPair
 from .result import RegistrationResult, ScaleEstimate, ScalePass
 from .run_log import RunLog
@@ -216,7 +216,7 @@ def register_similarity(prepared: PreparedPair, solve_rigid: Callable[[PreparedP
             rescaled = dataclasses.replace(prepared, source=centre + scale * (prepared.source - centre))
             result = solve_rigid(rescaled)
             with run.stage("scale"):  # the residual: the consensus's, then the dense surfaces'
-                T_pass = _to_working(prepared, result.T_target_source) @ rescale_about(result.scale, centre)
+                T_pass = prepared.to_working_frame(result.T_target_source) @ rescale_about(result.scale, centre)
                 voxel = result.voxel_size * prepared.scale
                 surface = TargetSurface(voxel_downsample(prepared.target, voxel), cfg.verify.normal_neighbours)
                 sample = strided_sample(voxel_downsample(rescaled.source, voxel), cfg.verify.max_points)
@@ -251,14 +251,6 @@ def _settled(scale: float, passes: list[ScalePass], tolerance: float) -> bool:
     twice that of ``scale``?"""
     return any(abs(p.residual - 1.0) <= tolerance and abs(p.applied * p.residual / scale - 1.0) <= 2 * tolerance
                for p in passes)
-
-
-def _to_working(prepared: PreparedPair, T_input: np.ndarray) -> np.ndarray:
-    """A pose (4, 4) between the input frames -> between the working frames (``PreparedPair.to_input_frame``
-    undone: the common offset, then the units)."""
-    T = translate_frames(np.asarray(T_input, dtype=np.float64), -prepared.offset)
-    T[:3, 3] *= prepared.scale
-    return T
 
 
 def _with_source_rescaled(result: RegistrationResult, S_pass: np.ndarray, T_final: np.ndarray, s: float,
