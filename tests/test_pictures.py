@@ -59,6 +59,99 @@ def test_plot_registration_writes_a_png_atomically(tmp_path):
     assert [p.name for p in path.parent.iterdir()] == ["pair.png"]  # no temporary file left behind
 
 
+def _rgb(path) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return np.asarray(image.convert("RGB"), dtype=np.int16)
+
+
+def _kinds(rgb: np.ndarray) -> dict[str, int]:
+    """Pixel counts: the source's reds and greens, the target's greys, and black (text, frames)."""
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    return {"red": int(((r > 140) & (g < 60) & (b < 70)).sum()),
+            "green": int(((g > 80) & (r < 60) & (g - b > 40)).sum()),
+            "grey": int(((np.ptp(rgb, axis=2) < 8) & (r > 120) & (r < 235)).sum()),
+            "black": int((rgb.max(axis=2) < 60).sum())}
+
+
+def test_the_picture_shows_both_clouds_before_red_and_after_green(tmp_path):
+    # the source given 15 m off the target (10 m long), T_target_source puts it back: before (left half) the
+    # source is red beside the grey target, after (right half) it lies on it, green; text and frames in both
+    rng = np.random.default_rng(1)
+    target = np.column_stack([rng.uniform(0, 10, 20_000), rng.uniform(0, 6, 20_000), rng.normal(0, 0.02, 20_000)])
+    target[:5000, 2] = rng.uniform(0, 3, 5000)  # a wall at x = 0, so the side view has something to show
+    target[:5000, 0] = 0.0
+    T_target_source = np.eye(4)
+    T_target_source[:3, 3] = [-15.0, 0.0, 0.0]
+    source = target[rng.permutation(len(target))[:15_000]] + [15.0, 0.0, 0.0]
+    path = plot_registration(tmp_path / "pair.png", source, target, T_target_source, title="synthetic", unit="m")
+    rgb = _rgb(path)
+    assert rgb.shape == (990, 1210, 3)
+    panels = rgb[:860]  # above the colour bar, which runs green to red across both halves
+    before, after = _kinds(panels[:, :605]), _kinds(panels[:, 605:])
+    for half in (before, after):
+        assert half["grey"] > 2000 and half["black"] > 2000, half  # the target and the text in both columns
+    assert before["red"] > 10 * max(before["green"], 1) and before["red"] > 5000, before
+    assert after["green"] > 10 * max(after["red"], 1) and after["green"] > 5000, after
+    # the same inputs give the same bytes (fixed-seed subsets)
+    again = plot_registration(tmp_path / "again.png", source, target, T_target_source, title="synthetic", unit="m")
+    assert again.read_bytes() == path.read_bytes()
+
+
+def test_the_distance_colours_are_matplotlibs_rdylgn_r():
+    matplotlib = pytest.importorskip("matplotlib")
+    from bufferx.tools.raster import colour_map
+
+    values = np.linspace(0.0, 1.0, 1001)
+    expected = np.round(matplotlib.colormaps["RdYlGn_r"](values)[:, :3] * 255)
+    np.testing.assert_allclose(colour_map("RdYlGn_r", values), expected, atol=1)
+
+
+def test_tick_values_are_round_and_inside_the_limits():
+    from bufferx.tools.raster import nice_ticks, tick_label
+
+    ticks, decimals = nice_ticks(-2.2, 1.6, 6)
+    assert [tick_label(t, decimals) for t in ticks] == ["\u22122", "\u22121", "0", "1"]
+    ticks, decimals = nice_ticks(-0.44, 0.52, 5)
+    assert [tick_label(t, decimals) for t in ticks] == ["\u22120.4", "\u22120.2", "0.0", "0.2", "0.4"]
+    ticks, decimals = nice_ticks(-0.08, 0.11, 8)
+    assert len(ticks) <= 8 and ticks[0] >= -0.08 and ticks[-1] <= 0.11 and decimals == 3  # steps of 0.025
+
+
+def test_the_png_needs_no_matplotlib_import(tmp_path):
+    # importing matplotlib took 0.3-0.5 s of the picture's time; only its font file is used
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; from bufferx.tools.viz import plot_registration; "
+            "c = np.random.default_rng(0).uniform(-1, 1, (500, 3)); "
+            f"plot_registration({str(tmp_path / 'p.png')!r}, c, c, np.eye(4)); print('matplotlib' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+    assert _png_size(tmp_path / "p.png") == (1210, 990)
+
+
+def test_without_matplotlib_the_picture_names_the_viz_extra(tmp_path, monkeypatch, demo_files, capsys):
+    import sys
+
+    from bufferx.errors import MissingDependencyError
+    from bufferx.tools.viz import require_plotting
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if it were not installed
+    with pytest.raises(MissingDependencyError, match=r"Plotting needs the Python package 'matplotlib'.*"
+                                                      r"pip install 'bufferx\[viz\]'"):
+        require_plotting()
+    with pytest.raises(MissingDependencyError, match=r"pip install 'bufferx\[viz\]'"):
+        plot_registration(tmp_path / "p.png", np.ones((3, 3)), np.ones((3, 3)), np.eye(4))
+    assert not (tmp_path / "p.png").exists()
+    source_path, target_path, _, calls = demo_files
+    code = main(["register", str(source_path), str(target_path), "--plot", str(tmp_path / "pair.png")])
+    assert code != 0 and calls == []  # refused before the registration
+    assert "bufferx[viz]" in capsys.readouterr().err
+
+
 def test_registration_title_names_inliers_and_voxel():
     title = registration_title(_ground_truth_result(np.eye(4)), "a.ply", "b.pcd")
     assert "a.ply -> b.pcd" in title and "321 inliers" in title and "voxel 0.0171" in title and "success" in title

@@ -1,4 +1,4 @@
-"""Pictures that need no display: a before/after PNG (matplotlib, Agg backend).
+"""Pictures that need no display: a before/after PNG (drawn by ``bufferx.tools.raster``: NumPy and Pillow).
 
 The PNG is made to judge a registration at a glance: its two views come from the target's
 own shape (principal axes: the view along the axis of least spread, which looks down on a
@@ -13,7 +13,6 @@ subsampling defined here, and the page the role colours.
 from __future__ import annotations
 
 import textwrap
-from io import BytesIO
 from pathlib import Path
 from typing import Any, Optional
 
@@ -115,7 +114,9 @@ def fit_tolerance(source: np.ndarray, target: np.ndarray) -> float:
     """The length a right pose brings the source within of the target: ``FIT_TOLERANCE_FRACTION`` of the
     smaller bounding-box diagonal of the two clouds (the same units), so a small source inside a big
     target is judged at its own scale. 1.0 for empty or degenerate clouds."""
-    diagonals = [float(np.linalg.norm(c.max(axis=0) - c.min(axis=0))) for c in (source, target) if len(c)]
+    # per coordinate on a (3, N) copy: a reduction along axis 0 of (N, 3) is 8 times slower (0.03 s on 3DMatch)
+    rows = [np.ascontiguousarray(c.T) for c in (source, target) if len(c)]
+    diagonals = [float(np.linalg.norm(r.max(axis=1) - r.min(axis=1))) for r in rows]
     diagonals = [d for d in diagonals if np.isfinite(d) and d > 0]
     return FIT_TOLERANCE_FRACTION * min(diagonals) if diagonals else 1.0
 
@@ -131,9 +132,9 @@ def _cell_centres(points: np.ndarray, cell: float) -> np.ndarray:
     packed = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, inverse = np.unique(packed, return_inverse=True)
     inverse = inverse.ravel()
-    sums = np.zeros((int(inverse.max()) + 1, 3))
-    np.add.at(sums, inverse, points)
-    return sums / np.bincount(inverse)[:, None]
+    cells = int(inverse.max()) + 1
+    sums = np.column_stack([np.bincount(inverse, weights=points[:, k], minlength=cells) for k in range(3)])
+    return sums / np.bincount(inverse, minlength=cells)[:, None]
 
 
 def surface_within(points: np.ndarray, target: np.ndarray, tolerance: float) -> float:
@@ -154,12 +155,16 @@ class _SurfaceShare:
         from scipy.spatial import cKDTree
 
         self.cell, self.tolerance = tolerance / 2.0, tolerance
-        self.tree = cKDTree(_cell_centres(target, self.cell)) if len(target) else None
+        self.tree = (cKDTree(_cell_centres(target, self.cell), balanced_tree=False, compact_nodes=False)
+                     if len(target) else None)
 
     def __call__(self, points: np.ndarray) -> float:
         if self.tree is None or len(points) == 0:
             return 0.0
-        return float(np.mean(self.tree.query(_cell_centres(points, self.cell), k=1)[0] <= self.tolerance))
+        # the search stops past the tolerance (the bound is exclusive: the next float up keeps "<=")
+        bound = float(np.nextafter(self.tolerance, np.inf))
+        distances = self.tree.query(_cell_centres(points, self.cell), k=1, distance_upper_bound=bound)[0]
+        return float(np.mean(distances <= self.tolerance))
 
 
 def _length(value: float, unit: Optional[str]) -> str:
@@ -192,6 +197,21 @@ def _nice_exaggeration(needed: float) -> float:
     return factor
 
 
+def require_plotting() -> Any:
+    """Check what the PNG needs, the ``viz`` extra (matplotlib, whose DejaVu Sans the text is set in, and the
+    Pillow it brings, which draws it), without importing matplotlib (0.2-0.3 s): the same error, naming
+    matplotlib and ``pip install 'bufferx[viz]'``, when it is missing. Returns ``PIL.Image``."""
+    import importlib.util
+
+    if importlib.util.find_spec("matplotlib") is None:
+        require("matplotlib", "viz", "Plotting")  # raises MissingDependencyError with the pip hint
+    return require("PIL.Image", "viz", "Plotting")
+
+
+# The picture: 11 x 9 inches at 110 dpi, text sizes in points (as the matplotlib figure it replaces).
+_WIDTH, _HEIGHT = 1210, 990
+
+
 def plot_registration(
     path: str | Path,
     source: np.ndarray,
@@ -204,26 +224,26 @@ def plot_registration(
     tolerance: Optional[float] = None,
     unit: Optional[str] = None,
 ) -> Path:
-    """Write the before/after PNG atomically; returns the path.
+    """Write the before/after PNG (1210 x 990) atomically; returns the path.
 
     source (N, 3) in its own frame, target (M, 3), T_target_source (4, 4) maps source into target;
-    each cloud thinned to ``max_points``. Two views from the target's principal axes (along its
-    thinnest axis; a side view, its vertical exaggerated, and said so, when the scene is flat), zoomed to
-    the source (after: where it was moved to; before: that and where it was given). The target grey; the
-    source coloured by its distance to the nearest target point, green within ``tolerance`` (default
-    ``fit_tolerance``: 1 % of the smaller cloud's diagonal), red from twice that; each panel states the
-    share of the source's surface within the tolerance (``surface_within``). ``unit``: the unit the
-    clouds are in, for the legend ("m"; None: "the clouds' units"). ``voxel_size`` is kept for callers
-    and shown in the legend; the scale no longer counts in voxels (1.6-6 cm on LiDAR: a right pose
-    came out red).
+    each cloud thinned to ``max_points`` (a fixed-seed subset: the same inputs give the same picture). Two
+    views from the target's principal axes (along its thinnest axis; a side view, its vertical exaggerated,
+    and said so, when the scene is flat), zoomed to the source (after: where it was moved to; before: that
+    and where it was given). The target grey (darker where denser); the source coloured by its distance to
+    the nearest target point, green within ``tolerance`` (default ``fit_tolerance``: 1 % of the smaller
+    cloud's diagonal), red from twice that, the nearest drawn on top; each panel states the share of the
+    source's surface within the tolerance (``surface_within``). ``unit``: the unit the clouds are in, for
+    the legend ("m"; None: "the clouds' units"). ``voxel_size`` is kept for callers and shown in the legend;
+    the scale no longer counts in voxels (1.6-6 cm on LiDAR: a right pose came out red). Drawn by
+    ``bufferx.tools.raster`` (NumPy and Pillow; why not matplotlib: its docstring), no display needed.
     """
+    from scipy.spatial import cKDTree
+
     from ..io import atomic_write  # the package's one atomic writer (temp file in the folder, os.replace)
+    from . import raster
 
-    matplotlib = require("matplotlib", "viz", "Plotting")
-    matplotlib.use("Agg", force=True)  # headless: never ask for a display
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import Normalize
-
+    require_plotting()
     rng = np.random.default_rng(0)
     full_target = _xyz(target)
     full_source = _xyz(source)
@@ -235,8 +255,6 @@ def plot_registration(
     axes3 = principal_axes(tgt if len(tgt) else aligned)
     centre = tgt.mean(axis=0) if len(tgt) else (aligned.mean(axis=0) if len(aligned) else np.zeros(3))
     panels = (("before (source as given)", src), ("after (source moved by T_target_source)", aligned))
-    norm = Normalize(0.0, DISTANCE_SCALE_TOLERANCES)
-    cmap = plt.get_cmap(DISTANCE_COLOURMAP)
 
     tgt_2d = (tgt - centre) @ axes3.T
     panel_2d = [(moved - centre) @ axes3.T for _, moved in panels]
@@ -259,13 +277,12 @@ def plot_registration(
              (f"side view, along {_axis_text(axes3[1])}"
               + (f", vertical x{exaggeration:g}" if exaggeration > 1 else ""), 0, 2, exaggeration))
 
-    from scipy.spatial import cKDTree
-
-    fig, axes = plt.subplots(2, 2, figsize=(11, 9), gridspec_kw={"height_ratios": (plan_ratio, side_ratio)})
-    # one tree of the target for both panels' distances, one of its cells for both shares
-    target_tree = cKDTree(thin_points(full_target, _KD_TREE_MAX_POINTS, rng)) if len(full_target) else None
+    # one tree of the target for both panels' distances (built unbalanced: half the time, the same answers),
+    # one of its cells for both shares
+    target_tree = (cKDTree(thin_points(full_target, _KD_TREE_MAX_POINTS, rng), balanced_tree=False,
+                           compact_nodes=False) if len(full_target) else None)
     surface_share = _SurfaceShare(full_target, tol)
-    shares = []
+    colours, shares = [], []
     for col, (label, moved) in enumerate(panels):
         # distances past the colour scale's end all get its last colour: the search stops there (a source
         # given far from the target would otherwise search the whole tree for every point)
@@ -273,43 +290,87 @@ def plot_registration(
                   if target_tree is not None and len(moved) else np.full(len(moved), np.inf)) / tol
         # nearest drawn last, on top: the parts outside the overlap (far from any target point) never hide the fit
         order = np.argsort(-in_tol, kind="stable")
-        moved_2d = panel_2d[col][order]
-        colours = cmap(norm(np.minimum(in_tol[order], DISTANCE_SCALE_TOLERANCES)))
-        share = surface_share(moved)
-        shares.append(share)
-        for row, (view, a, b, aspect) in enumerate(views):
-            ax = axes[row, col]
-            (x0, y0), (x1, y1) = limits[col, b]
-            keep = ((tgt_2d[:, a] >= x0) & (tgt_2d[:, a] <= x1) & (tgt_2d[:, b] >= y0) & (tgt_2d[:, b] <= y1))
-            ax.scatter(tgt_2d[keep, a], tgt_2d[keep, b], s=0.3, c=TARGET_GREY, alpha=0.6, linewidths=0,
-                       rasterized=True)
-            ax.scatter(moved_2d[:, a], moved_2d[:, b], s=0.5, c=colours, linewidths=0, rasterized=True)
-            ax.set_xlim(x0, x1)
-            ax.set_ylim(y0, y1)
-            ax.set_aspect(aspect, adjustable="box")
-            ax.set_title(f"{label}\n{view}" if row == 0 else view, fontsize=9)
-            ax.set_xlabel(f"along e1 {_axis_text(axes3[0])}", fontsize=7)
-            ax.set_ylabel(f"along {'e2' if b == 1 else 'e3'} {_axis_text(axes3[b])}", fontsize=7)
-            ax.tick_params(labelsize=7)
-            if row == 0:
-                ax.text(0.01, 0.99, f"{share:.0%} of the source's surface within {_length(tol, unit)} of the target",
-                        transform=ax.transAxes, va="top", fontsize=8,
-                        bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none", "pad": 2})
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0.085, 1, 1))
-    bar_axes = fig.add_axes((0.2, 0.05, 0.6, 0.016))
-    bar = fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), cax=bar_axes, orientation="horizontal")
-    ticks = [0.0, 0.5, 1.0, 1.5, DISTANCE_SCALE_TOLERANCES]
-    bar.set_ticks(ticks)
-    bar.set_ticklabels([f"{t * tol:.3g}" for t in ticks[:-1]] + [f">= {ticks[-1] * tol:.3g}"], fontsize=7)
+        panel_2d[col] = panel_2d[col][order]
+        colours.append(raster.colour_map(DISTANCE_COLOURMAP, np.minimum(in_tol[order], DISTANCE_SCALE_TOLERANCES)
+                                         / DISTANCE_SCALE_TOLERANCES))
+        shares.append(surface_share(moved))
+
     voxel = (f"; estimated voxel {voxel_size:.4g}" if voxel_size and np.isfinite(voxel_size) and voxel_size > 0
              else "")
-    bar.set_label(f"source colour: distance to the nearest target point in {unit or 'the clouds units'} "
-                  f"(green: within {_length(tol, unit)}, 1 % of the scene's diagonal; red: misaligned or "
-                  f"outside the overlap{voxel}); target in grey", fontsize=8)
-    buffer = BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
+    caption = raster.wrap(
+        f"source colour: distance to the nearest target point in {unit or 'the clouds units'} (green: within "
+        f"{_length(tol, unit)}, 1 % of the scene's diagonal; red: misaligned or outside the overlap{voxel}); "
+        f"target in grey", 8, _WIDTH - 80)
+    title_lines = raster.wrap(title, 10, _WIDTH - 40) if title else []
+    line = raster.line_height
+    # the layout, top to bottom, in pixels: the title, two rows of panels (each: its title lines, the axes,
+    # their tick labels and label), the colour bar with its ticks and caption
+    bar = (0.2 * _WIDTH, 0.0, 0.8 * _WIDTH, 0.0)
+    bar_y1 = _HEIGHT - 10 - len(caption) * line(8) - 4 - line(7) - 6
+    bar = (bar[0], bar_y1 - 16, bar[2], bar_y1)
+    title_rows = (2, 1)  # each row's panel title lines
+    above = [n * line(9) + 6 for n in title_rows]
+    below = 4 + 2 + 2 * line(7) + 12
+    left_gutter, right_gutter = 78, 22
+    top = 10 + len(title_lines) * line(10) + 10
+    free = max(bar[1] - 22 - top - sum(above) - 2 * below, 100)
+    row_heights = [free * r / (plan_ratio + side_ratio) for r in (plan_ratio, side_ratio)]
+    cell_width = _WIDTH / 2 - left_gutter - right_gutter
+    boxes = {}
+    for row, (_, _, b, aspect) in enumerate(views):
+        cell_top = top + sum(above[:row + 1]) + sum(row_heights[:row]) + row * below
+        for col in range(2):
+            (x0, y0), (x1, y1) = limits[col, b]
+            box_ratio = (y1 - y0) * aspect / max(x1 - x0, 1e-12)  # height / width on the page
+            w = min(cell_width, row_heights[row] / box_ratio)
+            h = w * box_ratio
+            bx0 = col * _WIDTH / 2 + left_gutter + (cell_width - w) / 2  # centred in its cell, as matplotlib's
+            by0 = cell_top + (row_heights[row] - h) / 2
+            boxes[row, col] = (bx0, by0, bx0 + w, by0 + h)
+
+    def to_pixels(xy: np.ndarray, box: tuple, lim: tuple) -> np.ndarray:
+        (x0, y0), (x1, y1) = lim
+        return np.column_stack([box[0] + (xy[:, 0] - x0) / (x1 - x0) * (box[2] - box[0]),
+                                box[1] + (y1 - xy[:, 1]) / (y1 - y0) * (box[3] - box[1])])
+
+    share_text = {col: raster.wrap(f"{shares[col]:.0%} of the source's surface within {_length(tol, unit)} of the "
+                                   f"target", 8, boxes[0, col][2] - boxes[0, col][0] - 12) for col in range(2)}
+    pad = 3
+
+    def share_corner(col: int) -> tuple[float, float]:
+        x0, y0, x1, y1 = boxes[0, col]
+        return x0 + 0.01 * (x1 - x0) + pad, y0 + 0.01 * (y1 - y0) + pad
+
+    # the points and what lies under text, in NumPy ...
+    canvas = raster.Canvas(_WIDTH, _HEIGHT)
+    for (row, col), box in boxes.items():
+        a, b = views[row][1], views[row][2]
+        canvas.density(to_pixels(tgt_2d[:, [a, b]], box, limits[col, b]), box, raster.hex_rgb(TARGET_GREY), 0.6)
+        canvas.dots(to_pixels(panel_2d[col][:, [a, b]], box, limits[col, b]), box, colours[col])
+    for col in range(2):
+        tx, ty = share_corner(col)
+        text_w = max(raster.text_width(text, 8) for text in share_text[col])
+        canvas.veil((tx - pad, ty - pad, tx + text_w + pad, ty + len(share_text[col]) * line(8) + pad), 0.8)
+    canvas.image_strip(bar, raster.colour_map(DISTANCE_COLOURMAP, np.linspace(0.0, 1.0, 256)))
+    # ... then the lines and text, by Pillow
+    canvas.lines((_WIDTH / 2, 10), title_lines, 10)
+    for (row, col), box in boxes.items():
+        view, _, b, _ = views[row]
+        (x0, y0), (x1, y1) = limits[col, b]
+        raster.axes(canvas, box, (x0, x1), (y0, y1), f"along e1 {_axis_text(axes3[0])}",
+                    f"along {'e2' if b == 1 else 'e3'} {_axis_text(axes3[b])}")
+        canvas.lines(((box[0] + box[2]) / 2, box[1] - 4 - title_rows[row] * line(9)),
+                     [panels[col][0], view] if row == 0 else [view], 9)
+    for col in range(2):
+        canvas.lines(share_corner(col), share_text[col], 8, align="l")
+    # the colour bar: 0 .. DISTANCE_SCALE_TOLERANCES tolerances, in the clouds' units
+    canvas.frame(bar)
+    ticks = [0.0, 0.5, 1.0, 1.5, DISTANCE_SCALE_TOLERANCES]
+    for t, text in zip(ticks, [f"{t * tol:.3g}" for t in ticks[:-1]] + [f">= {ticks[-1] * tol:.3g}"]):
+        x = bar[0] + t / DISTANCE_SCALE_TOLERANCES * (bar[2] - bar[0])
+        canvas.segment((x, bar[3]), (x, bar[3] + 4))
+        canvas.text((x, bar[3] + 6), text, 7, anchor="mt")
+    canvas.lines((_WIDTH / 2, bar[3] + 6 + line(7) + 4), caption, 8)
     path = Path(path)
-    atomic_write(path, buffer.getvalue())
+    atomic_write(path, canvas.png())
     return path

@@ -53,9 +53,9 @@ def register_command(
          Output("--aligned", aligned, WRITE_EXTENSIONS)],
         inputs=(source, target))}
     if plot is not None:
-        from ...errors import require
+        from ..viz import require_plotting
 
-        require("matplotlib", "viz", "Plotting")
+        require_plotting()  # the viz extra, checked without importing matplotlib
     from ...config import load_config
     from ...api import register as register_api
 
