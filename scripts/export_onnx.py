@@ -30,7 +30,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from bufferx.nn.compact import InferenceCompactSpinNet
-from bufferx.nn.costnet import COST_ROWS, shift_index_table
 from bufferx.nn.inference import InferenceCostNet, InferenceSpinNet
 from bufferx.nn.weights import SHIPPED_COMPACT_WEIGHTS, SHIPPED_WEIGHTS, load_compact, load_networks
 from bufferx.patches import DESCRIPTOR_DIM, NUM_AZIMUTH, NUM_CELLS, NUM_POLAR
@@ -53,18 +52,17 @@ class _FromPointFeatures(nn.Module):
 
 
 class _CostNetGraph(nn.Module):
-    """``InferenceCostNet`` with the plain ``costnet.cost_volume`` (same values; the channels-last one writes
-    into a preallocated ``out=`` tensor, which is a torch memory-layout trick with no ONNX meaning)."""
+    """``InferenceCostNet`` as the exporter should trace it: its first layer as it is (``FirstCostLayer``: no
+    cost volume), the later ones as plain (not channels-last) convolutions."""
 
     def __init__(self, net: InferenceCostNet):
         super().__init__()
         self.net = net
-        self.register_buffer("index", shift_index_table(NUM_AZIMUTH))
 
     def forward(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        src, tgt = source[:, :, COST_ROWS], target[:, :, COST_ROWS]  # (B, 32, 5, 20)
-        x = src[..., self.index].permute(0, 1, 3, 2, 4) - tgt.unsqueeze(2)  # (B, 32, 20, 5, 20)
-        for k in range(len(self.net.conv.relu)):
+        x = self.net.first(source, target)  # (B, 32, 18, 3, 18)
+        x = torch.relu(x) if self.net.first_relu else x
+        for k in range(1, len(self.net.conv.relu)):
             weight, bias, relu = self.net.conv.layer(k)
             if x.ndim == 5 and x.shape[3] == 1:  # one row left: the (3, 1, 3) kernels are 2D convolutions over
                 x = x.squeeze(3)                 # (shift, azimuth), which ORT runs in its faster NCHWc kernels

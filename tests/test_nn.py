@@ -124,6 +124,22 @@ def test_costnet_shape_path(nets):
                       (64, 8, 1, 8), (64, 6, 1, 6), (32, 4, 1, 4), (32, 2, 1, 2), (20, 1, 1, 1)]
 
 
+def test_first_cost_layer_equals_the_convolution_of_the_cost_volume(nets):
+    # the split convolution (source term read back at j - n, target term constant along the shift) is the
+    # first layer of CostNet on the volume itself, for every shift, row and azimuth
+    from bufferx.nn.inference import FirstCostLayer, _conv_bn_relu_triples, fold_batchnorm
+
+    conv, bn, _ = _conv_bn_relu_triples(nets[1].eval().conv)[0]
+    weight, bias = fold_batchnorm(conv, bn)
+    layer = FirstCostLayer(weight, bias, torch.float64, torch.device("cpu"))
+    src, tgt = random_eqv(3, seed=8).double(), random_eqv(3, seed=9).double()
+    expected = torch.nn.functional.conv3d(cost_volume(src, tgt), weight.double(), bias.double())
+    with torch.inference_mode():
+        got = layer(src, tgt)
+    assert got.shape == expected.shape == (3, 32, 18, 3, 18)
+    torch.testing.assert_close(got, expected, atol=1e-12, rtol=1e-12)
+
+
 def test_costnet_single_pair_keeps_batch_dim(nets):
     with torch.inference_mode():
         assert nets[1](random_eqv(1), random_eqv(1)).shape == (1, W)

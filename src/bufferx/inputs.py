@@ -26,6 +26,8 @@ from __future__ import annotations
 import math
 import os
 import re
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +38,7 @@ from .config import InputConfig
 from .errors import ConfigError, PointCloudError
 from .geometry import bounds, make_transform, pca, translate_frames
 from .io import read_points
+from .threads import worker_count
 
 __all__ = ["CloudInput", "PreparedPair", "UnitsCheck", "as_points", "cap_points", "check_units", "prepare_pair",
            "units_found", "units_warning", "UNIT_SCALES"]
@@ -218,10 +221,9 @@ def check_units(points: np.ndarray) -> UnitsCheck:
     return UnitsCheck(spacing, extent, likely)
 
 
-def _pair_units_check(source: np.ndarray, target: np.ndarray | None) -> UnitsCheck:
-    """The pair's check: the denser cloud's spacing (a sparse sensor beside a dense one is no sign of
-    other units; both clouds in mm are) and the larger extent."""
-    checks = [check_units(source)] + ([] if target is None else [check_units(target)])
+def _pair_units_check(checks: list[UnitsCheck]) -> UnitsCheck:
+    """The pair's check from its clouds' checks: the denser cloud's spacing (a sparse sensor beside a dense one
+    is no sign of other units; both clouds in mm are) and the larger extent."""
     denser = min(checks, key=lambda c: c.spacing)
     return UnitsCheck(denser.spacing, max(c.extent for c in checks), denser.likely)
 
@@ -364,13 +366,14 @@ def prepare_pair(
     ``units_from_target``: the units check looks at the target alone (``scale="estimate"``: the
     source's scale is what is unknown); its unit applies to both clouds.
     """
-    src_in = as_points(source, name="source", min_points=cfg.min_points)
-    tgt_in = src_in if target_is_source else as_points(target, name="target", min_points=cfg.min_points)
-    warnings = [*src_in.warnings, *([] if target_is_source else tgt_in.warnings)]
-    src = cap_points(src_in.points, cfg.max_points, "source", rng, warnings)
+    roles = (("source", source),) if target_is_source else (("source", source), ("target", target))
+    clouds = each_cloud(lambda role: as_points(role[1], name=role[0], min_points=cfg.min_points), roles)
+    src_in, tgt_in = clouds[0], clouds[-1]
+    warnings = [warning for cloud in clouds for warning in cloud.warnings]
+    src = cap_points(src_in.points, cfg.max_points, "source", rng, warnings)  # the draws in a fixed order
     tgt = src if target_is_source else cap_points(tgt_in.points, cfg.max_points, "target", rng, warnings)
-    check = _pair_units_check(tgt, None) if units_from_target else \
-        _pair_units_check(src, None if target_is_source else tgt)
+    checked = (tgt,) if units_from_target else (src,) if target_is_source else (src, tgt)
+    check = _pair_units_check(each_cloud(check_units, checked))
     scale, units, unit_warnings, notes = _units_findings(check, cfg.units)
     warnings += unit_warnings
     offset = tgt.mean(axis=0) if cfg.subtract_offset else np.zeros(3)
@@ -379,6 +382,18 @@ def prepare_pair(
         src, tgt = src * scale, tgt * scale
     return PreparedPair(src, tgt, offset, (len(src_in.points), len(tgt_in.points)), tuple(warnings),
                         scale=scale, units=units, notes=tuple(notes), spacing=check.spacing)
+
+
+def each_cloud(work: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+    """``[work(item) for item in items]``, the items side by side on up to ``threads.worker_count()`` threads
+    (the KD-tree builds and NumPy reductions of the input checks release the GIL: the input stage on two
+    clouds takes about half the time on two cores); the first item's exception is the one raised."""
+    workers = min(len(items), worker_count())
+    if workers <= 1:
+        return [work(item) for item in items]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(work, item) for item in items]
+    return [future.result() for future in futures]
 
 
 def cap_points(points: np.ndarray, cap: int, name: str, rng: np.random.Generator, warnings: list[str]) -> np.ndarray:

@@ -165,7 +165,7 @@ class BufferX:
             with run.timed("retry"):  # the whole second try; its stages are also under their own names
                 with run.stage("bootstrap"):
                     fallback, what = bootstrap_stage.retry_estimate(boot, cfg.bootstrap, rng)
-                retry = self._register_from(fallback, prepared, models, seed, run) if fallback is not None else None
+                retry = self._second_attempt(fallback, prepared, models, seed, run) if fallback is not None else None
             if retry is not None:
                 first = "the levelled clouds" if boot.levelling is not None else "the overlap region"
                 kept, which = (retry, "the second") if retry.confidence > result.confidence else (result, "the first")
@@ -191,6 +191,14 @@ class BufferX:
             return screened
         result = self._attempt(boot, prepared, models, clouds, seed, run, order)
         return dataclasses.replace(result, trace=screened.trace + result.trace)
+
+    def _second_attempt(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog
+                        ) -> RegistrationResult:
+        """The retry on the fallback estimate: its first scale, with the cascade's compact network when there is one
+        (a retried pair pays about 1.1-1.4x its first attempt, not 2x; docs/ALGORITHM.md section 1.6)."""
+        networks = self._screen_models() or models
+        clouds = self._cloud_features(boot, prepared, networks, seed, run)
+        return self._attempt(boot, prepared, networks, clouds, seed, run, _scale_order(self.config)[:1])
 
     def _attempt(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, clouds: list[CloudFeatures],
                  seed: int, run: RunLog, order: list[str], screening: bool = False) -> RegistrationResult:
@@ -376,7 +384,6 @@ class BufferX:
         if refine_cfg.method == "none":
             return T_work, None
         from .refinement import refine_icp
-
         with run.stage("refine"):
             out = refine_icp(boot.source_down, boot.target_down, T_work, boot.voxel_size, refine_cfg)
         run.warnings += out.warnings

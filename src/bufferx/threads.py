@@ -12,6 +12,7 @@ Runtime path never loads it.
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -91,3 +92,12 @@ def _default_max_threads() -> int:
     import numba
 
     return int(numba.config.NUMBA_NUM_THREADS)
+
+
+def worker_count() -> int:
+    """Threads a stage outside the kernels may use now: numba's current count when numba is loaded (inside a
+    registration ``ThreadPolicy.applied`` has set it), else the cores this process may run on."""
+    numba = sys.modules.get("numba")
+    if numba is not None:
+        return int(numba.get_num_threads())
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .costnet import COST_ROWS, CostNet, shift_index_table
+from .costnet import COST_ROWS, CostNet
 from ..patches import NUM_AZIMUTH, NUM_POLAR, NUM_SHELLS
 from .spinnet import POINT_FEATURES, MiniSpinNet
 
@@ -158,21 +158,41 @@ class InferenceSpinNet(nn.Module):
         return descriptor, F.normalize(cmap, p=2, dim=1).contiguous()
 
 
-def cost_volume_channels_last(src_eqv: torch.Tensor, tgt_eqv: torch.Tensor) -> torch.Tensor:
-    """``costnet.cost_volume`` built directly in channels-last memory: (B, 32, 7, 20) x 2 ->
-    (B, 32, 20, 5, 20) whose memory is (B, 20 shifts, 5 rows, 20 azimuth, 32 channels).
+class FirstCostLayer(nn.Module):
+    """CostNet's first convolution (+ folded BN) applied to ``costnet.cost_volume(src, tgt)`` without building
+    the volume: (B, 32, 7, 20) x 2 -> (B, O, 18, 3, 18) before the ReLU.
 
-    Same values; gathering along a contiguous channel axis and writing the layout the
-    convolutions want saves a full copy (measured 1.7x on the cost volume).
+    The volume's entry at (shift n, row k, azimuth j) is src[k, j - n] - tgt[k, j] (azimuth mod 20) and a
+    convolution is linear, so it splits. The target term does not depend on n: the kernel summed over its
+    shift taps, one 2D convolution over (row, azimuth). The source term depends on j - n alone: a tap (a, d)
+    (shift, azimuth) lands on azimuth offset d - a, so it is a 2D convolution with a 5-wide circular kernel,
+    read back at (j - n) mod 20 by one gather. 1.4M multiply-adds a pair instead of the volume's 27M: CostNet
+    1.9x faster on ONNX Runtime (BENCHMARKS.md, "Speed"); the same function to float rounding (tests/test_nn.py).
     """
-    src = src_eqv[:, :, COST_ROWS].permute(0, 2, 3, 1)  # (B, 5, 20, 32)
-    tgt = tgt_eqv[:, :, COST_ROWS].permute(0, 2, 3, 1)
-    index = shift_index_table(NUM_AZIMUTH, src.device)  # [n, j] = (j - n) mod 20
-    shifted = src.contiguous()[:, :, index]  # (B, 5, n, j, 32)
-    volume = torch.empty((src.shape[0], NUM_AZIMUTH, *shifted.shape[1:2], *shifted.shape[3:]), dtype=src.dtype,
-                         device=src.device)  # (B, n, 5, j, 32)
-    torch.sub(shifted.transpose(1, 2), tgt.unsqueeze(1), out=volume)
-    return volume.permute(0, 4, 1, 2, 3)
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, dtype: torch.dtype, device: torch.device):
+        super().__init__()
+        weight = weight.detach().to(device, torch.float64)  # (O, C, shift, row, azimuth) taps, summed exactly
+        out_channels, in_channels, shifts, rows, azimuths = weight.shape
+        source_kernel = weight.new_zeros(out_channels, in_channels, rows, azimuths + shifts - 1)
+        for a in range(shifts):  # tap (a, d) -> azimuth offset d - a, stored at d - a + shifts - 1
+            source_kernel[..., shifts - 1 - a : shifts - 1 - a + azimuths] += weight[:, :, a]
+        self.register_buffer("source_kernel", source_kernel.to(dtype))
+        self.register_buffer("target_kernel", weight.sum(dim=2).to(dtype))
+        self.register_buffer("bias", bias.detach().to(device, dtype))
+        self.wrap = (shifts - 1, azimuths - 1)  # azimuth bins wrapped onto each side of the source rows
+        n = torch.arange(NUM_AZIMUTH - shifts + 1, device=device).view(-1, 1, 1)
+        k = torch.arange(COST_ROWS.stop - COST_ROWS.start - rows + 1, device=device).view(1, -1, 1)
+        j = torch.arange(NUM_AZIMUTH - azimuths + 1, device=device).view(1, 1, -1)
+        self.register_buffer("read_back", k * NUM_AZIMUTH + torch.remainder(j - n, NUM_AZIMUTH))  # (18, 3, 18)
+
+    def forward(self, src_eqv: torch.Tensor, tgt_eqv: torch.Tensor) -> torch.Tensor:
+        src, tgt = src_eqv[:, :, COST_ROWS], tgt_eqv[:, :, COST_ROWS]  # (B, 32, 5, 20)
+        left, right = self.wrap
+        wrapped = torch.cat([src[..., NUM_AZIMUTH - left :], src, src[..., :right]], dim=-1)  # (B, 32, 5, 24)
+        source_term = F.conv2d(wrapped, self.source_kernel, self.bias)  # (B, O, 3, 20): at azimuth j - n
+        target_term = F.conv2d(tgt, self.target_kernel)  # (B, O, 3, 18)
+        return source_term.flatten(2)[:, :, self.read_back] - target_term.unsqueeze(2)
 
 
 class InferenceCostNet(nn.Module):
@@ -182,11 +202,15 @@ class InferenceCostNet(nn.Module):
         super().__init__()
         device = device or next(costnet.parameters()).device
         self.dtype = dtype
-        self.conv = _FoldedStack(copy.deepcopy(costnet).eval().conv, dtype, device)
+        ops = copy.deepcopy(costnet).eval().conv
+        self.conv = _FoldedStack(ops, dtype, device)  # layer 0 runs as ``first``
+        conv, bn, relu = _conv_bn_relu_triples(ops)[0]
+        self.first, self.first_relu = FirstCostLayer(*fold_batchnorm(conv, bn), dtype, device), relu
 
     def forward(self, src_eqv: torch.Tensor, tgt_eqv: torch.Tensor) -> torch.Tensor:
-        x = cost_volume_channels_last(src_eqv.to(self.dtype), tgt_eqv.to(self.dtype))
-        for k in range(len(self.conv.relu)):
+        x = self.first(src_eqv.to(self.dtype), tgt_eqv.to(self.dtype))
+        x = (torch.relu_(x) if self.first_relu else x).contiguous(memory_format=torch.channels_last_3d)
+        for k in range(1, len(self.conv.relu)):
             weight, bias, relu = self.conv.layer(k)
             x = F.conv3d(x, weight, bias)
             if relu:
