@@ -76,11 +76,33 @@ def test_a_screen_accepted_below_the_cascade_bar_is_not_kept(pair, monkeypatch):
     np.testing.assert_array_equal(result.T_target_source, without.T_target_source)
 
 
-def test_the_cascade_stays_off_for_lite_injected_networks_and_when_switched_off():
+@pytest.mark.slow
+def test_lites_screen_sees_the_first_keypoints_and_a_rejected_one_leaves_the_pose_bit_for_bit(pair, monkeypatch):
+    """Lite screens with its own compact network on the first screen_keypoints keypoints; not kept, lite runs
+    as without the screen (its descriptors of those keypoints reused) and gives the same pose."""
+    from bufferx.config import get_preset
+
+    case, source, target = pair
+    lite = get_preset("lite")
+    assert lite.early_exit.screen_keypoints == 500
+    without = BufferX(lite.replace(early_exit={"screen_keypoints": None})).register(source, target, seed=0)
+    _judge_the_screen_as(monkeypatch, (False, 0.1, "rejected by the test"))
+    result = BufferX(lite).register(source, target, seed=0)
+    screen, *rest = result.trace
+    assert screen.cascade is True and screen.exited is False
+    assert screen.source_keypoints == screen.target_keypoints == 500
+    assert [s.source_keypoints for s in rest] == [s.source_keypoints for s in without.trace]
+    np.testing.assert_array_equal(result.T_target_source, without.T_target_source)
+    assert result.confidence == without.confidence
+
+
+def test_the_cascade_stays_off_for_injected_networks_and_when_switched_off():
     from bufferx.config import get_preset
 
     assert BufferXConfig().early_exit.cascade is True
-    assert BufferX(get_preset("lite"))._screen_models() is None  # lite runs the compact network already
+    assert BufferX(get_preset("lite"))._screen_models() is not None  # its own networks, on fewer keypoints
+    compact_everywhere = get_preset("lite").replace(early_exit={"screen_keypoints": None})
+    assert BufferX(compact_everywhere)._screen_models() is None  # the screen would be the run itself
     assert BufferX(BufferXConfig().replace(early_exit={"cascade": False}))._screen_models() is None
     assert BufferX(BufferXConfig().replace(early_exit={"enabled": False}))._screen_models() is None
 

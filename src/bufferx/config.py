@@ -367,13 +367,21 @@ class EarlyExitConfig:
     # or 50 (docs/ALGORITHM.md section 8; BENCHMARKS.md "Lite design: first scale, tau_N, keypoints")
     min_inliers: int = 50
     min_consensus: int = 100  # "support"'s bar on consensus inliers; above every wrong first scale (section 8)
-    # [ours] a cheap first look: the first scale with the compact network and the correlation yaw, kept when
-    # the flag accepts its pose with confidence >= cascade_min_confidence; else the configured networks run as
-    # if it had not (the same pose). Off for the compact network or injected encoders. Why: a screen not kept
-    # costs only time, so it is kept only where the calibration split had no wrong pose (docs/ALGORITHM.md
-    # section 8; BENCHMARKS.md "Calibrated success and confidence": 0.95 there, 100 % precision)
+    # [ours] a cheap first look: the first scale with the compact network and the correlation yaw (on the first
+    # screen_keypoints keypoints), kept when the flag accepts its pose with confidence >= cascade_min_confidence;
+    # else the configured networks run as if it had not. Off for injected encoders, and for the compact network
+    # unless screen_keypoints is set. Why: a screen not kept costs only time, so it is kept only where the
+    # calibration split had no wrong pose (docs/ALGORITHM.md section 8; BENCHMARKS.md "Calibrated success and
+    # confidence": 0.95 there, 100 % precision)
     cascade: bool = True
     cascade_min_confidence: float = 0.95
+    # the screen's keypoints: the first of the farthest-point keypoints (a prefix, so the next networks reuse its
+    # patches, and its descriptors when the network is the same); None: all. Lite: 500 (docs/ALGORITHM.md section 8)
+    screen_keypoints: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.screen_keypoints is not None and self.screen_keypoints < 1:
+            raise ConfigError(f"early_exit.screen_keypoints must be None or at least 1, got {self.screen_keypoints}")
 
 
 @dataclass(frozen=True)
@@ -548,14 +556,15 @@ def _coerce(hint: Any, value: Any, where: str):
 PRESETS: dict[str, BufferXConfig] = {
     "default": BufferXConfig(),
     # BUFFER-X-Lite (docs/ALGORITHM.md section 8): the global scale first, CompactSpinNet with the correlation yaw,
-    # the KISS solver and the early exit on the solver's or the consensus support ("support", tau_N = 20); no
-    # cascade (the network is the compact one already). Why: each choice registers as many pairs as the one it
-    # replaces in less time (docs/ALGORITHM.md section 8; BENCHMARKS.md "Lite design: first scale, tau_N,
-    # keypoints", "Compact descriptor network", "Lite early exit")
+    # the KISS solver and the early exit on the solver's or the consensus support ("support", tau_N = 20); the
+    # screen on the first 500 keypoints. Why: each choice registers as many pairs as the one it replaces in less
+    # time (docs/ALGORITHM.md section 8; BENCHMARKS.md "Lite design: first scale, tau_N, keypoints", "Compact
+    # descriptor network", "Lite early exit")
     "lite": BufferXConfig(
         network=NetworkConfig(architecture="compact", yaw_method="correlation"),
         solver=SolverConfig(name="kiss"),
-        early_exit=EarlyExitConfig(enabled=True, first_scale="global", min_inliers=20, rule="support", cascade=False),
+        early_exit=EarlyExitConfig(enabled=True, first_scale="global", min_inliers=20, rule="support",
+                                   screen_keypoints=500),
     ),
 }
 

@@ -251,13 +251,19 @@ class CloudFeatures:
         self.encoder, self.cache, self.timer = encoder, cache, timer
         self._keypoints: dict[int, np.ndarray] = {}
         self._patches: dict[tuple[str, float], tuple[np.ndarray, patches.FramedPatches]] = {}
+        self._heads: dict[tuple[str, float, str], ScaleFeatures] = {}  # first looks, by scale, radius, encoder
         self._fingerprint: str | None = None
 
-    def at(self, scale: str, radius: float, encoder: "PatchEncoder | None" = None, *, keep_patches: bool = False
-           ) -> ScaleFeatures:
+    def at(self, scale: str, radius: float, encoder: "PatchEncoder | None" = None, *, keep_patches: bool = False,
+           first: int | None = None) -> ScaleFeatures:
         """The features at ``scale`` with ``encoder`` (None: the one given at construction). keep_patches: hold
-        this scale's patches for the next call at it (with another encoder), which takes them."""
+        this scale's patches for the next call at it (with another encoder), which takes them. first: only the
+        first ``first`` keypoints' features (a first look, never cached; with keep_patches a later call at this
+        scale with the same encoder encodes only the other keypoints: farthest-point keypoints and per-patch
+        draws are prefixes, so the features are those of one call on all of them)."""
         encoder = self.encoder if encoder is None else encoder
+        if first is not None:
+            return self._first_look(scale, radius, encoder, first, keep_patches)
         if self.cache is None:
             return self._compute(scale, radius, encoder, keep_patches)
         if self._fingerprint is None:
@@ -266,7 +272,8 @@ class CloudFeatures:
                          self.region)
         return self.cache.get_or_compute(key, lambda: self._compute(scale, radius, encoder, keep_patches))
 
-    def _compute(self, scale: str, radius: float, encoder: "PatchEncoder", keep_patches: bool) -> ScaleFeatures:
+    def _framed(self, scale: str, radius: float, keep_patches: bool) -> tuple[np.ndarray, patches.FramedPatches]:
+        """This scale's keypoints and framed patches: held ones (taken unless kept again), else computed."""
         draw = self.settings.keypoint_draw(scale)
         framed = self._patches.pop((scale, float(radius)), None)
         if framed is None:
@@ -275,5 +282,41 @@ class CloudFeatures:
         if keep_patches:
             self._patches[(scale, float(radius))] = framed
         self._keypoints[draw] = framed[0]
-        return scale_features(self.points_down, self.settings, scale, radius, encoder, role=self.role,
-                              timer=self.timer, framed=framed)
+        return framed
+
+    def _first_look(self, scale: str, radius: float, encoder: "PatchEncoder", first: int, keep_patches: bool
+                    ) -> ScaleFeatures:
+        keypoints, patch_set = self._framed(scale, radius, keep_patches)
+        head = scale_features(self.points_down, self.settings, scale, radius, encoder, role=self.role,
+                              timer=self.timer, framed=(keypoints[:first], _first_patches(patch_set, first)))
+        if keep_patches:
+            self._heads[(scale, float(radius), _encoder_identity(encoder))] = head
+        return head
+
+    def _compute(self, scale: str, radius: float, encoder: "PatchEncoder", keep_patches: bool) -> ScaleFeatures:
+        keypoints, patch_set = self._framed(scale, radius, keep_patches)
+        head = self._heads.pop((scale, float(radius), _encoder_identity(encoder)), None)
+        if head is None:
+            return scale_features(self.points_down, self.settings, scale, radius, encoder, role=self.role,
+                                  timer=self.timer, framed=(keypoints, patch_set))
+        done = len(head.keypoints)  # the first look's keypoints: encode only the others
+        if done >= len(keypoints):
+            return head
+        rest = patches.FramedPatches(*(field[done:] for field in patch_set))
+        tail = scale_features(self.points_down, self.settings, scale, radius, encoder, role=self.role,
+                              timer=self.timer, framed=(keypoints[done:], rest))
+        return ScaleFeatures(keypoints, patch_set.frames, np.concatenate([head.descriptors, tail.descriptors]),
+                             _concatenate(head.equivariant, tail.equivariant))
+
+
+def _first_patches(patch_set: patches.FramedPatches, first: int) -> patches.FramedPatches:
+    return patches.FramedPatches(*(field[:first] for field in patch_set))
+
+
+def _concatenate(head: Any, tail: Any) -> Any:
+    """Two encoders' outputs in keypoint order: numpy arrays (ONNX Runtime) or torch tensors (torch encoders)."""
+    if isinstance(head, np.ndarray):
+        return np.concatenate([head, tail])
+    import torch
+
+    return torch.cat([head, tail])

@@ -97,12 +97,14 @@ class BufferX:
         return self._loaded
 
     def _screen_models(self) -> Models | None:
-        """The compact network and correlation yaw of ``early_exit.cascade``; None when it does not apply (off,
-        the configured network is the compact one already, or the networks were injected)."""
+        """The compact network and correlation yaw of ``early_exit.cascade``; the configured networks when they are
+        the compact one and the screen sees fewer keypoints (``screen_keypoints``); None when it does not apply
+        (off, the compact network on every keypoint, or injected networks)."""
         cfg = self.config
-        if not (cfg.early_exit.enabled and cfg.early_exit.cascade) or cfg.network.architecture == "compact" \
-                or self._injected:
+        if not (cfg.early_exit.enabled and cfg.early_exit.cascade) or self._injected:
             return None
+        if cfg.network.architecture == "compact":
+            return self._models() if cfg.early_exit.screen_keypoints is not None else None
         if self._screening is None:
             self._screening = load_models(dataclasses.replace(cfg.network, architecture="compact",
                                                               yaw_method="correlation"))
@@ -289,10 +291,13 @@ class BufferX:
         return solution, check, tuple(trace)
 
     def _match_scale(self, scale: str, radius: float, clouds: list[CloudFeatures], models: Models, run: RunLog,
-                     keep_patches: bool) -> tuple[ScaleMatches, ScaleTrace]:
-        """Both clouds' features at one scale -> mutual matches (L) -> per-match yaw -> one hypothesis each."""
+                     screening: bool) -> tuple[ScaleMatches, ScaleTrace]:
+        """Both clouds' features at one scale -> mutual matches (L) -> per-match yaw -> one hypothesis each.
+        screening: the cascade's look (its patches, and its first keypoints' features, are kept for what follows)."""
         run.announce(f"features {scale}")
-        source, target = (cloud.at(scale, radius, models.encoder, keep_patches=keep_patches) for cloud in clouds)
+        first = self.config.early_exit.screen_keypoints if screening else None
+        source, target = (cloud.at(scale, radius, models.encoder, keep_patches=screening, first=first)
+                          for cloud in clouds)
         yaw = models.yaw
         run.announce(f"matching {scale}")
         with run.timed("matching"):

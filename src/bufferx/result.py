@@ -120,9 +120,10 @@ class ScaleTrace:
     before the verification, its num_solver_inliers, and exited (whether the early exit stopped there);
     otherwise None. elapsed_s: seconds from the start of the registration to the end of the scale's
     step: its features and matches, and the solve that followed it (alone with the early exit, the
-    exit's check included; pooled at the last scale). cascade: the step is the compact network's screening
-    of the first scale (``early_exit.cascade``; exited: whether its pose was kept), not a scale of the
-    configured networks, so ``RegistrationResult.scales_used`` leaves it out unless it was kept.
+    exit's check included; pooled at the last scale). cascade: the step is the screening of the first scale
+    (``early_exit.cascade``: the compact network, on the first ``screen_keypoints`` keypoints when set; exited:
+    whether its pose was kept), not a scale of the configured run, so ``RegistrationResult.scales_used`` leaves
+    it out unless it was kept.
     """
 
     scale: str
