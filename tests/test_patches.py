@@ -52,6 +52,20 @@ def test_gather_strict_radius_keypoint_last_and_padding():
     np.testing.assert_array_equal(offsets[1], 0.0)  # isolated keypoint: all slots hold the keypoint
 
 
+def test_framed_patches_of_a_head_and_its_tail_are_those_of_the_whole_list():
+    # lite's screen frames its first keypoints alone, the rest later (skip): the same patches, draws, frames
+    from bufferx.patches import framed_patches
+
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-1, 1, size=(3000, 3))
+    keypoints = points[:120]
+    whole = framed_patches(points, keypoints, 0.4, 32, "lrf", np.zeros(3), np.random.default_rng(5))
+    head = framed_patches(points, keypoints[:50], 0.4, 32, "lrf", np.zeros(3), np.random.default_rng(5))
+    tail = framed_patches(points, keypoints[50:], 0.4, 32, "lrf", np.zeros(3), np.random.default_rng(5), skip=50)
+    for got_head, got_tail, expected in zip(head, tail, whole):
+        np.testing.assert_array_equal(np.concatenate([got_head, got_tail]), expected)
+
+
 def test_gather_keeps_a_random_subset_not_the_nearest():
     rng = np.random.default_rng(0)
     points = rng.uniform(-1, 1, size=(4000, 3))

@@ -151,16 +151,18 @@ def scale_patches(
     keypoints: np.ndarray | None = None,
     region: Ball | None = None,
     timer: StageTimer = _untimed,
+    skip: int = 0,
 ) -> tuple[np.ndarray, patches.FramedPatches]:
     """One cloud's keypoints and framed patches at one scale: what its features are computed from, with any
-    encoder. -> (keypoints (M, 3), ``patches.FramedPatches``); arguments as in ``scale_features``."""
+    encoder. -> (keypoints (M, 3), ``patches.FramedPatches``); arguments as in ``scale_features``; skip: the
+    keypoints given are the scale's keypoints after the first ``skip`` (``patches.gather_patches_with_counts``)."""
     if keypoints is None:
         with timer("keypoints"):
             keypoints = select_keypoints(points_down, settings, scale, region)
     with timer("patches"):
         framed = patches.framed_patches(points_down, keypoints, radius, settings.points_per_patch, settings.mode,
                                         np.asarray(settings.sensor_origin),
-                                        stream_rng(settings.seed, "patches", SCALE_NAMES.index(scale)))
+                                        stream_rng(settings.seed, "patches", SCALE_NAMES.index(scale)), skip)
     return keypoints, framed
 
 
@@ -272,23 +274,33 @@ class CloudFeatures:
                          self.region)
         return self.cache.get_or_compute(key, lambda: self._compute(scale, radius, encoder, keep_patches))
 
-    def _framed(self, scale: str, radius: float, keep_patches: bool) -> tuple[np.ndarray, patches.FramedPatches]:
-        """This scale's keypoints and framed patches: held ones (taken unless kept again), else computed."""
+    def _framed(self, scale: str, radius: float, keep_patches: bool, first: int | None = None
+                ) -> tuple[np.ndarray, patches.FramedPatches]:
+        """This scale's keypoints and framed patches, of the first ``first`` keypoints (None: all): from what is
+        held (taken unless kept again), the missing ones computed; a first look computes only its own."""
         draw = self.settings.keypoint_draw(scale)
-        framed = self._patches.pop((scale, float(radius)), None)
-        if framed is None:
-            framed = scale_patches(self.points_down, self.settings, scale, radius, keypoints=self._keypoints.get(draw),
-                                   region=self.region, timer=self.timer)
+        keypoints = self._keypoints.get(draw)
+        if keypoints is None:
+            with self.timer("keypoints"):
+                keypoints = select_keypoints(self.points_down, self.settings, scale, self.region)
+            self._keypoints[draw] = keypoints
+        wanted = len(keypoints) if first is None else min(first, len(keypoints))
+        held = self._patches.pop((scale, float(radius)), None)
+        done = 0 if held is None else len(held[1].offsets)
+        if done < wanted:
+            _, more = scale_patches(self.points_down, self.settings, scale, radius, keypoints=keypoints[done:wanted],
+                                    timer=self.timer, skip=done)
+            held = (keypoints, more if held is None else patches.FramedPatches(
+                *(np.concatenate([a, b]) for a, b in zip(held[1], more))))
         if keep_patches:
-            self._patches[(scale, float(radius))] = framed
-        self._keypoints[draw] = framed[0]
-        return framed
+            self._patches[(scale, float(radius))] = held
+        return keypoints[:wanted], patches.FramedPatches(*(field[:wanted] for field in held[1]))
 
     def _first_look(self, scale: str, radius: float, encoder: "PatchEncoder", first: int, keep_patches: bool
                     ) -> ScaleFeatures:
-        keypoints, patch_set = self._framed(scale, radius, keep_patches)
+        keypoints, patch_set = self._framed(scale, radius, keep_patches, first)
         head = scale_features(self.points_down, self.settings, scale, radius, encoder, role=self.role,
-                              timer=self.timer, framed=(keypoints[:first], _first_patches(patch_set, first)))
+                              timer=self.timer, framed=(keypoints, patch_set))
         if keep_patches:
             self._heads[(scale, float(radius), _encoder_identity(encoder))] = head
         return head
@@ -307,10 +319,6 @@ class CloudFeatures:
                               timer=self.timer, framed=(keypoints[done:], rest))
         return ScaleFeatures(keypoints, patch_set.frames, np.concatenate([head.descriptors, tail.descriptors]),
                              _concatenate(head.equivariant, tail.equivariant))
-
-
-def _first_patches(patch_set: patches.FramedPatches, first: int) -> patches.FramedPatches:
-    return patches.FramedPatches(*(field[:first] for field in patch_set))
 
 
 def _concatenate(head: Any, tail: Any) -> Any:

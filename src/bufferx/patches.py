@@ -40,7 +40,8 @@ class Patches(NamedTuple):
 
 
 def gather_patches_with_counts(
-    points: np.ndarray, keypoints: np.ndarray, radius: float, points_per_patch: int, rng: np.random.Generator
+    points: np.ndarray, keypoints: np.ndarray, radius: float, points_per_patch: int, rng: np.random.Generator,
+    skip: int = 0,
 ) -> Patches:
     """Neighbourhoods of M keypoints in an (N, 3) cloud -> Patches (offsets (M, P, 3) float64).
 
@@ -48,7 +49,9 @@ def gather_patches_with_counts(
     with the keypoint (its own copy when it is a cloud point) carry offset 0, which is what
     the last slot and the padding hold already. The neighbours are put in a random order
     (a uniformly random P - 1 of them when there are more): later steps take points in
-    patch order, so a fixed order would bias them towards low cloud indices.
+    patch order, so a fixed order would bias them towards low cloud indices. skip: the keypoints follow
+    ``skip`` others of one list, whose draws come first (so a list's patches are the same in one call or in
+    a head and a tail).
     """
     points = np.asarray(points, dtype=np.float64)
     keypoints = np.asarray(keypoints, dtype=np.float64)
@@ -67,7 +70,7 @@ def gather_patches_with_counts(
         return Patches(offsets, counts)
     grid = hash_grid(points, radius)
     # one independent random stream per keypoint: the parallel kernel stays deterministic
-    seeds = rng.integers(0, 2**63 - 1, size=m, dtype=np.int64)
+    seeds = rng.integers(0, 2**63 - 1, size=skip + m, dtype=np.int64)[skip:]
     gather_ball_samples(
         points, grid.order, grid.keys, grid.starts, grid.low, grid.dims, grid.cell_size,
         np.ascontiguousarray(keypoints), float(radius), seeds, offsets, counts,
@@ -230,9 +233,11 @@ def framed_patches(
     mode: str,
     sensor_origin: np.ndarray,
     rng: np.random.Generator,
+    skip: int = 0,
 ) -> FramedPatches:
-    """gather -> frame ('lrf': PCA LRF; 'gravity': the vertical) -> canonical yaw -> rotate, for M keypoints."""
-    patches = gather_patches_with_counts(points, keypoints, radius, points_per_patch, rng)
+    """gather -> frame ('lrf': PCA LRF; 'gravity': the vertical) -> canonical yaw -> rotate, for M keypoints
+    (skip: as in ``gather_patches_with_counts``; every other step is per patch)."""
+    patches = gather_patches_with_counts(points, keypoints, radius, points_per_patch, rng, skip)
     if mode == "lrf":
         frames = lrf_rotations(patches.offsets, np.asarray(keypoints) - np.asarray(sensor_origin))
     elif mode == "gravity":
