@@ -26,8 +26,6 @@ from __future__ import annotations
 import math
 import os
 import re
-from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,7 +36,7 @@ from .config import InputConfig
 from .errors import ConfigError, PointCloudError
 from .geometry import bounds, make_transform, pca, translate_frames
 from .io import read_points
-from .threads import worker_count
+from .threads import each_cloud
 
 __all__ = ["CloudInput", "PreparedPair", "UnitsCheck", "as_points", "cap_points", "check_units", "prepare_pair",
            "units_found", "units_warning", "UNIT_SCALES"]
@@ -382,18 +380,6 @@ def prepare_pair(
         src, tgt = src * scale, tgt * scale
     return PreparedPair(src, tgt, offset, (len(src_in.points), len(tgt_in.points)), tuple(warnings),
                         scale=scale, units=units, notes=tuple(notes), spacing=check.spacing)
-
-
-def each_cloud(work: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
-    """``[work(item) for item in items]``, the items side by side on up to ``threads.worker_count()`` threads
-    (the KD-tree builds and NumPy reductions of the input checks release the GIL: the input stage on two
-    clouds takes about half the time on two cores); the first item's exception is the one raised."""
-    workers = min(len(items), worker_count())
-    if workers <= 1:
-        return [work(item) for item in items]
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(work, item) for item in items]
-    return [future.result() for future in futures]
 
 
 def cap_points(points: np.ndarray, cap: int, name: str, rng: np.random.Generator, warnings: list[str]) -> np.ndarray:

@@ -15,8 +15,10 @@ from __future__ import annotations
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from typing import Any
 
 RECHECK_SECONDS = 5.0  # machine load changes; the probe costs a few milliseconds
 
@@ -101,3 +103,16 @@ def worker_count() -> int:
     if numba is not None:
         return int(numba.get_num_threads())
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def each_cloud(work: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+    """``[work(item) for item in items]``, the items side by side on up to ``worker_count()`` threads
+    (SciPy's KD-tree builds and NumPy's large reductions release the GIL: the input stage's checks of two clouds
+    take 0.65-0.8x the time on two cores; the bootstrap's NumPy steps gained nothing so, and numba's parallel
+    kernels are not made for concurrent launches); the first item's exception is the one raised."""
+    workers = min(len(items), worker_count())
+    if workers <= 1:
+        return [work(item) for item in items]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(work, item) for item in items]
+    return [future.result() for future in futures]
