@@ -104,3 +104,38 @@ def test_bounds_are_the_column_minima_and_maxima():
         np.testing.assert_array_equal(low, points.min(axis=0))
         np.testing.assert_array_equal(high, points.max(axis=0))
         assert low.dtype == points.dtype
+
+
+def test_voxel_group_sums_match_the_sorted_grouping_bit_for_bit():
+    from bufferx.kernels import voxel_group_sums
+
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(30_000, 3))
+    packed = rng.integers(0, 700, size=len(points)).astype(np.int64)
+    keys, sums, counts = voxel_group_sums(packed, points)
+    order = np.argsort(keys)
+    unique, group = np.unique(packed, return_inverse=True)
+    np.testing.assert_array_equal(keys[order], unique)
+    np.testing.assert_array_equal(counts[order], np.bincount(group).astype(np.float64))
+    for axis in range(3):  # the same additions in the same order as bincount's
+        np.testing.assert_array_equal(sums[order, axis], np.bincount(group, weights=points[:, axis]))
+    assert list(keys[:3]) == list(dict.fromkeys(packed.tolist()))[:3]  # in order of first appearance
+
+
+def test_voxel_downsample_of_keys_too_wide_to_pack_groups_by_rows():
+    # coordinates 1e15 voxels apart on every axis: the packed key would not fit 62 bits
+    points = np.array([[0.0, 0.0, 0.0], [0.2, 0.2, 0.2], [1e15, -1e15, 1e15], [1e15 + 0.4, -1e15, 1e15]])
+    down = voxel_downsample(points, 1.0)
+    np.testing.assert_allclose(down, [[0.1, 0.1, 0.1], [1e15 + 0.2, -1e15, 1e15]])
+
+
+def test_strided_sample_keeps_distinct_rows_in_order():
+    from bufferx.geometry import strided_sample
+
+    points = np.arange(3 * 1001, dtype=np.float64).reshape(1001, 3)
+    for cap in (2, 3, 500, 999, 1000):
+        sample = strided_sample(points, cap)
+        assert len(sample) == cap
+        assert np.all(np.diff(sample[:, 0]) > 0)  # distinct and in storage order
+        assert sample[0, 0] == points[0, 0] and sample[-1, 0] == points[-1, 0]
+    assert strided_sample(points, 5000) is points

@@ -163,3 +163,19 @@ def test_the_identifiability_oracle_finds_the_candlesticks_turns_and_none_on_an_
     room, room_again = box_scene(rng, 3000), box_scene(rng, 3000)
     centre, axes = object_axes(room_again)
     assert identifiability(room, room_again, np.eye(4), centre, axes, 0.05).identifiable
+
+
+def test_a_pose_and_its_rival_verified_side_by_side_match_one_after_the_other():
+    from bufferx.verification import TargetSurface, strided_sample, verify_pose
+
+    source, target = candlestick_pair()
+    voxel, cfg = 0.004, VerificationConfig()
+    T_rival = about_axis(90.0) @ T_GT
+    check = check_pose(source, target, T_GT, T_rival, voxel, cfg)
+    surface = TargetSurface(target, cfg.normal_neighbours)
+    sample = strided_sample(source, cfg.max_points)
+    first = verify_pose(sample, surface, T_GT, voxel, cfg)
+    second = verify_pose(sample, surface, T_rival, voxel, cfg)
+    np.testing.assert_array_equal(check.verification.T_target_source, first.T_target_source)
+    assert check.verification.overlap == first.overlap
+    assert check.rival_overlap == second.overlap

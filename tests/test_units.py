@@ -257,3 +257,37 @@ def test_every_command_takes_units(command, capsys):
 
     assert main([command, "--help"]) == 0
     assert "--units" in capsys.readouterr().out
+
+
+def _nearest_positive_by_tree(points: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
+    """The reference: SciPy's k-nearest query, copies of the query left out, inf when all k are copies."""
+    from scipy.spatial import cKDTree
+
+    distances, _ = cKDTree(points).query(queries, k=k)
+    distances = distances.reshape(len(queries), -1)
+    return np.where(distances > 0, distances, np.inf).min(axis=1)
+
+
+@pytest.mark.parametrize("case", ["surface", "copies", "tiny", "far_outlier", "sparse_corner"])
+def test_the_grid_gives_the_kd_tree_nearest_positive_distances(case):
+    from bufferx.inputs import _nearest_positive
+
+    rng = np.random.default_rng(5)
+    points = rng.uniform(0.0, 2.0, size=(20_000, 3)) * (1.0, 1.0, 0.01)
+    if case == "copies":  # 9 copies of some points (beyond k = 8: inf), 3 of others (seen past)
+        points = np.concatenate([np.repeat(points[:50], 9, axis=0), np.repeat(points[50:400], 3, axis=0), points])
+    elif case == "tiny":
+        points = points[:5]
+    elif case == "far_outlier":
+        points = np.concatenate([points, [[500.0, -300.0, 40.0]]])
+    elif case == "sparse_corner":  # a few lone points far from the dense sheet: the coarser retry settles them
+        points = np.concatenate([points, rng.uniform(30.0, 60.0, size=(40, 3))])
+    queries = np.ascontiguousarray(points[:: max(1, len(points) // 2000)])
+    if case in ("far_outlier", "sparse_corner"):
+        queries = np.concatenate([queries, points[-5:]])
+    extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    found = _nearest_positive(np.ascontiguousarray(points), queries, extent)
+    expected = _nearest_positive_by_tree(points, queries, min(8, len(points)))
+    np.testing.assert_array_equal(found, expected)
+    if case == "copies":
+        assert np.isinf(found[:5]).all() and np.isfinite(found[-100:]).all()

@@ -112,10 +112,16 @@ def canonical_frame(points: np.ndarray, max_points: int = 100_000) -> tuple[np.n
     sample = strided_sample(np.asarray(points, dtype=np.float64), max_points)
     centre = sample.mean(axis=0)
     _, axes = pca(sample)
-    skew = np.sum(((sample - centre) @ axes[:, :2]) ** 3, axis=0)
+    along = (sample - centre) @ axes[:, :2]
+    skew = np.sum(along * along * along, axis=0)  # not ** 3: NumPy's pow took 10 ms of 18 on 100k points
     axes[:, :2] *= np.where(skew < 0.0, -1.0, 1.0)
     axes[:, 2] = np.cross(axes[:, 0], axes[:, 1])
     return centre, axes
+
+
+def in_frame(points: np.ndarray, frame: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """points (N, 3) in the coordinates of frame = (centre (3,), axes (3, 3) as columns), ``canonical_frame``'s."""
+    return (points - frame[0]) @ frame[1]
 
 
 def strided_sample(points: np.ndarray, max_points: int) -> np.ndarray:
@@ -123,8 +129,9 @@ def strided_sample(points: np.ndarray, max_points: int) -> np.ndarray:
     storage order (voxel order after downsampling)."""
     if len(points) <= max_points:
         return points
-    index = np.unique(np.linspace(0, len(points) - 1, max_points).astype(np.int64))
-    return points[index]
+    # the step (N - 1) / (max_points - 1) exceeds 1, so the floored positions are distinct and increasing
+    # already (no np.unique: it cost 10 ms on a 300k-point cloud)
+    return points[np.linspace(0, len(points) - 1, max_points).astype(np.int64)]
 
 
 def local_normals(points: np.ndarray, neighbour_index: np.ndarray) -> np.ndarray:

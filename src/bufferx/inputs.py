@@ -30,13 +30,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .config import InputConfig
 from .errors import ConfigError, PointCloudError
 from .geometry import bounds, make_transform, pca, translate_frames
 from .io import read_points
-from .threads import each_cloud
+from .kernels import nearest_positive_distances
+from .threads import side_by_side
 
 __all__ = ["CloudInput", "PreparedPair", "UnitsCheck", "as_points", "cap_points", "check_units", "prepare_pair",
            "units_found", "units_warning", "UNIT_SCALES"]
@@ -119,8 +119,11 @@ def _xyz_float64(array: np.ndarray, name: str) -> np.ndarray:
 
 
 def _drop_non_finite(points: np.ndarray, name: str, min_points: int) -> tuple[np.ndarray, list[str]]:
-    finite = np.isfinite(points).all(axis=1)
-    n_dropped = int(len(points) - finite.sum())
+    # the flat test first: row by row (axis=1 over three columns) is 3x slower, and most clouds are all finite
+    n_dropped = 0
+    if not np.isfinite(points).all():
+        finite = np.isfinite(points).all(axis=1)
+        n_dropped = int(len(points) - finite.sum())
     warnings = []
     if n_dropped:
         warnings.append(f"{name}: dropped {n_dropped} of {len(points)} points with NaN/Inf coordinates")
@@ -133,7 +136,8 @@ def _drop_non_finite(points: np.ndarray, name: str, min_points: int) -> tuple[np
 
 
 def _check_coordinate_range(points: np.ndarray, name: str) -> None:
-    largest = float(np.abs(points).max())
+    low, high = bounds(points)  # |x| is largest at a column's minimum or maximum; no (N, 3) temporary
+    largest = float(max(np.abs(low).max(), np.abs(high).max()))
     if largest > MAX_ABS_COORDINATE:
         raise PointCloudError(f"{name}: coordinates reach {largest:.3g}, beyond the {MAX_ABS_COORDINATE:g} bufferx "
                               "accepts (float64 keeps under 0.1 units of resolution there); check the units, "
@@ -204,19 +208,33 @@ def check_units(points: np.ndarray) -> UnitsCheck:
     """(N, 3) cloud -> UnitsCheck. Deterministic (no random draws) and cheap (one KD-tree, ~0.05 s at 300k points)."""
     points = np.asarray(points, dtype=np.float64)
     queries = points[:: max(1, len(points) // _SPACING_QUERIES)]
-    # the nearest point at a distance: copies of a point (up to 7 here) say nothing about the spacing
-    # an unbalanced tree builds 3x faster (0.07 s against 0.21 s at 313k points) for these few queries
-    distances, _ = cKDTree(points, balanced_tree=False, compact_nodes=False).query(queries, k=min(8, len(points)))
-    nearest = np.where(distances > 0, distances, np.inf).min(axis=1)
-    nearest = nearest[np.isfinite(nearest)]
-    spacing = float(np.median(nearest)) if len(nearest) else 0.0
     low, high = bounds(points)
     extent = float(np.linalg.norm(high - low))
+    # the nearest point at a distance: a point with 8 or more copies (itself included) is left out, as a
+    # k = 8 nearest-neighbour query would see only the copies. A grid around the queries and not a KD-tree: for
+    # 2,000 queries the tree's build dominated (32 ms against 6 ms at 313k points), same distances
+    nearest = _nearest_positive(np.ascontiguousarray(points), np.ascontiguousarray(queries), extent)
+    nearest = nearest[np.isfinite(nearest)]
+    spacing = float(np.median(nearest)) if len(nearest) else 0.0
     likely: tuple[str, ...] = ()
     if spacing >= MAX_METRE_SPACING:
         candidates = [unit for unit in ("mm", "cm") if spacing * UNIT_SCALES[unit] < MAX_METRE_SPACING]
         likely = tuple(sorted(candidates, key=lambda u: abs(math.log(spacing * UNIT_SCALES[u] / _TYPICAL_SPACING_M))))
     return UnitsCheck(spacing, extent, likely)
+
+
+def _nearest_positive(points: np.ndarray, queries: np.ndarray, extent: float) -> np.ndarray:
+    """``kernels.nearest_positive_distances`` (k = 8) for every query (Q,): first with cells of about twice a
+    surface's spacing (extent / sqrt(N)), then 4x coarser for the queries they left unsettled (sparse regions)."""
+    cell = 2.4 * extent / math.sqrt(len(points)) if extent > 0.0 else 1.0
+    cell = max(cell, extent / 2.0**20)  # the packed cell index fits in int64
+    nearest = np.full(len(queries), np.nan)
+    todo = np.arange(len(queries))
+    while len(todo):
+        nearest[todo] = nearest_positive_distances(points, queries[todo], min(8, len(points)), cell)
+        todo = todo[np.isnan(nearest[todo])]
+        cell *= 4.0
+    return nearest
 
 
 def _pair_units_check(checks: list[UnitsCheck]) -> UnitsCheck:
@@ -365,13 +383,13 @@ def prepare_pair(
     source's scale is what is unknown); its unit applies to both clouds.
     """
     roles = (("source", source),) if target_is_source else (("source", source), ("target", target))
-    clouds = each_cloud(lambda role: as_points(role[1], name=role[0], min_points=cfg.min_points), roles)
+    clouds = side_by_side(lambda role: as_points(role[1], name=role[0], min_points=cfg.min_points), roles)
     src_in, tgt_in = clouds[0], clouds[-1]
     warnings = [warning for cloud in clouds for warning in cloud.warnings]
     src = cap_points(src_in.points, cfg.max_points, "source", rng, warnings)  # the draws in a fixed order
     tgt = src if target_is_source else cap_points(tgt_in.points, cfg.max_points, "target", rng, warnings)
     checked = (tgt,) if units_from_target else (src,) if target_is_source else (src, tgt)
-    check = _pair_units_check(each_cloud(check_units, checked))
+    check = _pair_units_check(side_by_side(check_units, checked))
     scale, units, unit_warnings, notes = _units_findings(check, cfg.units)
     warnings += unit_warnings
     offset = tgt.mean(axis=0) if cfg.subtract_offset else np.zeros(3)

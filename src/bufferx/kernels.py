@@ -18,6 +18,7 @@ first call, within noise (BENCHMARKS.md "First call").
 """
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from typing import NamedTuple
@@ -85,6 +86,150 @@ def hash_grid(points: np.ndarray, radius: float) -> HashGrid:
     order = np.argsort(packed, kind="stable")
     keys, starts = np.unique(packed[order], return_index=True)
     return HashGrid(order, keys, np.append(starts, len(points)).astype(np.int64), low, dims, cell_size)
+
+
+@numba.njit(**_JIT)
+def voxel_group_sums(packed, points):
+    """Group points by packed voxel key in one pass: (keys (K,) int64 in order of first appearance, sums (K, 3)
+    float64, counts (K,) float64). packed (N,) int64, points (N, 3) float64.
+
+    Each group's sum adds its points in input order starting from 0.0, as ``np.bincount(group, weights)`` does,
+    so the centroids match the sort-based grouping bit for bit; only the K distinct keys need sorting after it
+    (a 300k-point cloud: 4 ms instead of 20 ms for ``np.unique(..., return_inverse=True)``).
+    """
+    n = len(packed)
+    bits = 1
+    while (1 << bits) < 2 * n:
+        bits += 1
+    size = 1 << bits
+    mask = size - 1
+    shift = np.uint64(64 - bits)
+    slot_key = np.empty(size, np.int64)
+    slot_group = np.full(size, -1, np.int64)
+    group = np.empty(n, np.int64)
+    keys = np.empty(n, np.int64)
+    count = 0
+    for i in range(n):
+        key = packed[i]
+        slot = np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> shift)
+        while slot_group[slot] >= 0 and slot_key[slot] != key:
+            slot = (slot + 1) & mask
+        if slot_group[slot] < 0:
+            slot_group[slot] = count
+            slot_key[slot] = key
+            keys[count] = key
+            count += 1
+        group[i] = slot_group[slot]
+    sums = np.zeros((count, 3))
+    counts = np.zeros(count)
+    for i in range(n):
+        g = group[i]
+        sums[g, 0] += points[i, 0]
+        sums[g, 1] += points[i, 1]
+        sums[g, 2] += points[i, 2]
+        counts[g] += 1.0
+    return keys[:count].copy(), sums, counts
+
+
+@numba.njit(inline="always")
+def _cell_slot(key, slot_key, slot_used, mask, shift):
+    """The open-addressed table's slot of ``key``: where it is, or the free slot it would take."""
+    slot = np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> shift)
+    while slot_used[slot] and slot_key[slot] != key:
+        slot = (slot + 1) & mask
+    return slot
+
+
+@numba.njit(**_JIT)
+def nearest_positive_distances(points, queries, max_coincident, cell_size):
+    """Per query (Q, 3), NaN where unsettled (below): the distance to its nearest point of points (N, 3) at a positive distance, or inf when
+    ``max_coincident`` or more points coincide with it (a k-nearest query of k = max_coincident would see only
+    copies of it). Exact whatever ``cell_size``; only the speed depends on it (a few points a cell is best).
+
+    Only the grid cells next to a query are kept (3 x 3 x 3 around each, a small table that stays in cache):
+    one pass over the points buckets those that fall in them, and each query reads its 27 cells. A query
+    whose nearest positive distance exceeds ``cell_size`` is not settled by them (a point outside them may be
+    nearer) and gets NaN: ask again for those with a larger cell.
+    Distances are sqrt(dx^2 + dy^2 + dz^2), summed in that order as SciPy's KD-tree does.
+    """
+    n = len(points)
+    low = np.empty(3)
+    high = np.empty(3)
+    for k in range(3):
+        low[k] = points[0, k]
+        high[k] = points[0, k]
+    for i in range(n):
+        for k in range(3):
+            low[k] = min(low[k], points[i, k])
+            high[k] = max(high[k], points[i, k])
+    dims = np.empty(3, np.int64)
+    for k in range(3):
+        dims[k] = np.int64(math.floor((high[k] - low[k]) / cell_size)) + 1
+    bits = 1
+    while (1 << bits) < 2 * 27 * len(queries) + 2:
+        bits += 1
+    size = 1 << bits
+    mask = size - 1
+    shift = np.uint64(64 - bits)
+    slot_key = np.empty(size, np.int64)
+    slot_used = np.zeros(size, np.bool_)
+    query_cell = np.empty((len(queries), 3), np.int64)
+    for qi in range(len(queries)):
+        for k in range(3):
+            query_cell[qi, k] = min(max(np.int64(math.floor((queries[qi, k] - low[k]) / cell_size)), 0), dims[k] - 1)
+        for ix in range(max(query_cell[qi, 0] - 1, 0), min(query_cell[qi, 0] + 2, dims[0])):
+            for iy in range(max(query_cell[qi, 1] - 1, 0), min(query_cell[qi, 1] + 2, dims[1])):
+                for iz in range(max(query_cell[qi, 2] - 1, 0), min(query_cell[qi, 2] + 2, dims[2])):
+                    key = (ix * dims[1] + iy) * dims[2] + iz
+                    slot = _cell_slot(key, slot_key, slot_used, mask, shift)
+                    slot_used[slot] = True
+                    slot_key[slot] = key
+    counts = np.zeros(size + 1, np.int64)
+    point_slot = np.full(n, -1, np.int64)
+    for i in range(n):
+        cx = min(np.int64((points[i, 0] - low[0]) / cell_size), dims[0] - 1)
+        cy = min(np.int64((points[i, 1] - low[1]) / cell_size), dims[1] - 1)
+        cz = min(np.int64((points[i, 2] - low[2]) / cell_size), dims[2] - 1)
+        slot = _cell_slot((cx * dims[1] + cy) * dims[2] + cz, slot_key, slot_used, mask, shift)
+        if slot_used[slot]:
+            point_slot[i] = slot
+            counts[slot + 1] += 1
+    for slot in range(size):
+        counts[slot + 1] += counts[slot]
+    fill = counts[:-1].copy()
+    members = np.empty(counts[size], np.int64)
+    for i in range(n):
+        slot = point_slot[i]
+        if slot >= 0:
+            members[fill[slot]] = i
+            fill[slot] += 1
+    out = np.empty(len(queries))
+    for qi in range(len(queries)):
+        qx, qy, qz = queries[qi, 0], queries[qi, 1], queries[qi, 2]
+        best = np.inf
+        coincident = 0
+        for ix in range(max(query_cell[qi, 0] - 1, 0), min(query_cell[qi, 0] + 2, dims[0])):
+            for iy in range(max(query_cell[qi, 1] - 1, 0), min(query_cell[qi, 1] + 2, dims[1])):
+                for iz in range(max(query_cell[qi, 2] - 1, 0), min(query_cell[qi, 2] + 2, dims[2])):
+                    slot = _cell_slot((ix * dims[1] + iy) * dims[2] + iz, slot_key, slot_used, mask, shift)
+                    for m in range(counts[slot], counts[slot + 1]):
+                        j = members[m]
+                        dx = points[j, 0] - qx
+                        dy = points[j, 1] - qy
+                        dz = points[j, 2] - qz
+                        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                        if d > 0.0:
+                            best = min(best, d)
+                        else:
+                            coincident += 1
+        covers_all = True
+        for k in range(3):
+            covers_all = covers_all and query_cell[qi, k] <= 1 and query_cell[qi, k] >= dims[k] - 2
+        if not (best <= cell_size or covers_all):  # a point outside the 27 cells may be nearer
+            out[qi] = np.nan
+            continue
+        out[qi] = best if coincident < max_coincident else np.inf
+    return out
 
 
 @numba.njit(inline="always")

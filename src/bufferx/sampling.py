@@ -10,8 +10,8 @@ import math
 import numpy as np
 
 from .errors import PointCloudError
-from .geometry import bounds
-from .kernels import farthest_points, hash_grid
+from .geometry import bounds, in_frame
+from .kernels import farthest_points, hash_grid, voxel_group_sums
 
 # floor(p / v) must fit in int64 with room for the key arithmetic below.
 _MAX_VOXEL_INDEX = 2.0**61
@@ -35,32 +35,28 @@ def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return scaled.astype(np.int64)
 
 
-def _voxel_groups(keys: np.ndarray) -> tuple[int, np.ndarray]:
-    """Group (N, 3) int64 keys -> (number of voxels, (N,) group index), groups sorted by key.
-
-    One packed int64 key per point when the key ranges allow it (fast 1-D unique);
-    otherwise a row-wise unique. Both orders are lexicographic in (x, y, z).
-    """
+def _packed_keys(keys: np.ndarray) -> np.ndarray | None:
+    """(N, 3) int64 keys -> (N,) int64, one packed key per point in lexicographic (x, y, z) order, or None when
+    the key ranges do not fit in 62 bits."""
     low, high = bounds(keys)
     shifted = keys - low
     extent = (high - low).astype(np.float64) + 1.0
-    if extent[0] * extent[1] * extent[2] < 2.0**62:
-        ny, nz = int(extent[1]), int(extent[2])
-        packed = (shifted[:, 0] * ny + shifted[:, 1]) * nz + shifted[:, 2]
-        unique, inverse = np.unique(packed, return_inverse=True)
-    else:
-        unique, inverse = np.unique(shifted, axis=0, return_inverse=True)
-    return len(unique), inverse.reshape(-1)
+    if extent[0] * extent[1] * extent[2] >= 2.0**62:
+        return None
+    ny, nz = int(extent[1]), int(extent[2])
+    return (shifted[:, 0] * ny + shifted[:, 1]) * nz + shifted[:, 2]
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float,
-                     frame: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                     frame: tuple[np.ndarray, np.ndarray] | None = None, local: np.ndarray | None = None) -> np.ndarray:
     """Centroid of the points in each occupied voxel of edge ``voxel_size``.
 
     points (N, 3) float -> (K, 3) float64, K = occupied voxels, ordered by voxel key
     (x, then y, then z of floor(p / v)). Memory is O(N): no dense grid. frame: (centre (3,), axes (3, 3)) to lay
     the grid out in (``geometry.canonical_frame``: then a moved copy of the cloud gives the moved centroids, in
     the same order); None: the input axes from the origin. The centroids are means of the input coordinates.
+    local (N, 3): the points already in the frame's coordinates, ``geometry.in_frame(points, frame)`` (the
+    bootstrap computes them once for the grid and the viewpoint); None: computed here.
     """
     points = _as_points(points, "voxel_downsample points")
     if not (math.isfinite(voxel_size) and voxel_size > 0):
@@ -69,8 +65,17 @@ def voxel_downsample(points: np.ndarray, voxel_size: float,
         return np.empty((0, 3))
     if not np.all(np.isfinite(points)):
         raise PointCloudError("voxel_downsample: points contain NaN or infinite coordinates")
-    local = points if frame is None else (points - frame[0]) @ frame[1]
-    count, group = _voxel_groups(voxel_keys(local, voxel_size))
+    if local is None:
+        local = points if frame is None else in_frame(points, frame)
+    keys = voxel_keys(local, voxel_size)
+    packed = _packed_keys(keys)
+    if packed is not None:  # the common case: a hash pass, then only the distinct keys sorted
+        distinct, sums, occupancy = voxel_group_sums(packed, np.ascontiguousarray(points))
+        order = np.argsort(distinct)
+        return sums[order] / occupancy[order, None]
+    _, group = np.unique(keys, axis=0, return_inverse=True)  # lexicographic too
+    group = group.reshape(-1)
+    count = int(group.max()) + 1
     occupancy = np.bincount(group, minlength=count).astype(np.float64)
     sums = np.stack([np.bincount(group, weights=points[:, axis], minlength=count) for axis in range(3)], axis=1)
     return sums / occupancy[:, None]

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..config import BootstrapConfig
 from ..errors import ConfigError, PointCloudError
-from ..geometry import pca
+from ..geometry import bounds, pca
 from ..patch_radii import check_cloud
 
 Mode = Literal["lrf", "gravity"]
@@ -63,8 +63,8 @@ def analyse_shape(points: np.ndarray, sample_ratio: float, rng: np.random.Genera
     v3 = eigenvectors[:, 2].copy()
     projection = points @ v3
     # the box along the principal axes: unlike the axis-aligned one, its diagonal does not change with the pose
-    along_axes = points @ eigenvectors
-    bbox = along_axes.max(axis=0) - along_axes.min(axis=0)
+    low, high = bounds(points @ eigenvectors)
+    bbox = high - low
     eigenvalues = np.maximum(eigenvalues, 0.0)  # eigh can return -1e-19 for flat clouds
     eigenvalues.flags.writeable = False
     v3.flags.writeable = False

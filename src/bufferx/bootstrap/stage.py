@@ -15,7 +15,7 @@ import numpy as np
 
 from ..config import SCALE_NAMES, BootstrapConfig
 from ..errors import ConfigError
-from ..geometry import canonical_frame
+from ..geometry import canonical_frame, in_frame
 from ..patch_radii import check_cloud
 from ..sampling import voxel_downsample
 from .estimate import BootstrapEstimate
@@ -39,6 +39,7 @@ class _Shapes:
     disagreement: float
     mode: Mode
     frames: dict[str, tuple[np.ndarray, np.ndarray]]  # per role: geometry.canonical_frame of its cloud
+    local: dict[str, np.ndarray]  # per role: its cloud in that frame (geometry.in_frame), for the grid and viewpoint
 
 
 def run_bootstrap(
@@ -88,7 +89,8 @@ def _analyse(clouds: dict[str, np.ndarray], cfg: BootstrapConfig, rng: np.random
     voxel = pinned_voxel if pinned_voxel is not None else voxel_size_from_shape(shapes[reference], cfg)
     # grids laid out in each cloud's own frame: how the cloud was placed does not change what they keep
     frames = {role: canonical_frame(points) for role, points in clouds.items()}
-    downs = {role: voxel_downsample(points, voxel, frames[role]) for role, points in clouds.items()}
+    local = {role: in_frame(points, frames[role]) for role, points in clouds.items()}
+    downs = {role: voxel_downsample(points, voxel, frames[role], local[role]) for role, points in clouds.items()}
     # the up-direction guard of mode B: deterministic, no draws (the other stages' draws are unchanged)
     disc_like = sum(shape.is_disc_like(cfg.sphericity_threshold) for shape in shapes.values())
     ground_normals = ups_decide(disc_like, cfg)  # else the ups are only reported: the cheap start will do
@@ -96,13 +98,14 @@ def _analyse(clouds: dict[str, np.ndarray], cfg: BootstrapConfig, rng: np.random
            for role, down in downs.items()}
     disagreement = up_disagreement_deg(ups["source"], ups["target"])
     mode = choose_mode(shapes["source"], shapes["target"], cfg, disagreement)
-    return _Shapes(shapes, reference, voxel, downs, disc_like, ups, disagreement, mode, frames)
+    return _Shapes(shapes, reference, voxel, downs, disc_like, ups, disagreement, mode, frames, local)
 
 
 def _estimate(clouds: dict[str, np.ndarray], first: _Shapes, cfg: BootstrapConfig, rng: np.random.Generator,
               pinned_voxel: float | None, pinned: tuple[float, ...] | None) -> BootstrapEstimate:
     """The second half: view points, overlap region, radii (draws: the FPS start of the radius queries)."""
-    viewpoint = {role: estimate_viewpoint(points, first.frames[role]) for role, points in clouds.items()}
+    viewpoint = {role: estimate_viewpoint(points, first.frames[role], first.local[role])
+                 for role, points in clouds.items()}
     for point in viewpoint.values():
         if point is not None:
             point.flags.writeable = False

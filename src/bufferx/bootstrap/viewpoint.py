@@ -7,7 +7,7 @@ import numpy as np
 
 from ..config import BootstrapConfig
 from ..errors import ConfigError
-from ..geometry import bounds
+from ..geometry import bounds, in_frame
 from .shape import Role, positive_finite
 
 REACH_QUANTILE = 0.99  # a cloud's reach: this quantile of its downsampled points' distances from its viewpoint
@@ -16,7 +16,8 @@ VIEWPOINT_CELLS = 5  # the viewpoint: the median of the raw points in this many 
 VIEWPOINT_MIN_SHARE = 0.25  # a scanner's cloud: its densest cells hold at least this share of the points
 
 
-def estimate_viewpoint(points: np.ndarray, frame: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
+def estimate_viewpoint(points: np.ndarray, frame: tuple[np.ndarray, np.ndarray] | None = None,
+                       local: np.ndarray | None = None) -> np.ndarray | None:
     """Where a scanning sensor stood, from its raw points alone: (N, 3) -> (3,), or None for a cloud of
     even density (no single scanner: fused RGB-D, CAD, an object merged from views).
 
