@@ -165,7 +165,7 @@ def test_the_identifiability_oracle_finds_the_candlesticks_turns_and_none_on_an_
     assert identifiability(room, room_again, np.eye(4), centre, axes, 0.05).identifiable
 
 
-def test_a_pose_and_its_rival_verified_side_by_side_match_one_after_the_other():
+def test_check_pose_reports_verify_pose_of_the_pose_and_of_its_rival():
     from bufferx.verification import TargetSurface, strided_sample, verify_pose
 
     source, target = candlestick_pair()

@@ -108,9 +108,9 @@ def worker_count() -> int:
 def side_by_side(work: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
     """``[work(item) for item in items]``, the items side by side on up to ``worker_count()`` threads; the first
     item's exception is the one raised. For work that releases the GIL: SciPy's KD-tree builds and queries and
-    NumPy's large reductions (the input stage's checks of the two clouds take 0.65-0.8x the time on two cores,
-    the verification of a pose and its rival about 0.6x); the bootstrap's NumPy steps gained nothing so, and
-    numba's parallel kernels are not made for concurrent launches."""
+    NumPy's large reductions (the input stage's checks of the two clouds take 0.65-0.8x the time on two cores);
+    the bootstrap's NumPy steps and the verification of a pose and its rival (many small KD-tree queries)
+    gained nothing so, and numba's parallel kernels are not made for concurrent launches."""
     workers = min(len(items), worker_count())
     if workers <= 1:
         return [work(item) for item in items]

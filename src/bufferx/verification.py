@@ -27,7 +27,6 @@ No randomness: the pipeline's random stream is untouched.
 from __future__ import annotations
 
 import math
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +36,6 @@ from scipy.spatial.transform import Rotation
 from .config import VerificationConfig
 from .evidence import AGREEMENT_MAX_ROTATION_DEG, AGREEMENT_MAX_SHIFT_VOXELS, RIVAL_ADVANTAGE_Z
 from .geometry import local_normals, median_displacement, rotation_error_deg, strided_sample
-from .threads import side_by_side
 
 __all__ = ["ALIKE_MAX_Z", "AlikePose", "OVERLAP_RADIUS_VOXELS", "PoseCheck", "TargetSurface", "Verification",
            "aligned_overlap", "check_pose", "overlap_mask", "point_to_plane_step", "strided_sample", "verify_pose"]
@@ -84,7 +82,6 @@ class TargetSurface:
         self.tree = cKDTree(self.points, balanced_tree=False, compact_nodes=False)
         self.neighbours = max(3, min(int(neighbours), len(self.points)))
         self._normals = np.full((len(self.points), 3), np.nan)
-        self._normals_lock = threading.Lock()  # a pose and its rival are verified side by side
 
     def robust_pairs(self, points: np.ndarray, T: np.ndarray, cutoff: float, min_pairs: int = 6
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
@@ -113,12 +110,11 @@ class TargetSurface:
     def normals(self, index: np.ndarray) -> np.ndarray:
         """(len(index), 3) unit normals of the target points ``index`` (sign arbitrary). Each point's normal is
         computed once, from its own neighbours only, so it is the same whichever pose asked first."""
-        with self._normals_lock:
-            missing = np.unique(index[np.isnan(self._normals[index, 0])])
-            if len(missing):
-                _, nb = self.tree.query(self.points[missing], k=self.neighbours)
-                self._normals[missing] = local_normals(self.points, nb)
-            return self._normals[index]
+        missing = np.unique(index[np.isnan(self._normals[index, 0])])
+        if len(missing):
+            _, nb = self.tree.query(self.points[missing], k=self.neighbours)
+            self._normals[missing] = local_normals(self.points, nb)
+        return self._normals[index]
 
 
 def verify_pose(
@@ -223,10 +219,10 @@ def check_pose(
         alike = () if T_rival is None else _alike(sample, T_target_source, T_rival, rival, advantage, voxel)
         return PoseCheck(None, aligned_overlap(sample, surface, T_target_source, voxel), rival, T_rival is not None,
                          advantage, alike)
+    verified = verify_pose(sample, surface, T_target_source, voxel, cfg)
     if T_rival is None:
-        verified = verify_pose(sample, surface, T_target_source, voxel, cfg)
         return PoseCheck(verified, verified.overlap, 0.0)
-    verified, rival = side_by_side(lambda T: verify_pose(sample, surface, T, voxel, cfg), (T_target_source, T_rival))
+    rival = verify_pose(sample, surface, T_rival, voxel, cfg)
     distinct = (rotation_error_deg(rival.T_target_source[:3, :3], verified.T_target_source[:3, :3]) > RIVAL_MIN_ROTATION_DEG
                 or median_displacement(sample, rival.T_target_source, verified.T_target_source) / voxel
                 > RIVAL_MIN_SHIFT_VOXELS)
