@@ -130,3 +130,21 @@ def test_register_reuses_the_target_features_for_a_second_source():
     again = BufferX(config, encoder=oracle, yaw=CorrelationYaw()).register(sources[1], pair.target, seed=2)
     np.testing.assert_array_equal(again.T_target_source, second.T_target_source)
     assert first.voxel_size == second.voxel_size
+
+
+@pytest.mark.parametrize("kind", ["numpy", "torch"])
+def test_stacked_maps_read_rows_as_the_joined_maps_would(kind):
+    from bufferx.feature_cache import StackedMaps
+
+    rng = np.random.default_rng(0)
+    head, tail = rng.normal(size=(7, 2, 3)).astype(np.float32), rng.normal(size=(5, 2, 3)).astype(np.float32)
+    if kind == "torch":
+        torch = pytest.importorskip("torch")
+        head, tail = torch.from_numpy(head), torch.from_numpy(tail)
+    joined = np.concatenate([np.asarray(head), np.asarray(tail)])
+    stacked = StackedMaps(head, tail)
+    assert len(stacked) == 12
+    for index in ([3, 0, 6], [11, 7, 8], [9, 2, 11, 0, 7, 6], np.zeros(0, dtype=np.int64)):
+        rows = stacked[np.asarray(index, dtype=np.int64)]
+        assert type(rows) is type(head)
+        np.testing.assert_array_equal(np.asarray(rows), joined[np.asarray(index, dtype=np.int64)])

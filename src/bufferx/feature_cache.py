@@ -69,13 +69,48 @@ class ScaleFeatures:
     """Keypoint features of one cloud at one scale. M keypoints.
 
     ``equivariant`` is whatever the encoder returns: a torch tensor (the torch encoders) or a
-    numpy array (the ONNX Runtime encoders, nn/onnx_runtime.py); this module never converts it.
+    numpy array (the ONNX Runtime encoders, nn/onnx_runtime.py); this module never converts it. Features
+    encoded in two parts (a first look, then the rest) hold ``StackedMaps``; read any of them by rows
+    (``equivariant[index]``).
     """
 
     keypoints: np.ndarray  # (M, 3) working frame
     frames: np.ndarray  # (M, 3, 3) local frames (patches.framed_patches)
     descriptors: np.ndarray  # (M, D)
-    equivariant: torch.Tensor | np.ndarray  # (M, 32, 7, 20)
+    equivariant: "torch.Tensor | np.ndarray | StackedMaps"  # (M, 32, 7, 20)
+
+
+class StackedMaps:
+    """The equivariant maps (M, 32, 7, 20) of keypoints encoded in parts, read by rows without joining them:
+    only the matched keypoints' maps are ever read, and joining 1,000 keypoints' maps (18 MB) took 29 ms."""
+
+    def __init__(self, head: Any, tail: Any):
+        self.parts = (head, tail)
+        self.split = len(head)
+
+    def __len__(self) -> int:
+        return self.split + len(self.parts[1])
+
+    def __getitem__(self, index: np.ndarray) -> Any:
+        """index (L,) int rows -> their maps (L, 32, 7, 20), of the parts' own type, in the order asked."""
+        index = np.asarray(index, dtype=np.int64)
+        in_head = index < self.split
+        if in_head.all():
+            return _rows(self.parts[0], index)
+        if not in_head.any():
+            return _rows(self.parts[1], index - self.split)
+        head_at, tail_at = np.flatnonzero(in_head), np.flatnonzero(~in_head)
+        joined = _concatenate(_rows(self.parts[0], index[head_at]), _rows(self.parts[1], index[tail_at] - self.split))
+        return _rows(joined, np.argsort(np.concatenate([head_at, tail_at]), kind="stable"))
+
+
+def _rows(maps: Any, index: np.ndarray) -> Any:
+    """maps[index] for a numpy array or a torch tensor (indexed with a tensor: numpy index arrays are copied)."""
+    if isinstance(maps, np.ndarray):
+        return maps[index]
+    import torch
+
+    return maps[torch.from_numpy(index)]
 
 
 @dataclass(frozen=True)
@@ -318,7 +353,7 @@ class CloudFeatures:
         tail = scale_features(self.points_down, self.settings, scale, radius, encoder, role=self.role,
                               timer=self.timer, framed=(keypoints[done:], rest))
         return ScaleFeatures(keypoints, patch_set.frames, np.concatenate([head.descriptors, tail.descriptors]),
-                             _concatenate(head.equivariant, tail.equivariant))
+                             StackedMaps(head.equivariant, tail.equivariant))
 
 
 def _concatenate(head: Any, tail: Any) -> Any:
