@@ -5,7 +5,9 @@ patch points within 0.8 / 3 of each of 420 cell centres") and the bounded random
 gather have no equivalent in NumPy, SciPy, PyTorch or Open3D; their vectorised versions
 spend most of their time building index lists. Measured on this project's 2-core CPU
 (BENCHMARKS.md, "Speed"): binning 3,000 KITTI patches 4.1 s (vectorised PyTorch) ->
-0.05 s here, with bit-identical output.
+0.05 s here, with bit-identical output. The two grouping kernels (``voxel_group_sums``,
+``nearest_positive_distances``) replace library calls for a measured reason, given in their docstrings:
+NumPy's sort-based ``np.unique`` and a SciPy KD-tree do the job with the same results, 3-5x slower.
 
 Every kernel is compiled on first use and cached on disk (``cache=True``), so only the
 first run on a machine pays the compile time (10-20 s on a 2-core AVX2 CPU, BENCHMARKS.md
