@@ -64,7 +64,8 @@ def _oracle_setup(num_keypoints: int = 80):
 
     pair = make_pair(3, kind="object")
     oracle = GroundTruthOracle(pair.T_target_source, pair.target.mean(axis=0))
-    config = BufferXConfig().replace(keypoints={"num_keypoints": num_keypoints})
+    # the counts below are the first attempt's features; the overlap pass's: tests/test_overlap_pass.py
+    config = BufferXConfig().replace(keypoints={"num_keypoints": num_keypoints}, overlap_pass={"enabled": False})
     return pair, oracle, config
 
 

@@ -161,7 +161,7 @@ def test_default_exits_after_the_global_scale_when_its_pose_is_flagged(small_con
         return False, 0.0, "test: not flagged"
 
     monkeypatch.setattr(pipeline_module, "judge", never_flagged)
-    pipeline = oracle_pipeline(pair, config)
+    pipeline = oracle_pipeline(pair, config.replace(overlap_pass={"enabled": False}))  # no second look after it
     result = pipeline.register(pair.source, pair.target, seed=0)
     assert result.scales_used == ("global", "middle", "local") and pipeline._encoder.calls == 6
     assert result.trace[0].exited is False and judged  # the exit asked, was told no, and every scale ran
@@ -272,7 +272,8 @@ class RandomRecorder:
 
 def test_overlap_region_draws_the_far_keypoints_near_its_viewpoint_and_a_failed_pose_retries_on_the_whole_clouds():
     near, far = ring_scan((0.0, 0.0), 15.0, 1, per_ring=300), ring_scan((1.0, 0.5), 100.0, 2, per_ring=3000)
-    config = BufferXConfig().replace(keypoints={"num_keypoints": 200}, scales=("middle",))
+    config = BufferXConfig().replace(keypoints={"num_keypoints": 200}, scales=("middle",),
+                                     overlap_pass={"enabled": False})  # the retry alone (the pass would follow it)
     recorder = RandomRecorder()
     stages: list[str] = []
     result = BufferX(config, encoder=recorder, yaw=CorrelationYaw()).register(near, far, seed=0,
@@ -399,7 +400,7 @@ def test_triple_hypotheses_register_where_every_per_match_hypothesis_is_wrong(sm
     offset = pair.target.mean(axis=0)
     outcomes = {}
     for setting in ("lrf", "off"):
-        config = small_config.replace(consensus={"triple_hypotheses": setting})
+        config = small_config.replace(consensus={"triple_hypotheses": setting}, overlap_pass={"enabled": False})
         pipeline = BufferX(config, encoder=GroundTruthOracle(pair.T_target_source, offset), yaw=ScrambledYaw())
         result = pipeline.register(pair.source, pair.target, seed=0)
         outcomes[setting] = transform_errors(result.T_target_source, pair.T_target_source)[1]
@@ -409,7 +410,7 @@ def test_triple_hypotheses_register_where_every_per_match_hypothesis_is_wrong(sm
     lidar = make_pair(3, kind="outdoor_lidar")
     runs = []
     for setting in ("lrf", "off"):
-        config = small_config.replace(consensus={"triple_hypotheses": setting})
+        config = small_config.replace(consensus={"triple_hypotheses": setting}, overlap_pass={"enabled": False})
         runs.append(oracle_pipeline(lidar, config).register(lidar.source, lidar.target, seed=0))
     assert runs[0].mode == "gravity"
     np.testing.assert_array_equal(runs[0].T_target_source, runs[1].T_target_source)

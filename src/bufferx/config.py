@@ -420,6 +420,23 @@ class VerificationConfig:
 
 
 @dataclass(frozen=True)
+class OverlapPassConfig:
+    """[ours] One more look at a pair whose pose is not judged a success, after the retry: the first scale again,
+    its keypoints drawn only in the overlap the pose and its distinct rival imply (docs/ALGORITHM.md section 1.8)."""
+
+    # True / False (False: no pass, the reference)
+    enabled: bool = True
+    # a point lies in a pose's overlap when a point of the other cloud is within this many voxels under the pose;
+    # > 0. Why: the verification's widest cut-off (verify.distances_voxels), so a pose a degree or a voxel off
+    # still marks its whole overlap (docs/ALGORITHM.md section 1.8)
+    radius_voxels: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not self.radius_voxels > 0:
+            raise ConfigError(f"overlap_pass.radius_voxels must be > 0, got {self.radius_voxels}")
+
+
+@dataclass(frozen=True)
 class BufferXConfig:
     input: InputConfig = field(default_factory=InputConfig)
     bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
@@ -431,6 +448,7 @@ class BufferXConfig:
     early_exit: EarlyExitConfig = field(default_factory=EarlyExitConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     verify: VerificationConfig = field(default_factory=VerificationConfig)
+    overlap_pass: OverlapPassConfig = field(default_factory=OverlapPassConfig)
     # the scales run, in this order: a non-empty subset of SCALE_NAMES (the reference code's order); the early
     # exit moves its first scale to the front (docs/ALGORITHM.md section 6.2)
     scales: tuple[str, ...] = SCALE_NAMES

@@ -20,7 +20,7 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from contextlib import AbstractContextManager, nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
@@ -36,10 +36,12 @@ if TYPE_CHECKING:
     from .nn.encoders import PatchEncoder
 
 __all__ = [
+    "CandidateMask",
     "CloudFeatures",
     "FeatureCache",
     "FeatureKey",
     "FeatureSettings",
+    "Region",
     "STREAMS",
     "ScaleFeatures",
     "cloud_fingerprint",
@@ -143,7 +145,7 @@ class FeatureKey:
     scale: str
     radius: float
     encoder: str
-    region: Ball | None = None
+    region: Region | None = None
 
 
 def cloud_fingerprint(points: np.ndarray) -> str:
@@ -162,17 +164,53 @@ def _encoder_identity(encoder: Any) -> str:
 Ball = tuple[float, float, float, float]  # (x, y, z, radius) in the working frame
 
 
-def select_keypoints(points_down: np.ndarray, settings: FeatureSettings, scale: str, region: Ball | None = None
+@dataclass(frozen=True)
+class CandidateMask:
+    """Where a cloud's keypoints may lie, as a boolean mask (K,) over its downsampled points (the overlap pass,
+    docs/ALGORITHM.md section 1.8). Compared and hashed by a digest of its values, so a ``FeatureKey`` holding
+    one is a cache key like any other."""
+
+    mask: np.ndarray = field(compare=False, repr=False)
+    digest: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        mask = np.ascontiguousarray(self.mask, dtype=bool)
+        if mask.ndim != 1:
+            raise ValueError(f"a candidate mask is one flag per point, (K,); got shape {mask.shape}")
+        digest = hashlib.blake2b(str(mask.shape).encode(), digest_size=16)
+        digest.update(np.packbits(mask).tobytes())
+        object.__setattr__(self, "mask", mask)
+        object.__setattr__(self, "digest", digest.hexdigest())
+
+    @property
+    def count(self) -> int:
+        return int(self.mask.sum())
+
+
+Region = Ball | CandidateMask  # where the keypoints may lie: a ball (the bootstrap's overlap region) or a mask
+
+
+def in_region(points_down: np.ndarray, region: Region) -> np.ndarray:
+    """(K, 3) -> (K,) bool: the points of ``region`` (within the ball, or flagged by the mask, which must have
+    one flag per point)."""
+    if isinstance(region, CandidateMask):
+        if len(region.mask) != len(points_down):
+            raise ValueError(f"candidate mask of {len(region.mask)} flags for {len(points_down)} points")
+        return region.mask
+    return in_ball(points_down, region)
+
+
+def select_keypoints(points_down: np.ndarray, settings: FeatureSettings, scale: str, region: Region | None = None
                      ) -> np.ndarray:
     """(K, 3) -> (min(num_keypoints, K'), 3) farthest-point keypoints from the scale's keypoint stream.
 
-    region: only the K' points within this ball are candidates (the bootstrap's overlap region); None:
-    all K. An empty ball falls back to all points.
+    region: only the K' points of the region are candidates (``in_region``: the bootstrap's overlap ball, the
+    overlap pass's mask); None: all K. An empty region falls back to all points.
     """
     rng = stream_rng(settings.seed, "keypoints", settings.keypoint_draw(scale))
     candidates = points_down
     if region is not None:
-        inside = points_down[in_ball(points_down, region)]
+        inside = points_down[in_region(points_down, region)]
         candidates = inside if len(inside) else points_down
     return candidates[sampling.farthest_point_sampling(candidates, settings.num_keypoints, rng)]
 
@@ -184,7 +222,7 @@ def scale_patches(
     radius: float,
     *,
     keypoints: np.ndarray | None = None,
-    region: Ball | None = None,
+    region: Region | None = None,
     timer: StageTimer = _untimed,
     skip: int = 0,
 ) -> tuple[np.ndarray, patches.FramedPatches]:
@@ -210,7 +248,7 @@ def scale_features(
     *,
     role: str,
     keypoints: np.ndarray | None = None,
-    region: Ball | None = None,
+    region: Region | None = None,
     timer: StageTimer = _untimed,
     framed: tuple[np.ndarray, patches.FramedPatches] | None = None,
 ) -> ScaleFeatures:
@@ -283,7 +321,7 @@ class CloudFeatures:
     come from ``cache`` when given."""
 
     def __init__(self, points_down: np.ndarray, role: str, settings: FeatureSettings, encoder: "PatchEncoder",
-                 cache: FeatureCache | None = None, timer: StageTimer = _untimed, region: Ball | None = None) -> None:
+                 cache: FeatureCache | None = None, timer: StageTimer = _untimed, region: Region | None = None) -> None:
         self.points_down, self.role, self.settings, self.region = points_down, role, settings, region
         self.encoder, self.cache, self.timer = encoder, cache, timer
         self._keypoints: dict[int, np.ndarray] = {}

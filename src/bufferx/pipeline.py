@@ -19,17 +19,18 @@ from typing import Any
 import numpy as np
 
 from . import bootstrap as bootstrap_stage
-from . import consensus, initial_pose, matching, similarity
+from . import consensus, initial_pose, matching, overlap_pass, similarity
 from .bootstrap import BootstrapEstimate
 from .config import BufferXConfig
 from .confidence import evidence_report, judge
 from .errors import ConfigError
 from .evidence import Evidence, ScaleMatches
-from .feature_cache import CloudFeatures, FeatureCache, FeatureSettings, stream_rng
+from .feature_cache import CandidateMask, CloudFeatures, FeatureCache, FeatureSettings, stream_rng
 from .geometry import make_transform
 from .inputs import PreparedPair, prepare_pair
 from .nn.encoders import Models, PatchEncoder, YawEstimator, load_models, thread_probe
 from .nn.yaw import yaw_radians
+from .overlap_pass import Attempt
 from .result import Refinement, RegistrationResult, ScaleTrace, VerificationReport, with_alternatives
 from .run_log import Progress, RunLog
 from .solvers import make_solver, solver_threshold
@@ -154,14 +155,15 @@ class BufferX:
 
     def _register_rigid(self, prepared: PreparedPair, models: Models, seed: int, run: RunLog,
                         rng: np.random.Generator) -> RegistrationResult:
-        """Steps 1-9 on a prepared pair, with the retry -> the result (timings and warnings: so far)."""
+        """Steps 1-9 on a prepared pair, with the retry and the overlap pass -> the result (timings and warnings: so
+        far). Each runs only after a pose not judged a success and is kept when more confident (sections 1.6, 1.8)."""
         cfg = self.config
         with run.stage("bootstrap"):  # 1. voxel size, overlap region, radii, mode
             boot = bootstrap_stage.run_bootstrap(prepared.source, prepared.target, cfg.bootstrap, rng,
                                                   prepared.sensor_origin)
         run.warnings += boot.warnings
-        result = self._register_from(boot, prepared, models, seed, run)
-        if not result.success:
+        attempt = self._register_from(boot, prepared, models, seed, run)
+        if not attempt.result.success:
             # the overlap region assumes the scans were taken together, the levelling that the lowest points are
             # ground: when the pose is not judged right, solve once more without that assumption
             with run.timed("retry"):  # the whole second try; its stages are also under their own names
@@ -170,15 +172,20 @@ class BufferX:
                 retry = self._second_attempt(fallback, prepared, models, seed, run) if fallback is not None else None
             if retry is not None:
                 first = "the levelled clouds" if boot.levelling is not None else "the overlap region"
-                kept, which = (retry, "the second") if retry.confidence > result.confidence else (result, "the first")
-                note = (f"the pose from {first} was not judged a success (confidence {result.confidence:.2f}); "
-                        f"solved again on {what} (confidence {retry.confidence:.2f}): kept {which}, the more confident")
-                result = dataclasses.replace(kept, notes=kept.notes + (note,))
-        return result
+                attempt = overlap_pass.more_confident(attempt, retry, f"the pose from {first}", f"on {what}")
+        if not attempt.result.success and cfg.overlap_pass.enabled:  # keypoints only where the poses overlap
+            with run.timed("overlap pass"):
+                regions = overlap_pass.overlap_regions(attempt.boot, attempt.poses, cfg.overlap_pass)
+                second = None if regions is None else \
+                    self._second_attempt(attempt.boot, prepared, models, seed, run, regions)
+            if second is not None:
+                marked = f"{regions['source'].count} source, {regions['target'].count} target points"
+                attempt = overlap_pass.more_confident(attempt, second, "the pose", f"on the overlap it implies ({marked})")
+        return attempt.final()
 
     def _register_from(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog
-                       ) -> RegistrationResult:
-        """Steps 2-9 on one bootstrap estimate -> the result (timings and warnings: so far).
+                       ) -> Attempt:
+        """Steps 2-9 on one bootstrap estimate -> the attempt (its result: timings and warnings so far).
 
         With ``early_exit.cascade`` the compact network screens the first scale first: its result when the
         calibrated flag accepts it with confidence >= ``early_exit.cascade_min_confidence``, else the configured
@@ -189,21 +196,23 @@ class BufferX:
         if screen is None:
             return self._attempt(boot, prepared, models, clouds, seed, run, order)
         screened = self._attempt(boot, prepared, screen, clouds, seed, run, order[:1], True)
-        if screened.trace[0].exited:
+        if screened.result.trace[0].exited:
             return screened
-        result = self._attempt(boot, prepared, models, clouds, seed, run, order)
-        return dataclasses.replace(result, trace=screened.trace + result.trace)
+        full = self._attempt(boot, prepared, models, clouds, seed, run, order)
+        return dataclasses.replace(full, result=dataclasses.replace(full.result,
+                                                                    trace=screened.result.trace + full.result.trace))
 
-    def _second_attempt(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog
-                        ) -> RegistrationResult:
-        """The retry on the fallback estimate: its first scale, with the cascade's compact network when there is one
-        (a retried pair pays about 1.1-1.4x its first attempt, not 2x; docs/ALGORITHM.md section 1.6)."""
+    def _second_attempt(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog,
+                        regions: dict[str, CandidateMask] | None = None) -> Attempt:
+        """The retry on the fallback estimate, or the overlap pass (``regions``: per role where its keypoints go):
+        the first scale, with the cascade's compact network when there is one (a retried pair pays about 1.1-1.4x
+        its first attempt, not 2x; docs/ALGORITHM.md sections 1.6, 1.8)."""
         networks = self._screen_models() or models
-        clouds = self._cloud_features(boot, prepared, networks, seed, run)
+        clouds = self._cloud_features(boot, prepared, networks, seed, run, regions)
         return self._attempt(boot, prepared, networks, clouds, seed, run, _scale_order(self.config)[:1])
 
     def _attempt(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, clouds: list[CloudFeatures],
-                 seed: int, run: RunLog, order: list[str], screening: bool = False) -> RegistrationResult:
+                 seed: int, run: RunLog, order: list[str], screening: bool = False) -> Attempt:
         """Steps 2-9 with ``models`` over the scales of ``order``; ``screening``: the cascade's compact first look
         (its patches are kept for the configured networks, its trace step says it was the screening)."""
         cfg = self.config
@@ -239,12 +248,15 @@ class BufferX:
             trace=trace, notes=prepared.notes + boot.notes, runtime=models.runtime,
             scale=solution.residual_scale,  # scale "estimate": the pass's residual, composed by register_similarity
         )
-        return with_alternatives(result, check.alike, lambda T: _to_input(prepared, boot, T))  # fit alike: listed
+        result = with_alternatives(result, check.alike, lambda T: _to_input(prepared, boot, T))  # fit alike: listed
+        rival = (check.rival_pose,) if check.rival_distinct and check.rival_pose is not None else ()
+        return Attempt(result, boot, (T_work, *rival))
 
     # ---- steps --------------------------------------------------------------
-    def _cloud_features(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog
-                        ) -> list[CloudFeatures]:
-        """The source's and the target's ``CloudFeatures`` for one bootstrap estimate."""
+    def _cloud_features(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog,
+                        regions: dict[str, CandidateMask] | None = None) -> list[CloudFeatures]:
+        """The source's and the target's ``CloudFeatures`` for one bootstrap estimate; their keypoints in the
+        bootstrap's region (``keypoint_region``), or per role in ``regions`` when given."""
         cfg = self.config
         clouds = []
         for role, points in (("source", boot.source_down), ("target", boot.target_down)):
@@ -252,7 +264,7 @@ class BufferX:
             settings = FeatureSettings(boot.mode, tuple(float(v) for v in view), int(seed),
                                        cfg.keypoints.num_keypoints, cfg.keypoints.per_scale, cfg.patches.points_per_patch)
             clouds.append(CloudFeatures(points, role, settings, models.encoder, self.feature_cache, run.timed,
-                                        region=boot.keypoint_region(role)))
+                                        region=boot.keypoint_region(role) if regions is None else regions[role]))
         return clouds
 
     def _solve_scales(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models,

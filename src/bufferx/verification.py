@@ -191,7 +191,8 @@ class PoseCheck:
     rival_advantage: how much better the rival fits, as a paired (McNemar) statistic on the one source sample
     both overlaps count: (b - c) / sqrt(b + c), b the points only the rival lands on the target, c those only
     the pose does (0 without a rival or when b + c = 0; about N(0, 1) when the two fit alike); alike: the verified
-    rival as an ``AlikePose`` when it is distinct and fits alike (|rival_advantage| <= ``ALIKE_MAX_Z``), else ().
+    rival as an ``AlikePose`` when it is distinct and fits alike (|rival_advantage| <= ``ALIKE_MAX_Z``), else ();
+    rival_pose (4, 4): the rival pose after the same verification (None without a rival).
     """
 
     verification: Verification | None
@@ -200,6 +201,7 @@ class PoseCheck:
     rival_distinct: bool = False
     rival_advantage: float = 0.0
     alike: tuple[AlikePose, ...] = ()
+    rival_pose: np.ndarray | None = None
 
 
 def check_pose(
@@ -218,7 +220,7 @@ def check_pose(
         advantage = 0.0 if T_rival is None else _advantage(sample, surface, T_target_source, T_rival, voxel)
         alike = () if T_rival is None else _alike(sample, T_target_source, T_rival, rival, advantage, voxel)
         return PoseCheck(None, aligned_overlap(sample, surface, T_target_source, voxel), rival, T_rival is not None,
-                         advantage, alike)
+                         advantage, alike, T_rival)
     verified = verify_pose(sample, surface, T_target_source, voxel, cfg)
     if T_rival is None:
         return PoseCheck(verified, verified.overlap, 0.0)
@@ -229,7 +231,7 @@ def check_pose(
     advantage = _advantage(sample, surface, verified.T_target_source, rival.T_target_source, voxel)
     alike = _alike(sample, verified.T_target_source, rival.T_target_source, rival.overlap, advantage, voxel) \
         if distinct else ()
-    return PoseCheck(verified, verified.overlap, rival.overlap, bool(distinct), advantage, alike)
+    return PoseCheck(verified, verified.overlap, rival.overlap, bool(distinct), advantage, alike, rival.T_target_source)
 
 
 def _alike(sample: np.ndarray, T: np.ndarray, T_rival: np.ndarray, rival_overlap: float, advantage: float,
