@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -25,8 +25,9 @@ from .feature_cache import CandidateMask
 if TYPE_CHECKING:
     from .bootstrap import BootstrapEstimate
     from .result import RegistrationResult
+    from .verification import PoseCheck
 
-__all__ = ["Attempt", "MIN_OVERLAP_POINTS", "implied_overlap", "more_confident", "overlap_regions"]
+__all__ = ["Attempt", "MIN_OVERLAP_POINTS", "implied_overlap", "more_confident", "overlap_regions", "second_look"]
 
 # fewer marked points in either cloud than this and no pass runs: three points are the least that pin a rigid pose
 MIN_OVERLAP_POINTS = 3
@@ -43,6 +44,12 @@ class Attempt:
     boot: BootstrapEstimate
     poses: tuple[np.ndarray, ...]
     tries: tuple[str, ...] = ()
+
+    @classmethod
+    def of(cls, result: RegistrationResult, boot: BootstrapEstimate, T: np.ndarray, check: PoseCheck) -> "Attempt":
+        """The attempt that returned ``result`` at the pose T (4, 4), with the verified rival of its ``check``."""
+        rival = (check.rival_pose,) if check.rival_distinct and check.rival_pose is not None else ()
+        return cls(result, boot, (np.asarray(T, dtype=np.float64), *rival))
 
     def final(self) -> RegistrationResult:
         """The result with the notes on the attempts compared before it."""
@@ -87,3 +94,14 @@ def more_confident(first: Attempt, second: Attempt, tried: str, again: str) -> A
     note = (f"{tried} was not judged a success (confidence {first.result.confidence:.2f}); solved again {again} "
             f"(confidence {second.result.confidence:.2f}): kept {which}, the more confident")
     return dataclasses.replace(kept, tries=first.tries + second.tries + (note,))
+
+
+def second_look(attempt: Attempt, cfg: OverlapPassConfig, solve: Callable[[dict[str, CandidateMask]], Attempt]
+                ) -> Attempt:
+    """The overlap pass after ``attempt`` (its pose not judged a success): ``solve(regions)`` with the keypoints in
+    ``overlap_regions`` of its poses, then the more confident of the two; ``attempt`` itself when there are none."""
+    regions = overlap_regions(attempt.boot, attempt.poses, cfg)
+    if regions is None:
+        return attempt
+    marked = f"{regions['source'].count} source, {regions['target'].count} target points"
+    return more_confident(attempt, solve(regions), "the pose", f"on the overlap it implies ({marked})")

@@ -13,6 +13,7 @@ back to the input frames and units for the result; lengths the result reports go
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -173,14 +174,10 @@ class BufferX:
             if retry is not None:
                 first = "the levelled clouds" if boot.levelling is not None else "the overlap region"
                 attempt = overlap_pass.more_confident(attempt, retry, f"the pose from {first}", f"on {what}")
-        if not attempt.result.success and cfg.overlap_pass.enabled:  # keypoints only where the poses overlap
+        if not attempt.result.success and cfg.overlap_pass.enabled:  # keypoints only where its poses overlap
             with run.timed("overlap pass"):
-                regions = overlap_pass.overlap_regions(attempt.boot, attempt.poses, cfg.overlap_pass)
-                second = None if regions is None else \
-                    self._second_attempt(attempt.boot, prepared, models, seed, run, regions)
-            if second is not None:
-                marked = f"{regions['source'].count} source, {regions['target'].count} target points"
-                attempt = overlap_pass.more_confident(attempt, second, "the pose", f"on the overlap it implies ({marked})")
+                solve = functools.partial(self._second_attempt, attempt.boot, prepared, models, seed, run)
+                attempt = overlap_pass.second_look(attempt, cfg.overlap_pass, solve)
         return attempt.final()
 
     def _register_from(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog
@@ -249,8 +246,7 @@ class BufferX:
             scale=solution.residual_scale,  # scale "estimate": the pass's residual, composed by register_similarity
         )
         result = with_alternatives(result, check.alike, lambda T: _to_input(prepared, boot, T))  # fit alike: listed
-        rival = (check.rival_pose,) if check.rival_distinct and check.rival_pose is not None else ()
-        return Attempt(result, boot, (T_work, *rival))
+        return Attempt.of(result, boot, T_work, check)
 
     # ---- steps --------------------------------------------------------------
     def _cloud_features(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog,
