@@ -221,8 +221,21 @@ def test_config_errors(changes, message):
         BufferXConfig().replace(overlap_pass=changes)
 
 
-def test_presets_carry_the_pass():
+def test_the_pass_runs_the_configured_networks_not_the_screens(pair, monkeypatch):
+    """The cascade's compact network screens the first attempt; the pass encodes with the configured networks."""
+    from bufferx.nn.encoders import Models
+
+    _judge_until_the_pass_as(monkeypatch, (False, 0.3, "test: not flagged"), None)
+    screen = _Recorder(pair)
+    monkeypatch.setattr(BufferX, "_screen_models", lambda self: Models(screen, CorrelationYaw()))
+    result, configured = _register(pair)
+    assert [role for role, _ in screen.batches] == ["source", "target"]  # the screening's first scale only
+    assert len(configured.batches) == 8 and "overlap pass" in result.timings  # three scales, then the pass
+
+
+def test_the_default_runs_the_pass_and_lite_does_not():
     from bufferx.config import PRESETS
 
-    assert PRESETS["default"].overlap_pass == OverlapPassConfig()
+    assert PRESETS["default"].overlap_pass == OverlapPassConfig() and OverlapPassConfig().enabled
+    assert PRESETS["lite"].overlap_pass.enabled is False
     assert BufferXConfig.from_dict(PRESETS["lite"].to_dict()).overlap_pass == PRESETS["lite"].overlap_pass

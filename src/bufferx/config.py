@@ -577,12 +577,14 @@ PRESETS: dict[str, BufferXConfig] = {
     # the KISS solver and the early exit on the solver's or the consensus support ("support", tau_N = 20); the
     # screen on the first 500 keypoints. Why: each choice registers as many pairs as the one it replaces in less
     # time (docs/ALGORITHM.md section 8; BENCHMARKS.md "Lite design: first scale, tau_N, keypoints", "Compact
-    # descriptor network", "Lite early exit")
+    # descriptor network", "Lite early exit"). No overlap pass: lite's attempt is often one first scale, which the
+    # pass repeats (up to 0.97x more), and at the screen's 500 keypoints it changed no pose (docs/ALGORITHM.md 1.8)
     "lite": BufferXConfig(
         network=NetworkConfig(architecture="compact", yaw_method="correlation"),
         solver=SolverConfig(name="kiss"),
         early_exit=EarlyExitConfig(enabled=True, first_scale="global", min_inliers=20, rule="support",
                                    screen_keypoints=500),
+        overlap_pass=OverlapPassConfig(enabled=False),
     ),
 }
 

@@ -24,7 +24,7 @@ from .feature_cache import CandidateMask
 
 if TYPE_CHECKING:
     from .bootstrap import BootstrapEstimate
-    from .result import RegistrationResult
+    from .result import RegistrationResult, ScaleTrace
     from .verification import PoseCheck
 
 __all__ = ["Attempt", "MIN_OVERLAP_POINTS", "implied_overlap", "more_confident", "overlap_regions", "second_look"]
@@ -50,6 +50,10 @@ class Attempt:
         """The attempt that returned ``result`` at the pose T (4, 4), with the verified rival of its ``check``."""
         rival = (check.rival_pose,) if check.rival_distinct and check.rival_pose is not None else ()
         return cls(result, boot, (np.asarray(T, dtype=np.float64), *rival))
+
+    def after(self, trace: tuple[ScaleTrace, ...]) -> "Attempt":
+        """The attempt with ``trace`` (the cascade's screening step) before its own steps."""
+        return dataclasses.replace(self, result=dataclasses.replace(self.result, trace=trace + self.result.trace))
 
     def final(self) -> RegistrationResult:
         """The result with the notes on the attempts compared before it."""

@@ -156,8 +156,7 @@ class BufferX:
 
     def _register_rigid(self, prepared: PreparedPair, models: Models, seed: int, run: RunLog,
                         rng: np.random.Generator) -> RegistrationResult:
-        """Steps 1-9 on a prepared pair, with the retry and the overlap pass -> the result (timings and warnings: so
-        far). Each runs only after a pose not judged a success and is kept when more confident (sections 1.6, 1.8)."""
+        """Steps 1-9 on a prepared pair, then the retry and the overlap pass (sections 1.6, 1.8) -> the result."""
         cfg = self.config
         with run.stage("bootstrap"):  # 1. voxel size, overlap region, radii, mode
             boot = bootstrap_stage.run_bootstrap(prepared.source, prepared.target, cfg.bootstrap, rng,
@@ -170,7 +169,8 @@ class BufferX:
             with run.timed("retry"):  # the whole second try; its stages are also under their own names
                 with run.stage("bootstrap"):
                     fallback, what = bootstrap_stage.retry_estimate(boot, cfg.bootstrap, rng)
-                retry = self._second_attempt(fallback, prepared, models, seed, run) if fallback is not None else None
+                screen = self._screen_models() or models  # the compact network when there is one: ~1.1-1.4x, not 2x
+                retry = self._second_attempt(fallback, prepared, screen, seed, run) if fallback is not None else None
             if retry is not None:
                 first = "the levelled clouds" if boot.levelling is not None else "the overlap region"
                 attempt = overlap_pass.more_confident(attempt, retry, f"the pose from {first}", f"on {what}")
@@ -195,18 +195,14 @@ class BufferX:
         screened = self._attempt(boot, prepared, screen, clouds, seed, run, order[:1], True)
         if screened.result.trace[0].exited:
             return screened
-        full = self._attempt(boot, prepared, models, clouds, seed, run, order)
-        return dataclasses.replace(full, result=dataclasses.replace(full.result,
-                                                                    trace=screened.result.trace + full.result.trace))
+        return self._attempt(boot, prepared, models, clouds, seed, run, order).after(screened.result.trace)
 
     def _second_attempt(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog,
                         regions: dict[str, CandidateMask] | None = None) -> Attempt:
-        """The retry on the fallback estimate, or the overlap pass (``regions``: per role where its keypoints go):
-        the first scale, with the cascade's compact network when there is one (a retried pair pays about 1.1-1.4x
-        its first attempt, not 2x; docs/ALGORITHM.md sections 1.6, 1.8)."""
-        networks = self._screen_models() or models
-        clouds = self._cloud_features(boot, prepared, networks, seed, run, regions)
-        return self._attempt(boot, prepared, networks, clouds, seed, run, _scale_order(self.config)[:1])
+        """The first scale alone with ``models``: the retry on the fallback estimate, or the overlap pass with its
+        keypoints per role in ``regions`` (docs/ALGORITHM.md sections 1.6, 1.8)."""
+        clouds = self._cloud_features(boot, prepared, models, seed, run, regions)
+        return self._attempt(boot, prepared, models, clouds, seed, run, _scale_order(self.config)[:1])
 
     def _attempt(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, clouds: list[CloudFeatures],
                  seed: int, run: RunLog, order: list[str], screening: bool = False) -> Attempt:
@@ -251,16 +247,16 @@ class BufferX:
     # ---- steps --------------------------------------------------------------
     def _cloud_features(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models, seed: int, run: RunLog,
                         regions: dict[str, CandidateMask] | None = None) -> list[CloudFeatures]:
-        """The source's and the target's ``CloudFeatures`` for one bootstrap estimate; their keypoints in the
-        bootstrap's region (``keypoint_region``), or per role in ``regions`` when given."""
+        """The source's and the target's ``CloudFeatures`` for one bootstrap estimate; keypoints in ``regions[role]``
+        when given (the overlap pass), else in the bootstrap's ``keypoint_region``."""
         cfg = self.config
         clouds = []
         for role, points in (("source", boot.source_down), ("target", boot.target_down)):
             view = boot.view_point(role, prepared.sensor_origin, cfg.bootstrap)
             settings = FeatureSettings(boot.mode, tuple(float(v) for v in view), int(seed),
                                        cfg.keypoints.num_keypoints, cfg.keypoints.per_scale, cfg.patches.points_per_patch)
-            clouds.append(CloudFeatures(points, role, settings, models.encoder, self.feature_cache, run.timed,
-                                        region=boot.keypoint_region(role) if regions is None else regions[role]))
+            region = boot.keypoint_region(role) if regions is None else regions[role]
+            clouds.append(CloudFeatures(points, role, settings, models.encoder, self.feature_cache, run.timed, region))
         return clouds
 
     def _solve_scales(self, boot: BootstrapEstimate, prepared: PreparedPair, models: Models,
