@@ -10,8 +10,9 @@ from bufferx import BufferXConfig, ConfigError
 from bufferx.config import OverlapPassConfig
 from bufferx.feature_cache import CandidateMask, FeatureCache, FeatureKey, FeatureSettings, select_keypoints
 from bufferx.nn.encoders import CorrelationYaw
-from bufferx.overlap_pass import MIN_OVERLAP_POINTS, implied_overlap, overlap_regions
+from bufferx.overlap_pass import MIN_OVERLAP_POINTS, Attempt, implied_overlap, overlap_regions, second_look
 from bufferx.pipeline import BufferX
+from bufferx.result import RegistrationResult
 from oracles import GroundTruthOracle
 
 SETTINGS = FeatureSettings(mode="lrf", sensor_origin=(0.0, 0.0, 0.0), seed=0, num_keypoints=50,
@@ -64,6 +65,28 @@ def test_overlap_regions_are_the_union_over_the_poses_at_radius_voxels():
     corner = _Boot(source, np.array([[2.0, 0.0, 0.0], [2.0, 0.1, 0.0], [5.0, 5.0, 5.0]]), 0.05)
     assert overlap_regions(corner, (np.eye(4),), cfg) is None  # only 2 target points marked
     assert MIN_OVERLAP_POINTS == 3
+
+
+def _result(confidence: float) -> RegistrationResult:
+    return RegistrationResult(np.eye(4), False, 0, 0.0, 0, 0.05, {}, "lrf", (), "ransac", {}, confidence=confidence)
+
+
+def test_second_look_needs_a_distinct_rival_and_keeps_the_more_confident():
+    boot = _Boot(_plane(0.0, 2.0), _plane(1.0, 3.0), voxel_size=0.05)
+    calls = []
+
+    def solve(regions, confidence=0.6):
+        calls.append(regions)
+        return Attempt(_result(confidence), boot, (np.eye(4),))
+
+    alone = Attempt(_result(0.2), boot, (np.eye(4),))
+    assert second_look(alone, OverlapPassConfig(), solve) is alone and calls == []  # no rival: no pass
+    first = Attempt(_result(0.2), boot, (np.eye(4), _shift(0.5)))
+    kept = second_look(first, OverlapPassConfig(), solve)
+    assert len(calls) == 1 and set(calls[0]) == {"source", "target"}
+    assert kept.result.confidence == 0.6 and "kept the second" in kept.final().notes[-1]
+    weaker = second_look(first, OverlapPassConfig(), lambda regions: solve(regions, 0.1))
+    assert weaker.result is first.result and "kept the first" in weaker.final().notes[-1]
 
 
 # ---- the candidate mask of the keypoints ---------------------------------------------------------------------------
@@ -157,7 +180,7 @@ def test_after_a_pose_not_judged_a_success_the_keypoints_lie_in_the_overlap_it_i
     result, encoder = _register(pair)
     assert "regions" in seen and "overlap pass" in result.timings
     boot, poses, regions = seen["boot"], seen["poses"], seen["regions"]
-    assert 1 <= len(poses) <= 2  # the returned pose, and its rival when it stayed distinct
+    assert len(poses) == 2  # the returned pose and its distinct rival
     radius = CONFIG.overlap_pass.radius_voxels * boot.voxel_size
     marks = [implied_overlap(boot.source_down, boot.target_down, T, radius) for T in poses]
     expected = {"source": np.any([m[0] for m in marks], axis=0), "target": np.any([m[1] for m in marks], axis=0)}

@@ -103,8 +103,10 @@ def more_confident(first: Attempt, second: Attempt, tried: str, again: str) -> A
 def second_look(attempt: Attempt, cfg: OverlapPassConfig, solve: Callable[[dict[str, CandidateMask]], Attempt]
                 ) -> Attempt:
     """The overlap pass after ``attempt`` (its pose not judged a success): ``solve(regions)`` with the keypoints in
-    ``overlap_regions`` of its poses, then the more confident of the two; ``attempt`` itself when there are none."""
-    regions = overlap_regions(attempt.boot, attempt.poses, cfg)
+    ``overlap_regions`` of its pose and its distinct rival, then the more confident of the two; ``attempt`` itself
+    without a distinct rival (the pass would sample the pose's own overlap alone, which confirms wrong poses as
+    readily as right ones: docs/ALGORITHM.md section 1.8) or without regions."""
+    regions = overlap_regions(attempt.boot, attempt.poses, cfg) if len(attempt.poses) > 1 else None
     if regions is None:
         return attempt
     marked = f"{regions['source'].count} source, {regions['target'].count} target points"
