@@ -10,7 +10,8 @@ from bufferx import BufferXConfig, ConfigError
 from bufferx.config import OverlapPassConfig
 from bufferx.feature_cache import CandidateMask, FeatureCache, FeatureKey, FeatureSettings, select_keypoints
 from bufferx.nn.encoders import CorrelationYaw
-from bufferx.overlap_pass import MIN_OVERLAP_POINTS, Attempt, implied_overlap, overlap_regions, second_look
+from bufferx.overlap_pass import (MIN_OVERLAP_POINTS, Attempt, implied_overlap, more_confident, overlap_regions,
+                                 second_look)
 from bufferx.pipeline import BufferX
 from bufferx.result import RegistrationResult
 from oracles import GroundTruthOracle
@@ -67,26 +68,27 @@ def test_overlap_regions_are_the_union_over_the_poses_at_radius_voxels():
     assert MIN_OVERLAP_POINTS == 3
 
 
-def _result(confidence: float) -> RegistrationResult:
-    return RegistrationResult(np.eye(4), False, 0, 0.0, 0, 0.05, {}, "lrf", (), "ransac", {}, confidence=confidence)
+def _result(confidence: float, success: bool = False) -> RegistrationResult:
+    return RegistrationResult(np.eye(4), success, 0, 0.0, 0, 0.05, {}, "lrf", (), "ransac", {}, confidence=confidence)
 
 
-def test_second_look_needs_a_distinct_rival_and_keeps_the_more_confident():
+def test_second_look_needs_a_distinct_rival_and_keeps_only_a_success():
     boot = _Boot(_plane(0.0, 2.0), _plane(1.0, 3.0), voxel_size=0.05)
     calls = []
 
-    def solve(regions, confidence=0.6):
+    def solve(regions, confidence=0.6, success=False):
         calls.append(regions)
-        return Attempt(_result(confidence), boot, (np.eye(4),))
+        return Attempt(_result(confidence, success), boot, (np.eye(4),))
 
     alone = Attempt(_result(0.2), boot, (np.eye(4),))
     assert second_look(alone, OverlapPassConfig(), solve) is alone and calls == []  # no rival: no pass
     first = Attempt(_result(0.2), boot, (np.eye(4), _shift(0.5)))
-    kept = second_look(first, OverlapPassConfig(), solve)
+    kept = second_look(first, OverlapPassConfig(), solve)  # more confident, but no success: the first stays
     assert len(calls) == 1 and set(calls[0]) == {"source", "target"}
-    assert kept.result.confidence == 0.6 and "kept the second" in kept.final().notes[-1]
-    weaker = second_look(first, OverlapPassConfig(), lambda regions: solve(regions, 0.1))
-    assert weaker.result is first.result and "kept the first" in weaker.final().notes[-1]
+    assert kept.result is first.result and "(confidence 0.60): kept the first" in kept.final().notes[-1]
+    flagged = second_look(first, OverlapPassConfig(), lambda regions: solve(regions, 0.95, True))
+    assert flagged.result.success and "kept the second, judged a success" in flagged.final().notes[-1]
+    assert more_confident(first, solve(None), "the pose", "again").result.confidence == 0.6  # the retry's rule
 
 
 # ---- the candidate mask of the keypoints ---------------------------------------------------------------------------
@@ -197,22 +199,24 @@ def test_after_a_pose_not_judged_a_success_the_keypoints_lie_in_the_overlap_it_i
     assert "confidence 0.30" in note and "kept the second" in note
 
 
-def test_the_pass_is_kept_only_when_more_confident(pair, monkeypatch):
-    _judge_until_the_pass_as(monkeypatch, (False, 0.6, "test: not flagged"), (False, 0.4, "test: weaker"))
+def test_the_pass_is_kept_only_when_judged_a_success(pair, monkeypatch):
+    _judge_until_the_pass_as(monkeypatch, (False, 0.6, "test: not flagged"), (False, 0.7, "test: still weak"))
     kept_first, _ = _register(pair)
     monkeypatch.undo()
     _judge_until_the_pass_as(monkeypatch, (False, 0.6, "test: not flagged"), None)
     without, _ = _register(pair, CONFIG.replace(overlap_pass={"enabled": False}))
+    # more confident but no success: the first pose, confidence and reason as without the pass, and a note
     np.testing.assert_array_equal(kept_first.T_target_source, without.T_target_source)
     assert kept_first.confidence == 0.6 and not kept_first.success and kept_first.scales_used == without.scales_used
-    assert any("(confidence 0.60); solved again on the overlap it implies" in n and "(confidence 0.40): kept the first"
+    assert kept_first.failure_reason == without.failure_reason == "test: not flagged"
+    assert any("(confidence 0.60); solved again on the overlap it implies" in n and "(confidence 0.70): kept the first"
                in n for n in kept_first.notes)
     monkeypatch.undo()
-    # the pass's own judgement decides its flag: more confident but not a success stays no success
-    _judge_until_the_pass_as(monkeypatch, (False, 0.6, "test: not flagged"), (False, 0.7, "test: still weak"))
+    # the judge accepts the pass's pose: it is the result, with its own judgement
+    _judge_until_the_pass_as(monkeypatch, (False, 0.6, "test: not flagged"), (True, 0.9, None))
     kept_second, _ = _register(pair)
-    assert kept_second.confidence == 0.7 and not kept_second.success and kept_second.scales_used == ("global",)
-    assert kept_second.failure_reason == "test: still weak"
+    assert kept_second.success and kept_second.confidence == 0.9 and kept_second.scales_used == ("global",)
+    assert kept_second.failure_reason is None
 
 
 def test_the_pass_features_are_cached_under_their_mask_and_a_cached_run_is_a_fresh_one(pair, monkeypatch):

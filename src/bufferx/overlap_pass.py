@@ -6,9 +6,10 @@ pose with weak evidence, or lose it to a pose that lays two floors on each other
 is not judged a success, the pose and its distinct rival still say where the overlap probably is: this module
 marks, per cloud, the downsampled points that a point of the other cloud lies near under one of those poses
 (``implied_overlap``), as ``CandidateMask`` regions for the keypoints of one more solve (``overlap_regions``), and
-keeps the more confident of two attempts (``more_confident``, also the retry's rule, section 1.6). The pass only
-decides where keypoints are drawn: matching, consensus, solver, verification and the calibrated judgement are the
-pipeline's own, so a pose is never kept for its overlap alone. No randomness.
+keeps that solve's result only when the calibrated judge accepts it (``second_look``; the retry of section 1.6
+keeps the more confident: ``more_confident``). The pass only decides where keypoints are drawn: matching,
+consensus, solver, verification and the judgement are the pipeline's own, so a pose is never kept for its overlap
+alone. No randomness.
 """
 from __future__ import annotations
 
@@ -90,24 +91,32 @@ def overlap_regions(boot: BootstrapEstimate, poses: tuple[np.ndarray, ...], cfg:
 
 
 def more_confident(first: Attempt, second: Attempt, tried: str, again: str) -> Attempt:
-    """The attempt with the higher confidence (a tie keeps the first), with the notes on both tries so far and this
-    one: "``tried`` was not judged a success (confidence ...); solved again ``again`` (confidence ...): kept the
-    first / the second, the more confident"."""
-    keep_second = second.result.confidence > first.result.confidence
+    """The attempt with the higher confidence (a tie keeps the first): the retry's rule (section 1.6)."""
+    return _kept(first, second, second.result.confidence > first.result.confidence, tried, again, "the more confident")
+
+
+def _kept(first: Attempt, second: Attempt, keep_second: bool, tried: str, again: str, why: str) -> Attempt:
+    """``second`` when ``keep_second``, else ``first``, with the notes on both tries so far and this one: "``tried``
+    was not judged a success (confidence ...); solved again ``again`` (confidence ...): kept the first / the
+    second, ``why``"."""
     kept, which = (second, "the second") if keep_second else (first, "the first")
     note = (f"{tried} was not judged a success (confidence {first.result.confidence:.2f}); solved again {again} "
-            f"(confidence {second.result.confidence:.2f}): kept {which}, the more confident")
+            f"(confidence {second.result.confidence:.2f}): kept {which}, {why}")
     return dataclasses.replace(kept, tries=first.tries + second.tries + (note,))
 
 
 def second_look(attempt: Attempt, cfg: OverlapPassConfig, solve: Callable[[dict[str, CandidateMask]], Attempt]
                 ) -> Attempt:
     """The overlap pass after ``attempt`` (its pose not judged a success): ``solve(regions)`` with the keypoints in
-    ``overlap_regions`` of its pose and its distinct rival, then the more confident of the two; ``attempt`` itself
-    without a distinct rival (the pass would sample the pose's own overlap alone, which confirms wrong poses as
-    readily as right ones: docs/ALGORITHM.md section 1.8) or without regions."""
+    ``overlap_regions`` of its pose and its distinct rival, kept only when the calibrated judge accepts its pose;
+    ``attempt`` itself otherwise, and without a distinct rival or regions. Why (docs/ALGORITHM.md section 1.8):
+    evidence drawn where a pose says the clouds overlap reads high for wrong poses too, so a more confident pass
+    that is no success is not a better answer, and its confidence would not be the calibrated one that align and
+    localize weigh; sampling the pose's own overlap alone (no rival) confirmed wrong poses."""
     regions = overlap_regions(attempt.boot, attempt.poses, cfg) if len(attempt.poses) > 1 else None
     if regions is None:
         return attempt
+    second = solve(regions)
     marked = f"{regions['source'].count} source, {regions['target'].count} target points"
-    return more_confident(attempt, solve(regions), "the pose", f"on the overlap it implies ({marked})")
+    why = "judged a success" if second.result.success else "the second is not judged a success either"
+    return _kept(attempt, second, second.result.success, "the pose", f"on the overlap it implies ({marked})", why)
