@@ -42,6 +42,8 @@ def record(csvs: list[str], presets: list[str], out: Path, seed: int) -> dict:
                 done[key] = {"T": result.T_target_source.tolist(), "success": bool(result.success),
                              "right": bool(right), "confidence": float(result.confidence),
                              "seconds": float(result.timings["total"]),
+                             # the overlap pass's part of them (docs/ALGORITHM.md section 1.8; 0 when it did not run)
+                             "overlap_pass_seconds": float(result.timings.get("overlap pass", 0.0)),
                              # the default's compact screen (early_exit.cascade) gave the pose
                              "cascade_kept": any(step.cascade and step.exited for step in result.trace)}
                 atomic_write(out, json.dumps(done, indent=1))
