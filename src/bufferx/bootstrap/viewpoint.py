@@ -28,10 +28,11 @@ def estimate_viewpoint(points: np.ndarray, frame: tuple[np.ndarray, np.ndarray] 
     densest 5 cells hold 41-73 % of their points and the estimate (canonical frame) lies 0.25-4.1 m from the
     sensor; the bunny, CAD and RGB-D clouds' hold 5-7 %. frame: (centre, axes) to lay
     the grid out in (``geometry.canonical_frame``: the estimate then moves with the cloud exactly); None: the
-    input axes.
+    input axes. local: the points already in that frame (``geometry.in_frame``), when the caller has them.
     """
     points = np.asarray(points, dtype=np.float64)
-    local = points if frame is None else (points - frame[0]) @ frame[1]
+    if local is None:
+        local = points if frame is None else in_frame(points, frame)
     low, high = bounds(local)
     diagonal = float(np.linalg.norm(high - low))
     if not diagonal > 0.0:
@@ -42,7 +43,9 @@ def estimate_viewpoint(points: np.ndarray, frame: tuple[np.ndarray, np.ndarray] 
     densest = np.argsort(-counts, kind="stable")[:VIEWPOINT_CELLS]
     if counts[densest].sum() < VIEWPOINT_MIN_SHARE * len(points):
         return None
-    median = np.median(local[np.isin(cell, densest)], axis=0)  # per axis of the grid's frame, so it moves too
+    chosen = np.zeros(len(counts), dtype=bool)
+    chosen[densest] = True  # a table lookup: np.isin sorts all N cell ids
+    median = np.median(local[chosen[cell]], axis=0)  # per axis of the grid's frame, so it moves too
     return median if frame is None else frame[0] + frame[1] @ median
 
 
