@@ -201,10 +201,21 @@ def test_nan_rows_dropped_with_warning(small_config):
 def test_yaw_method_in_the_config_picks_the_estimator():
     from bufferx.nn.encoders import CostNetYaw
 
-    correlation = BufferX(BufferXConfig().replace(network={"yaw_method": "correlation"})).load()
-    costnet = BufferX(BufferXConfig().replace(network={"yaw_method": "costnet"})).load()
+    # runtimes pinned: "auto" takes ONNX Runtime on a CPU without native bfloat16
+    correlation = BufferX(BufferXConfig().replace(network={"yaw_method": "correlation", "runtime": "torch"})).load()
+    costnet = BufferX(BufferXConfig().replace(network={"yaw_method": "costnet", "runtime": "torch"})).load()
     assert isinstance(correlation._yaw, CorrelationYaw)
     assert isinstance(costnet._yaw, CostNetYaw)
+
+
+def test_yaw_method_in_the_config_picks_the_estimator_on_onnx_runtime():
+    pytest.importorskip("onnxruntime")
+    from bufferx.nn.onnx_runtime import NumpyCorrelationYaw, OnnxCostNetYaw
+
+    correlation = BufferX(BufferXConfig().replace(network={"yaw_method": "correlation", "runtime": "onnx"})).load()
+    costnet = BufferX(BufferXConfig().replace(network={"yaw_method": "costnet", "runtime": "onnx"})).load()
+    assert isinstance(correlation._yaw, NumpyCorrelationYaw)
+    assert isinstance(costnet._yaw, OnnxCostNetYaw)
 
 
 def _unit_ball_patches(rng: np.random.Generator, m: int, p: int = 512) -> np.ndarray:
