@@ -3,8 +3,9 @@
 #
 #   benchmarks/speed_suite.sh [CSV] [OUT_DIR]       # CSV: runs/moved/seed0/pairs.csv (move_pairs.py --seed 0)
 #
-# Writes one log per figure under OUT_DIR (runs/speed) and prints them; about 20 minutes on 2 cores.
-# BEFORE=DIR (a checkout of an earlier commit, e.g. a `git worktree`) also times its stages in the same run.
+# Writes one log per figure under OUT_DIR (runs/speed) and prints them; about 40 minutes on 2 cores (BEFORE: 15 more).
+# BEFORE=DIR (a checkout of an earlier commit, e.g. a `git worktree`) also times its stages in the same run,
+# alternating with this tree's.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 csv="${1:-runs/moved/seed0/pairs.csv}"
@@ -25,8 +26,12 @@ done
 export ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2
 "$python" "$root/benchmarks/stages.py" --csv "$csv" --presets default,lite --repeats 3 > "$out/stages-avx2.md"
 if [[ -n "${BEFORE:-}" ]]; then
-  (cd "$BEFORE" && PYTHONPATH="$BEFORE/src" "$python" "$BEFORE/benchmarks/stages.py" --csv "$root/$csv" \
-      --presets default,lite --repeats 3) > "$out/stages-avx2-before.md"
+  # the two trees alternate, three rounds at 2 threads: the machine's drift falls on both alike
+  for round in 1 2 3; do
+    "$python" "$root/benchmarks/stages.py" --csv "$csv" --threads 2 --repeats 3 > "$out/stages-avx2-now-$round.md"
+    (cd "$BEFORE" && PYTHONPATH="$BEFORE/src" "$python" "$BEFORE/benchmarks/stages.py" --csv "$root/$csv" \
+        --threads 2 --repeats 3) > "$out/stages-avx2-before-$round.md"
+  done
 fi
 "$python" -X importtime -c "import bufferx.api" 2> "$out/importtime.txt"
 head -n 100 "$out"/*.md
