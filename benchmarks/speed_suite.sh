@@ -8,7 +8,7 @@
 # alternating with this tree's.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-csv="${1:-runs/moved/seed0/pairs.csv}"
+csv="$(realpath "${1:-runs/moved/seed0/pairs.csv}")"  # absolute: the BEFORE tree runs from its own folder
 out="${2:-runs/speed}"
 python="${PYTHON:-$root/.venv/bin/python}"
 three="rgbd_3dm_redkitchen_4_to_0,hetero_croon_real_173137_left_to_top,outdoor_lidar_kitti00_000010_to_000000"
@@ -29,7 +29,7 @@ if [[ -n "${BEFORE:-}" ]]; then
   # the two trees alternate, three rounds at 2 threads: the machine's drift falls on both alike
   for round in 1 2 3; do
     "$python" "$root/benchmarks/stages.py" --csv "$csv" --threads 2 --repeats 3 > "$out/stages-avx2-now-$round.md"
-    (cd "$BEFORE" && PYTHONPATH="$BEFORE/src" "$python" "$BEFORE/benchmarks/stages.py" --csv "$root/$csv" \
+    (cd "$BEFORE" && PYTHONPATH="$BEFORE/src" "$python" "$BEFORE/benchmarks/stages.py" --csv "$csv" \
         --threads 2 --repeats 3) > "$out/stages-avx2-before-$round.md"
   done
 fi

@@ -96,7 +96,7 @@ def test_registration_with_the_compact_architecture_runs():
     from bufferx.synth.pairs import make_pair
 
     pair = make_pair(3, kind="object")
-    # torch pinned: "auto" takes ONNX Runtime on a CPU without native bfloat16 (tests/test_onnx_runtime.py)
+    # torch pinned: "auto" takes ONNX Runtime on a CPU without native bfloat16 (tests/test_runtime.py)
     config = BufferXConfig().replace(network={"architecture": "compact", "yaw_method": "correlation", "device": "cpu",
                                               "runtime": "torch"},
                                      keypoints={"num_keypoints": 300})

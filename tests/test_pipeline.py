@@ -198,24 +198,22 @@ def test_nan_rows_dropped_with_warning(small_config):
     assert np.all(np.isfinite(result.T_target_source))
 
 
-def test_yaw_method_in_the_config_picks_the_estimator():
-    from bufferx.nn.encoders import CostNetYaw
+@pytest.mark.parametrize("runtime", ["torch", "onnx"])
+def test_yaw_method_in_the_config_picks_the_estimator(runtime):
+    # the runtime pinned: "auto" takes ONNX Runtime on a CPU without native bfloat16 (tests/test_runtime.py)
+    if runtime == "onnx":
+        pytest.importorskip("onnxruntime")
+        from bufferx.nn.onnx_runtime import NumpyCorrelationYaw as correlation_class
+        from bufferx.nn.onnx_runtime import OnnxCostNetYaw as costnet_class
+    else:
+        from bufferx.nn.encoders import CostNetYaw as costnet_class
 
-    # runtimes pinned: "auto" takes ONNX Runtime on a CPU without native bfloat16
-    correlation = BufferX(BufferXConfig().replace(network={"yaw_method": "correlation", "runtime": "torch"})).load()
-    costnet = BufferX(BufferXConfig().replace(network={"yaw_method": "costnet", "runtime": "torch"})).load()
-    assert isinstance(correlation._yaw, CorrelationYaw)
-    assert isinstance(costnet._yaw, CostNetYaw)
+        correlation_class = CorrelationYaw
 
-
-def test_yaw_method_in_the_config_picks_the_estimator_on_onnx_runtime():
-    pytest.importorskip("onnxruntime")
-    from bufferx.nn.onnx_runtime import NumpyCorrelationYaw, OnnxCostNetYaw
-
-    correlation = BufferX(BufferXConfig().replace(network={"yaw_method": "correlation", "runtime": "onnx"})).load()
-    costnet = BufferX(BufferXConfig().replace(network={"yaw_method": "costnet", "runtime": "onnx"})).load()
-    assert isinstance(correlation._yaw, NumpyCorrelationYaw)
-    assert isinstance(costnet._yaw, OnnxCostNetYaw)
+    correlation = BufferX(BufferXConfig().replace(network={"yaw_method": "correlation", "runtime": runtime})).load()
+    costnet = BufferX(BufferXConfig().replace(network={"yaw_method": "costnet", "runtime": runtime})).load()
+    assert isinstance(correlation._yaw, correlation_class)
+    assert isinstance(costnet._yaw, costnet_class)
 
 
 def _unit_ball_patches(rng: np.random.Generator, m: int, p: int = 512) -> np.ndarray:
