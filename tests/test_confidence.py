@@ -144,6 +144,18 @@ def test_evidence_round_trips_as_strict_json():
     assert _evidence(scale_rotation_deg=(1.0,), scale_shift_voxels=(1.0,)).scale_agreement(10.0, 5.0) is None
 
 
+def test_a_rival_the_verification_pulls_onto_the_pose_counts_as_no_rival():
+    """distinct_rival_*: a rival the verification left distinct keeps its support and overlap; one pulled onto the
+    pose (rival_distinct False) is another hypothesis for the same answer and counts as none; unknown keeps them."""
+    support, overlap = FEATURES["distinct_rival_support"][0], FEATURES["distinct_rival_overlap"][0]
+    kept = _evidence(rival_support=0.7, rival_overlap=0.6, rival_distinct=True)
+    pulled = dataclasses.replace(kept, rival_distinct=False)
+    unknown = dataclasses.replace(kept, rival_distinct=None)
+    assert (support(kept, {}), overlap(kept, {})) == (0.7, 0.6)
+    assert (support(pulled, {}), overlap(pulled, {})) == (0.0, 0.0)
+    assert (support(unknown, {}), overlap(unknown, {})) == (0.7, 0.6)
+
+
 # --------------------------------------------------------------------------- evidence functions
 def test_aligned_overlap_counts_source_points_on_the_target():
     rng = np.random.default_rng(0)

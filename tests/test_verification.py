@@ -116,7 +116,9 @@ def test_the_pipeline_returns_the_verified_pose_and_reports_the_verification():
     from bufferx.synth.pairs import make_pair
 
     pair = make_pair(3, kind="outdoor_lidar")
-    base = BufferXConfig().replace(keypoints={"num_keypoints": 300})
+    # every scale: the early exit judges the verified evidence, so with it a run may stop where the disabled stage's
+    # run goes on, and the global poses would come from different scales
+    base = BufferXConfig().replace(keypoints={"num_keypoints": 300}, early_exit={"enabled": False})
     runs = {name: oracle_pipeline(pair, base.replace(verify=v)).register(pair.source, pair.target, seed=0)
             for name, v in (("on", {}), ("measure", {"apply": False}), ("off", {"enabled": False}))}
     on, measure, off = runs["on"], runs["measure"], runs["off"]

@@ -119,6 +119,17 @@ FEATURES: dict[str, tuple[Callable[[Evidence, dict], float | None], Callable[[Ev
         lambda e, _: e.rival_overlap,
         lambda e, _: f"ambiguous: a different pose also overlaps {e.rival_overlap or 0.0:.2f} of the aligned clouds",
     ),
+    # [ours] the rival's support and overlap only while the verification leaves it a different pose: a rival the ICP
+    # pulls onto the pose (rival_distinct False) is a second hypothesis for the same answer, no ambiguity, and
+    # counts as no rival (0); unknown distinctness (verification off, older records) keeps the raw value
+    "distinct_rival_support": (
+        lambda e, _: 0.0 if e.rival_distinct is False else float(e.rival_support),
+        lambda e, _: f"ambiguous: a different pose has {e.rival_support:.0%} of the winner's consensus support",
+    ),
+    "distinct_rival_overlap": (
+        lambda e, _: 0.0 if e.rival_distinct is False else e.rival_overlap,
+        lambda e, _: f"ambiguous: a different pose also overlaps {e.rival_overlap or 0.0:.2f} of the aligned clouds",
+    ),
     # the paired z of the verified rival against the pose (verification.check_pose), clipped to
     # [-RIVAL_Z_CLIP, RIVAL_Z_CLIP / 2]; no distinct rival left after the verification counts as the clip's low end
     "rival_advantage": (

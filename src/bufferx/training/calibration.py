@@ -77,6 +77,8 @@ FEATURE_SIGNS = {
     "single_scale": 0,
     "rival_support": -1,
     "rival_overlap": -1,
+    "distinct_rival_support": -1,
+    "distinct_rival_overlap": -1,
     "rival_advantage": -1,
     "log_verify_rotation": -1,
     "log_constraint": +1,
@@ -84,7 +86,10 @@ FEATURE_SIGNS = {
 }
 # inlier_ratio, consensus_ratio, single_scale and (since the verification) margin and log_inliers fit to ~0
 # and do not change the operating point; interactions with lrf_mode and squares did not either (measured)
-DEFAULT_FEATURES = ("log_consensus", "overlap", "agreement", "rival_support", "rival_overlap",
+# the rival's support counts only while the verification leaves it a different pose (distinct_rival_support): on fresh
+# calibration records the cross-validated log loss fell 0.273 -> 0.246 against rival_support; zeroing the pulled
+# rival's overlap too (distinct_rival_overlap) flagged one more wrong held-out object pose (BENCHMARKS.md)
+DEFAULT_FEATURES = ("log_consensus", "overlap", "agreement", "distinct_rival_support", "rival_overlap",
                     "log_verify_rotation", "log_constraint", "lrf_mode")
 AGREEMENT_ROTATION_GRID = (3.0, 5.0, 10.0, 15.0, 25.0)  # degrees
 AGREEMENT_SHIFT_GRID = (3.0, 5.0, 10.0, 20.0, 40.0)  # voxels
