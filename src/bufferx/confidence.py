@@ -121,7 +121,8 @@ FEATURES: dict[str, tuple[Callable[[Evidence, dict], float | None], Callable[[Ev
     ),
     # [ours] the rival's support and overlap only while the verification leaves it a different pose: a rival the ICP
     # pulls onto the pose (rival_distinct False) is a second hypothesis for the same answer, no ambiguity, and
-    # counts as no rival (0); unknown distinctness (verification off, older records) keeps the raw value
+    # counts as no rival (0); unknown distinctness (verification off, older records) keeps the raw value. The shipped
+    # model takes the support so and the overlap raw (docs/ALGORITHM.md section 13.1)
     "distinct_rival_support": (
         lambda e, _: 0.0 if e.rival_distinct is False else float(e.rival_support),
         lambda e, _: f"ambiguous: a different pose has {e.rival_support:.0%} of the winner's consensus support",
