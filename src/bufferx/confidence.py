@@ -81,6 +81,14 @@ def _agreement_message(e: Evidence, params: dict[str, Any]) -> str:
     return f"the scales disagree: {k} of {e.num_scales} per-scale best hypotheses agree with the pose"
 
 
+def _rival_support_message(e: Evidence, _: dict[str, Any]) -> str:
+    return f"ambiguous: a different pose has {e.rival_support:.0%} of the winner's consensus support"
+
+
+def _rival_overlap_message(e: Evidence, _: dict[str, Any]) -> str:
+    return f"ambiguous: a different pose also overlaps {e.rival_overlap or 0.0:.2f} of the aligned clouds"
+
+
 FEATURES: dict[str, tuple[Callable[[Evidence, dict], float | None], Callable[[Evidence, dict], str]]] = {
     "log_inliers": (
         lambda e, _: math.log1p(e.num_inliers),
@@ -113,11 +121,11 @@ FEATURES: dict[str, tuple[Callable[[Evidence, dict], float | None], Callable[[Ev
     ),
     "rival_support": (
         lambda e, _: float(e.rival_support),
-        lambda e, _: f"ambiguous: a different pose has {e.rival_support:.0%} of the winner's consensus support",
+        _rival_support_message,
     ),
     "rival_overlap": (
         lambda e, _: e.rival_overlap,
-        lambda e, _: f"ambiguous: a different pose also overlaps {e.rival_overlap or 0.0:.2f} of the aligned clouds",
+        _rival_overlap_message,
     ),
     # [ours] the rival's support and overlap only while the verification leaves it a different pose: a rival the ICP
     # pulls onto the pose (rival_distinct False) is a second hypothesis for the same answer, no ambiguity, and
@@ -125,11 +133,11 @@ FEATURES: dict[str, tuple[Callable[[Evidence, dict], float | None], Callable[[Ev
     # model takes the support so and the overlap raw (docs/ALGORITHM.md section 13.1)
     "distinct_rival_support": (
         lambda e, _: 0.0 if e.rival_distinct is False else float(e.rival_support),
-        lambda e, _: f"ambiguous: a different pose has {e.rival_support:.0%} of the winner's consensus support",
+        _rival_support_message,
     ),
     "distinct_rival_overlap": (
         lambda e, _: 0.0 if e.rival_distinct is False else e.rival_overlap,
-        lambda e, _: f"ambiguous: a different pose also overlaps {e.rival_overlap or 0.0:.2f} of the aligned clouds",
+        _rival_overlap_message,
     ),
     # the paired z of the verified rival against the pose (verification.check_pose), clipped to
     # [-RIVAL_Z_CLIP, RIVAL_Z_CLIP / 2]; no distinct rival left after the verification counts as the clip's low end
