@@ -68,6 +68,12 @@ def test_calibrate_collects_records_and_resumes(tmp_path, capsys):
     record = records[0]
     assert record["case_id"] == f"calibration_0000_{PAIR_KINDS[0]}_overlap" and record["config"] == calibration.config_hash("lite")
     assert isinstance(record["correct"], bool) and record["rte"] is not None and "constraint" in record["evidence"]
+    # lite's screen was judged on the way: its evidence and rightness are recorded for a model of the early exit
+    screen = record["steps"][0]
+    assert screen["cascade"] is True and isinstance(screen["correct"], bool) and screen["rre_deg"] is not None
+    assert 0.0 <= screen["confidence"] <= 1.0 and screen["evidence"]["num_scales"] == 1
+    if screen["exited"]:  # a kept screen is the result
+        assert screen["evidence"] == record["evidence"] and screen["confidence"] == record["pipeline_confidence"]
     assert "1 cases to run (0 records done)" in capsys.readouterr().err
     assert main(args) == 0
     assert "0 cases to run (1 records done)" in capsys.readouterr().err

@@ -48,6 +48,9 @@ def test_an_accepted_screen_is_the_result_and_says_so(pair):
     assert result.scales_used == ("global",) and result.success
     assert is_success(*registration_errors(result.T_target_source, case.T_target_source_gt), case.thresholds)
     assert result.to_dict()["trace"][0]["cascade"] is True
+    # the kept screen's judgement is the result's
+    assert step.confidence == result.confidence and step.evidence == result.evidence
+    assert result.to_dict()["trace"][0]["evidence"] == result.to_dict()["evidence"]
 
 
 @pytest.mark.slow
@@ -62,6 +65,10 @@ def test_a_rejected_screen_leaves_the_full_networks_pose_bit_for_bit(pair, monke
     assert screen.cascade is True and screen.exited is False
     assert [s.cascade for s in rest] == [False] * len(without.trace)
     assert [s.num_matches for s in rest] == [s.num_matches for s in without.trace]
+    # the full networks' first scale was judged for the early exit; the scales pooled after it were not
+    first, *later = rest
+    assert first.confidence is not None and first.evidence is not None and first.evidence.num_scales == 1
+    assert first.exited == (not later) and all(s.confidence is None and s.evidence is None for s in later)
 
 
 @pytest.mark.slow
@@ -73,6 +80,8 @@ def test_a_screen_accepted_below_the_cascade_bar_is_not_kept(pair, monkeypatch):
     result = BufferX(BufferXConfig()).register(source, target, seed=0)
     screen, *rest = result.trace
     assert screen.cascade is True and screen.exited is False and rest
+    assert screen.confidence == 0.9 and screen.evidence is not None  # what the flag said, and read
+    assert result.to_dict()["trace"][0]["confidence"] == 0.9
     np.testing.assert_array_equal(result.T_target_source, without.T_target_source)
 
 

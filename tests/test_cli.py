@@ -247,3 +247,24 @@ def test_the_notes_say_the_unit_of_their_lengths():
 
     text = OverlapRegion("target", 58.0, np.zeros(3), {"source": 38.6, "target": 116.0}).describe()
     assert "reaches 116 m from its viewpoint" in text and "the source 38.6 m" in text and "within 58 m" in text
+
+
+def test_console_entry_flushes_its_output_and_keeps_the_exit_code(tmp_path):
+    """The executable ends the process itself after ``main`` (no interpreter teardown): what a command printed to a
+    pipe must still arrive whole, and the exit codes must be main's."""
+    cloud = _write_txt(tmp_path / "cloud.xyz", _cloud(3000))
+    script = "import sys; sys.argv[0] = 'bufferx'; from bufferx.tools.cli import console; console()"
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=300)
+
+    inspected = run("inspect", str(cloud))
+    in_process = subprocess.run([sys.executable, "-c", "import sys; from bufferx.tools.cli import main; "
+                                 f"sys.exit(main(['inspect', {str(cloud)!r}]))"],
+                                capture_output=True, text=True, timeout=300)
+    assert inspected.returncode == in_process.returncode == 0, inspected.stderr
+    assert inspected.stdout == in_process.stdout and "voxel" in inspected.stdout
+    missing = run("register", str(tmp_path / "nope.ply"), str(cloud))
+    assert missing.returncode == 2 and "nope.ply" in missing.stderr and missing.stdout == ""
+    version = run("--version")
+    assert version.returncode == 0 and version.stdout.startswith("bufferx ")

@@ -181,3 +181,23 @@ def test_check_pose_says_whether_the_verified_rival_is_still_another_pose():
 
 def rotation_error_deg_between(A: np.ndarray, B: np.ndarray) -> float:
     return transform_errors(A, B)[1]
+
+
+def test_checks_sharing_one_target_surface_equal_checks_on_the_points():
+    """The pipeline builds one TargetSurface per bootstrap estimate for all its pose checks: whatever an earlier
+    check left in its normal cache, each check is the one a fresh surface gives, bit for bit."""
+    from bufferx.verification import check_pose
+
+    target, source = _room(8), _room(9)
+    voxel, cfg = 0.05, VerificationConfig()
+    centre = source.mean(axis=0)
+    poses = [make_transform(rotation_z(np.radians(a)) @ _rot_x(b), centre - rotation_z(np.radians(a)) @ centre
+                            + np.array([0.02, -0.01, 0.0])) for a, b in ((2.0, 1.0), (-3.0, 0.5), (40.0, 0.0))]
+    shared = TargetSurface(target, cfg.normal_neighbours)
+    for T, T_rival in ((poses[0], poses[2]), (poses[1], None), (poses[1], poses[0])):
+        on_shared = check_pose(source, shared, T, T_rival, voxel, cfg)
+        on_points = check_pose(source, target, T, T_rival, voxel, cfg)
+        np.testing.assert_array_equal(on_shared.verification.T_target_source, on_points.verification.T_target_source)
+        assert (on_shared.overlap, on_shared.rival_overlap, on_shared.rival_distinct, on_shared.rival_advantage) == \
+            (on_points.overlap, on_points.rival_overlap, on_points.rival_distinct, on_points.rival_advantage)
+        assert on_shared.verification.constraint == on_points.verification.constraint

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,7 +39,7 @@ from .run_log import Progress, RunLog
 from .solvers import make_solver, solver_threshold
 from .solvers.refit import kabsch_refit
 from .threads import ThreadPolicy
-from .verification import PoseCheck, check_pose
+from .verification import PoseCheck, TargetSurface, check_pose
 
 @dataclass(frozen=True)
 class _Solution:
@@ -84,6 +86,10 @@ class BufferX:
         self._loaded: Models | None = None
         self._screening: Models | None = None
         self._threads: ThreadPolicy | None = None
+        # per bootstrap estimate, the target's k-d tree and normals that every pose check of its registration
+        # reads (the screen's, the first scale's, the final one, the overlap pass's): built once, not per check
+        self._surfaces: weakref.WeakKeyDictionary[BootstrapEstimate, TargetSurface] = weakref.WeakKeyDictionary()
+        self._surfaces_lock = threading.Lock()
 
     # ---- networks, loaded once and reused across calls ---------------------
     def load(self) -> "BufferX":
@@ -218,10 +224,12 @@ class BufferX:
         # the calibrated success / confidence on the evidence at the verified pose (docs/ALGORITHM.md section 13)
         evidence = solution.evidence.with_check(check)
         success, confidence, reason = judge(evidence, solution.failure_reason)
+        report = evidence_report(evidence)
         if screening:  # kept only when confidently right: a screen not kept costs time, not accuracy
             kept = success and confidence >= cfg.early_exit.cascade_min_confidence
             trace = (dataclasses.replace(trace[0], T_target_source=_to_input(prepared, boot, solution.T_target_source),
-                                         num_solver_inliers=evidence.num_inliers, exited=kept, cascade=True),)
+                                         num_solver_inliers=evidence.num_inliers, exited=kept, cascade=True,
+                                         confidence=confidence, evidence=report),)
         run.seconds["total"] = run.elapsed()
         result = RegistrationResult(
             T_target_source=_to_input(prepared, boot, T_work),  # undo levelling, offset, units
@@ -235,7 +243,7 @@ class BufferX:
             sphericity={k: float(s.sphericity) for k, s in boot.shapes.items()},
             num_points={"source": prepared.num_points[0], "target": prepared.num_points[1],
                         "source_downsampled": len(boot.source_down), "target_downsampled": len(boot.target_down)},
-            config=cfg.to_dict(), refinement=refinement, evidence=evidence_report(evidence),
+            config=cfg.to_dict(), refinement=refinement, evidence=report,
             verification=None if verified is None else VerificationReport.of(
                 verified, _to_input(prepared, boot, solution.T_target_source)),
             trace=trace, notes=prepared.notes + boot.notes, runtime=models.runtime,
@@ -278,10 +286,12 @@ class BufferX:
             trace.append(step)
             if cfg.early_exit.enabled and index == 0 and len(order) > 1:
                 solution = self._solve(scales, boot, source_view, seed, run)
-                exited, check = self._exits_early(solution, boot, run)
+                exited, check, confidence = self._exits_early(solution, boot, run)
+                judged = None if check is None else evidence_report(solution.evidence.with_check(check))
                 trace[-1] = dataclasses.replace(
                     step, T_target_source=_to_input(prepared, boot, solution.T_target_source),
-                    num_solver_inliers=solution.evidence.num_inliers, exited=exited, elapsed_s=run.elapsed())
+                    num_solver_inliers=solution.evidence.num_inliers, exited=exited, elapsed_s=run.elapsed(),
+                    confidence=confidence, evidence=judged)
                 if exited:
                     break
                 check = None  # it checked the first scale's pose, not the pooled one
@@ -364,24 +374,34 @@ class BufferX:
             pooled.p, pooled.q, eps, T, stream_rng(seed, "similarity", len(scales)), boot.mode == "gravity").scale
         return _Solution(T, solver.name, evidence, reason, T_rival, agreement.consensus, residual)
 
-    def _exits_early(self, solution: _Solution, boot: BootstrapEstimate, run: RunLog) -> tuple[bool, PoseCheck | None]:
+    def _exits_early(self, solution: _Solution, boot: BootstrapEstimate, run: RunLog
+                     ) -> tuple[bool, PoseCheck | None, float | None]:
         """Is the first scale's pose good enough to stop (config.early_exit.rule)? -> (stop, the pose check the
-        "confidence" rule took, reused when it stops; None for "inliers")."""
+        "confidence" rule took, reused when it stops, and the confidence it gave; None, None for the others)."""
         rule = self.config.early_exit
         if rule.rule == "inliers":
-            return solution.evidence.num_inliers >= rule.min_inliers, None
+            return solution.evidence.num_inliers >= rule.min_inliers, None, None
         if rule.rule == "support":
             evidence = solution.evidence
-            return evidence.num_inliers >= rule.min_inliers or evidence.num_consensus >= rule.min_consensus, None
+            return evidence.num_inliers >= rule.min_inliers or evidence.num_consensus >= rule.min_consensus, None, None
         check = self._check_pose(solution, boot, run)
-        success, _, _ = judge(solution.evidence.with_check(check), solution.failure_reason)
-        return success, check
+        success, confidence, _ = judge(solution.evidence.with_check(check), solution.failure_reason)
+        return success, check, confidence
 
     def _check_pose(self, solution: _Solution, boot: BootstrapEstimate, run: RunLog) -> PoseCheck:
         """The local verification of the pose and the overlaps the confidence reads (config.verify)."""
         with run.stage("verify"):
-            return check_pose(boot.source_down, boot.target_down, solution.T_target_source, solution.T_rival,
-                              boot.voxel_size, self.config.verify)
+            return check_pose(boot.source_down, self._target_surface(boot), solution.T_target_source,
+                              solution.T_rival, boot.voxel_size, self.config.verify)
+
+    def _target_surface(self, boot: BootstrapEstimate) -> TargetSurface:
+        """The verification's ``TargetSurface`` of ``boot.target_down``, one per bootstrap estimate (released
+        with it). Sharing it changes no check: each normal comes from the target's own neighbours."""
+        with self._surfaces_lock:
+            surface = self._surfaces.get(boot)
+            if surface is None:
+                surface = self._surfaces[boot] = TargetSurface(boot.target_down, self.config.verify.normal_neighbours)
+            return surface
 
     def _refine(self, T_work: np.ndarray, boot: BootstrapEstimate, prepared: PreparedPair, run: RunLog
                 ) -> tuple[np.ndarray, Refinement | None]:

@@ -123,7 +123,9 @@ class ScaleTrace:
     exit's check included; pooled at the last scale). cascade: the step is the screening of the first scale
     (``early_exit.cascade``: the compact network, on the first ``screen_keypoints`` keypoints when set; exited:
     whether its pose was kept), not a scale of the configured run, so ``RegistrationResult.scales_used`` leaves
-    it out unless it was kept.
+    it out unless it was kept. confidence / evidence: for a step whose pose the calibrated flag judged (the
+    screening, and the first scale of an early exit with ``early_exit.rule = "confidence"``), the confidence it
+    gave and the ``EvidenceReport`` it read (why a screen was kept or not); otherwise None.
     """
 
     scale: str
@@ -137,6 +139,8 @@ class ScaleTrace:
     exited: bool | None = None
     elapsed_s: float = 0.0
     cascade: bool = False
+    confidence: float | None = None
+    evidence: "EvidenceReport | None" = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -151,6 +155,8 @@ class ScaleTrace:
             "exited": self.exited,
             "elapsed_s": round(float(self.elapsed_s), 6),
             "cascade": self.cascade,
+            "confidence": None if self.confidence is None else _finite(self.confidence),
+            "evidence": None if self.evidence is None else self.evidence.to_dict(),
         }
 
 

@@ -206,14 +206,19 @@ class PoseCheck:
 
 def check_pose(
     source_down: np.ndarray,
-    target_down: np.ndarray,
+    target_down: "np.ndarray | TargetSurface",
     T_target_source: np.ndarray,
     T_rival: np.ndarray | None,
     voxel: float,
     cfg: VerificationConfig,
 ) -> PoseCheck:
-    """Verify T (4, 4) and the rival pose (4, 4) or None on the downsampled clouds (N, 3), (M, 3)."""
-    surface = TargetSurface(target_down, cfg.normal_neighbours)
+    """Verify T (4, 4) and the rival pose (4, 4) or None on the downsampled clouds (N, 3), (M, 3).
+
+    target_down: the points, or their ``TargetSurface`` (built with ``cfg.normal_neighbours``) when several poses
+    are checked against one target: its tree and normals are then built once (a normal depends on the target
+    alone, so the check is the same either way)."""
+    surface = target_down if isinstance(target_down, TargetSurface) else \
+        TargetSurface(target_down, cfg.normal_neighbours)
     sample = strided_sample(source_down, cfg.max_points)
     if not cfg.enabled:  # the rival is distinct from the pose by construction (consensus.distinct_rival)
         rival = 0.0 if T_rival is None else aligned_overlap(sample, surface, T_rival, voxel)

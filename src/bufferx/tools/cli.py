@@ -6,6 +6,7 @@ Exit codes: 0 ok; 1 registration judged unsuccessful (only with ``--strict``);
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from typing import Any, Optional
 
@@ -112,5 +113,22 @@ def main(argv: Optional[list[str]] = None) -> int:
     return returned if isinstance(returned, int) and not isinstance(returned, bool) else 0
 
 
+def console() -> None:
+    """The ``bufferx`` executable (pyproject's script): ``main``, then the process ends once its output is flushed.
+
+    Why not ``sys.exit``: the interpreter's teardown of the loaded runtimes (numba, ONNX Runtime, SciPy) took
+    0.3-0.5 s after a registration had printed its answer (2-core EPYC; BENCHMARKS.md "Speed", the command
+    line). Every file a command writes is closed when ``main`` returns, and no command leaves a thread or a
+    temporary file for the teardown to finish; in-process callers (tests, scripts) call ``main`` and keep theirs.
+    """
+    code = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (``bufferx ... | head``): nothing left to deliver
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    console()

@@ -240,26 +240,32 @@ def register_record(source, target, T_gt, thresholds, preset: str, base: dict) -
         return {**base, "preset": preset, "config": config_hash(preset), "error": f"{type(exc).__name__}: {exc}",
                 "seconds": time.perf_counter() - start}
     seconds = time.perf_counter() - start
-    rte = rre = rte_centroid = None
-    correct = False
-    if T_gt is not None:
-        rte, rre = registration_errors(result.T_target_source, T_gt)
+    centroid = np.asarray(source, dtype=np.float64).mean(axis=0)
+
+    def judged(T_est: np.ndarray) -> dict:
+        """Whether T_est (4, 4) is right ("correct"; False without a ground truth) and its errors."""
+        if T_gt is None:
+            return {"correct": False, "rte": None, "rte_centroid": None, "rre_deg": None}
+        rte, rre = registration_errors(T_est, T_gt)
         # the translation error at the source's centroid (frames centred on the clouds): the object protocol's
         # intent; simulated object scans sit 0.6-0.9 m from their frame origin (the scanner), where a 1 deg
         # rotation error alone moves the origin by more than the 5 %-of-diagonal threshold
-        centroid = np.asarray(source, dtype=np.float64).mean(axis=0)
-        rte_centroid = float(np.linalg.norm((result.T_target_source[:3, :3] - T_gt[:3, :3]) @ centroid
-                                            + result.T_target_source[:3, 3] - T_gt[:3, 3]))
+        rte_centroid = float(np.linalg.norm((T_est[:3, :3] - T_gt[:3, :3]) @ centroid + T_est[:3, 3] - T_gt[:3, 3]))
         correct = is_success(rte_centroid if base.get("kind") == "object" else rte, rre, thresholds)
+        return {"correct": bool(correct), "rte": rte, "rte_centroid": rte_centroid, "rre_deg": rre}
+
+    # the steps the flag judged on the way (the screen, the first scale of the early exit): what a model of the
+    # early exit is fitted on; their pose is the one before the verification (ScaleTrace.T_target_source)
+    steps = [{"scale": step.scale, "cascade": step.cascade, "exited": step.exited, "confidence": step.confidence,
+              "evidence": step.evidence.to_dict(), **judged(step.T_target_source)}
+             for step in result.trace if step.evidence is not None and step.T_target_source is not None]
     return {
         **base,
         "preset": preset,
         "config": config_hash(preset),
         "evidence": result.evidence.to_dict(),
-        "correct": bool(correct),
-        "rte": rte,
-        "rte_centroid": rte_centroid,
-        "rre_deg": rre,
+        **judged(result.T_target_source),
+        "steps": steps,
         "thresholds": list(thresholds),
         "pipeline_success": bool(result.success),
         "pipeline_confidence": float(result.confidence),
