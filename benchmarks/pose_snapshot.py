@@ -82,6 +82,13 @@ def main() -> None:
     parser.add_argument("--compare", type=Path)
     parser.add_argument("--tolerance", type=float, default=1e-6)
     args = parser.parse_args()
+    # a key names a CSV by its folder (``_key``): two CSVs in folders of one name (runs/moved/seed0,
+    # runs/tilted10/seed0) would share keys, and the second would be skipped as recorded; record them apart
+    folders = [Path(csv).parent.name for csv in args.csv]
+    shared = sorted({name for name in folders if folders.count(name) > 1})
+    if shared:
+        parser.error(f"the --csv files in folders named {shared} would share their keys: pass them in separate runs "
+                     "(separate --out files)")
     after = record(args.csv, args.presets.split(","), args.out, args.seed)
     if args.compare:
         compare(after, json.loads(args.compare.read_text()), args.tolerance)
