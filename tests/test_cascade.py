@@ -73,16 +73,31 @@ def test_a_rejected_screen_leaves_the_full_networks_pose_bit_for_bit(pair, monke
 
 @pytest.mark.slow
 def test_a_screen_accepted_below_the_cascade_bar_is_not_kept(pair, monkeypatch):
-    """early_exit.cascade_min_confidence: a screen the flag accepts with less confidence goes to the full networks."""
+    """early_exit.cascade_min_confidence, when set: a screen the flag accepts with less confidence goes to the full
+    networks; unset (the default), the flag's acceptance keeps it."""
     case, source, target = pair
     without = BufferX(BufferXConfig().replace(early_exit={"cascade": False})).register(source, target, seed=0)
-    _judge_the_screen_as(monkeypatch, (True, 0.9, None))  # the flag says yes, but under the bar (0.95)
-    result = BufferX(BufferXConfig()).register(source, target, seed=0)
+    _judge_the_screen_as(monkeypatch, (True, 0.9, None))  # the flag says yes, but under a bar of 0.95
+    result = BufferX(BufferXConfig().replace(early_exit={"cascade_min_confidence": 0.95})).register(source, target,
+                                                                                                     seed=0)
     screen, *rest = result.trace
     assert screen.cascade is True and screen.exited is False and rest
     assert screen.confidence == 0.9 and screen.evidence is not None  # what the flag said, and read
     assert result.to_dict()["trace"][0]["confidence"] == 0.9
     np.testing.assert_array_equal(result.T_target_source, without.T_target_source)
+    _judge_the_screen_as(monkeypatch, (True, 0.9, None))
+    kept = BufferX(BufferXConfig()).register(source, target, seed=0)
+    (step,) = kept.trace
+    assert step.cascade is True and step.exited is True and kept.success and kept.confidence == 0.9
+
+
+def test_the_cascade_bar_is_checked():
+    from bufferx.errors import ConfigError
+
+    assert BufferXConfig().early_exit.cascade_min_confidence is None
+    for bad in (1.5, -0.1, "high"):
+        with pytest.raises(ConfigError, match="cascade_min_confidence"):
+            BufferXConfig().replace(early_exit={"cascade_min_confidence": bad})
 
 
 @pytest.mark.slow

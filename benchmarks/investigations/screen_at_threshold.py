@@ -1,5 +1,5 @@
-"""What the cascade would give with its screens kept at the flag's own threshold instead of
-``early_exit.cascade_min_confidence``, on test sets whose full runs a pose snapshot holds.
+"""What the cascade gives with its screens kept at the flag's own threshold (``early_exit.cascade_min_confidence =
+None``) against a higher bar (``--bar``), on test sets whose full runs a pose snapshot holds.
 
     python benchmarks/investigations/screen_at_threshold.py --snapshot runs/eval/motions.json \
         --csv runs/moved/seed0/pairs.csv [--csv ...] --preset default [--out runs/screens/motions.json]
@@ -9,8 +9,9 @@ the first scale with its verification and judgement: the attempt the pipeline ke
 the same pose and flag) and records its pose, rightness, success and confidence (``--out``, resumable). A
 screen not kept leaves the pipeline's result bit for bit as without it, so with the snapshot of the full runs
 (``benchmarks/pose_snapshot.py``, same keys, seed 0) the result at any bar is known exactly: the screen's when
-it is a success at confidence >= the bar, else the snapshot's. Prints, for the shipped bar and for the
-model's threshold: right, flagged, wrong flagged and the screens kept (wrong among them).
+it is a success at confidence >= the bar, else the snapshot's (taken at ``--bar``, so that row reproduces it).
+Prints, for ``--bar`` and for the model's threshold: right, flagged, wrong flagged and the screens kept (wrong
+among them).
 """
 from __future__ import annotations
 
@@ -46,6 +47,7 @@ def main() -> None:
     parser.add_argument("--csv", action="append", required=True)
     parser.add_argument("--preset", default="default")
     parser.add_argument("--out", type=Path)
+    parser.add_argument("--bar", type=float, default=0.95, help="the bar the snapshot's full runs kept screens at")
     args = parser.parse_args()
     snapshot = json.loads(args.snapshot.read_text())
     screens = json.loads(args.out.read_text()) if args.out and args.out.exists() else {}
@@ -71,7 +73,8 @@ def main() -> None:
                             "confidence": float(result.confidence), "T": result.T_target_source.tolist()}
             if args.out:
                 atomic_write(args.out, json.dumps(screens, indent=1))
-    bars = {"shipped bar": config.early_exit.cascade_min_confidence, "model's threshold": load_model().threshold}
+    threshold = load_model().threshold
+    bars = {"bar": args.bar, "the flag's threshold": threshold}
     print(f"| {args.preset} | registrations | right | flagged | wrong flagged | screens kept (wrong) |")
     print("|---|---|---|---|---|---|")
     for name, bar in bars.items():

@@ -191,8 +191,9 @@ class BufferX:
         """Steps 2-9 on one bootstrap estimate -> the attempt (its result: timings and warnings so far).
 
         With ``early_exit.cascade`` the compact network screens the first scale first: its result when the
-        calibrated flag accepts it with confidence >= ``early_exit.cascade_min_confidence``, else the configured
-        networks' result as without the screening (the same pose; its trace starts with the screening's step)."""
+        calibrated flag accepts it (with confidence >= ``early_exit.cascade_min_confidence`` when that is set),
+        else the configured networks' result as without the screening (the same pose; its trace starts with the
+        screening's step)."""
         clouds = self._cloud_features(boot, prepared, models, seed, run)
         order = _scale_order(self.config)
         screen = self._screen_models()
@@ -226,7 +227,8 @@ class BufferX:
         success, confidence, reason = judge(evidence, solution.failure_reason)
         report = evidence_report(evidence)
         if screening:  # kept only when confidently right: a screen not kept costs time, not accuracy
-            kept = success and confidence >= cfg.early_exit.cascade_min_confidence
+            bar = cfg.early_exit.cascade_min_confidence  # None: the flag's own threshold, which success is
+            kept = success and (bar is None or confidence >= bar)
             trace = (dataclasses.replace(trace[0], T_target_source=_to_input(prepared, boot, solution.T_target_source),
                                          num_solver_inliers=evidence.num_inliers, exited=kept, cascade=True,
                                          confidence=confidence, evidence=report),)
