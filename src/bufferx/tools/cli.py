@@ -117,7 +117,7 @@ def console() -> None:
     """The ``bufferx`` executable (pyproject's script): ``main``, then the process ends once its output is flushed.
 
     Why not ``sys.exit``: the interpreter's teardown of the loaded runtimes (numba, ONNX Runtime, SciPy) took
-    0.3-0.5 s after a registration had printed its answer (2-core EPYC; BENCHMARKS.md "Speed", the command
+    0.2-0.5 s after a registration had printed its answer (2-core EPYC; BENCHMARKS.md "Speed", the command
     line). Every file a command writes is closed when ``main`` returns, and no command leaves a thread or a
     temporary file for the teardown to finish; in-process callers (tests, scripts) call ``main`` and keep theirs.
     """
