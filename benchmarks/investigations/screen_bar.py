@@ -39,18 +39,9 @@ def fit(calib: list[dict], features: tuple[str, ...], params: dict):
     """-> (predict(rows) -> probabilities, in-sample p, cross-validated p) of a model fitted on ``calib``."""
     signs = [cal.FEATURE_SIGNS[f] for f in features]
     y = np.array([s["correct"] for s in calib], dtype=bool)
-    X_raw = cal.feature_matrix(calib, features, params)
-    fill = np.array([np.nanmean(X_raw[:, k]) if np.isfinite(X_raw[:, k]).any() else 0.0 for k in range(len(features))])
-    X = cal.impute(X_raw, fill)
-    cases = sorted({s["case_id"] for s in calib})
-    fold_of = {c: i % cal.FOLDS for i, c in enumerate(cases)}
-    folds = np.array([fold_of[s["case_id"]] for s in calib])
+    X, fill = cal.imputed_design(calib, features, params)
     model = cal.fit_logistic(X, y, signs)
-    p_cv = np.full(len(calib), float(y.mean()))
-    for f in range(cal.FOLDS):
-        train, test = folds != f, folds == f
-        if test.any() and len(set(y[train])) == 2:
-            p_cv[test] = cal.predict(X[test], *cal.fit_logistic(X[train], y[train], signs))
+    p_cv = cal.cross_validated_probabilities(X, y, cal.case_folds(calib), signs)
 
     def probabilities(rows: list[dict]) -> np.ndarray:
         return cal.predict(cal.impute(cal.feature_matrix(rows, features, params), fill), *model)

@@ -458,6 +458,32 @@ def feature_matrix(records: list[dict], features: tuple[str, ...], params: dict)
     return X
 
 
+def imputed_design(records: list[dict], features: tuple[str, ...], params: dict) -> tuple[np.ndarray, np.ndarray]:
+    """-> (the feature matrix (n, f) with each unknown value replaced by its column's mean, those means (f,))."""
+    X_raw = feature_matrix(records, features, params)
+    fill = np.array([np.nanmean(X_raw[:, k]) if np.isfinite(X_raw[:, k]).any() else 0.0 for k in range(len(features))])
+    return impute(X_raw, fill), fill
+
+
+def case_folds(records: list[dict]) -> np.ndarray:
+    """(n,) cross-validation fold of each record, by case: the records of one case (both presets, its steps) stay
+    in one fold."""
+    fold_of = {c: i % FOLDS for i, c in enumerate(sorted({r["case_id"] for r in records}))}
+    return np.array([fold_of[r["case_id"]] for r in records])
+
+
+def cross_validated_probabilities(X: np.ndarray, y: np.ndarray, folds: np.ndarray, signs: list[int],
+                                  l2: float = L2) -> np.ndarray:
+    """(n,) each row's probability from the model fitted on the other folds (the base rate where a fold's training
+    rows hold one outcome only)."""
+    p_cv = np.full(len(y), float(y.mean()))
+    for f in range(FOLDS):
+        train, test = folds != f, folds == f
+        if test.any() and len(set(y[train])) == 2:
+            p_cv[test] = predict(X[test], *fit_logistic(X[train], y[train], signs, l2))
+    return p_cv
+
+
 def _loss(w: np.ndarray, Z: np.ndarray, y: np.ndarray, l2: float):
     logit = w[0] + Z @ w[1:]
     # mean log loss, stable: log(1 + e^-s) for s = +-logit
@@ -557,24 +583,14 @@ def fit_and_report(options: CalibrationOptions, records_path: Path,
     signs = [FEATURE_SIGNS[f] for f in features]
     y = np.array([r["correct"] for r in calib], dtype=bool)
     valid = np.array([bool(r["evidence"]["valid"]) for r in calib], dtype=bool)
-    # cross-validation folds by case, so both presets of one case stay together
     cases = sorted({r["case_id"] for r in calib})
-    fold_of = {c: i % FOLDS for i, c in enumerate(cases)}
-    folds = np.array([fold_of[r["case_id"]] for r in calib])
+    folds = case_folds(calib)
 
     def design(params: dict) -> tuple[np.ndarray, np.ndarray]:
-        X_raw = feature_matrix(calib, features, params)
-        fill = np.array([np.nanmean(X_raw[:, k]) if np.isfinite(X_raw[:, k]).any() else 0.0 for k in range(len(features))])
-        return impute(X_raw, fill), fill
+        return imputed_design(calib, features, params)
 
     def cross_validated(X: np.ndarray) -> np.ndarray:
-        p_cv = np.full(len(calib), float(y.mean()))
-        for f in range(FOLDS):
-            train, test = folds != f, folds == f
-            if test.any() and len(set(y[train])) == 2:
-                m, sc, c, b = fit_logistic(X[train], y[train], signs, options.l2)
-                p_cv[test] = predict(X[test], m, sc, c, b)
-        return p_cv
+        return cross_validated_probabilities(X, y, folds, signs, options.l2)
 
     def logloss(p, t):
         p = np.clip(p, 1e-9, 1 - 1e-9)
