@@ -83,6 +83,15 @@ class TargetSurface:
         self.neighbours = max(3, min(int(neighbours), len(self.points)))
         self._normals = np.full((len(self.points), 3), np.nan)
 
+    @classmethod
+    def of(cls, target: "np.ndarray | TargetSurface", neighbours: int = 10) -> "TargetSurface":
+        """``target`` itself when it is a TargetSurface already (its own ``neighbours`` kept), else one built on the
+        points (M, 3)."""
+        return target if isinstance(target, cls) else cls(target, neighbours)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
     def robust_pairs(self, points: np.ndarray, T: np.ndarray, cutoff: float, min_pairs: int = 6
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """One point-to-plane ICP step's pairs: points (S, 3) mapped by T (4, 4), each with its nearest target point
@@ -217,8 +226,7 @@ def check_pose(
     target_down: the points, or their ``TargetSurface`` (built with ``cfg.normal_neighbours``) when several poses
     are checked against one target: its tree and normals are then built once (a normal depends on the target
     alone, so the check is the same either way)."""
-    surface = target_down if isinstance(target_down, TargetSurface) else \
-        TargetSurface(target_down, cfg.normal_neighbours)
+    surface = TargetSurface.of(target_down, cfg.normal_neighbours)
     sample = strided_sample(source_down, cfg.max_points)
     if not cfg.enabled:  # the rival is distinct from the pose by construction (consensus.distinct_rival)
         rival = 0.0 if T_rival is None else aligned_overlap(sample, surface, T_rival, voxel)
@@ -283,10 +291,9 @@ def aligned_overlap(
 ) -> float:
     """Share of (at most ``max_points`` evenly strided) source points (N, 3) with a target point within
     ``OVERLAP_RADIUS_VOXELS * voxel`` after mapping them by T (4, 4). target: a TargetSurface or (M, 3)."""
-    if len(source_down) == 0 or len(target.points if isinstance(target, TargetSurface) else target) == 0:
+    if len(source_down) == 0 or len(target) == 0:
         return 0.0
-    surface = target if isinstance(target, TargetSurface) else TargetSurface(target)
-    return _overlap(strided_sample(source_down, max_points), surface, T, voxel)
+    return _overlap(strided_sample(source_down, max_points), TargetSurface.of(target), T, voxel)
 
 
 def _overlap(source_sample: np.ndarray, target: TargetSurface, T: np.ndarray, voxel: float) -> float:
