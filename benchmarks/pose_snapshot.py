@@ -3,6 +3,10 @@
     python benchmarks/pose_snapshot.py --csv ../shared/data/pairs.csv --csv runs/synth_test/pairs.csv \
         --presets default,lite --out runs/snapshot-before.json
     python benchmarks/pose_snapshot.py ... --out runs/snapshot-after.json --compare runs/snapshot-before.json
+    python benchmarks/pose_snapshot.py ... --set network.precision=int8 --out runs/snapshot-int8.json
+
+``--set SECTION.FIELD=VALUE`` (repeatable) changes the presets' configuration (the value read as JSON where it
+parses, else as a string); the keys stay the presets' names, so such a run compares with a plain one.
 
 Each registration is written as soon as it ends (the file is rewritten atomically), so a killed run
 resumes where it stopped. The comparison prints, per pair and preset, the largest absolute difference
@@ -17,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 import bufferx
+from bufferx.config import get_preset
 from bufferx.datasets import PairsCsv, load_cloud
 from bufferx.bench.metrics import is_success, registration_errors
 from bufferx.io import atomic_write
@@ -26,8 +31,28 @@ def _key(csv: str, case: str, preset: str) -> str:
     return f"{Path(csv).parent.name}/{case}/{preset}"
 
 
-def record(csvs: list[str], presets: list[str], out: Path, seed: int) -> dict:
+def overrides(settings: list[str]) -> dict:
+    """["network.precision=int8", ...] -> {"network": {"precision": "int8"}} (values as JSON where they parse)."""
+    nested: dict = {}
+    for setting in settings:
+        path, sep, raw = setting.partition("=")
+        if not sep or "." not in path:
+            raise SystemExit(f"--set takes SECTION.FIELD=VALUE, got {setting!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        *sections, field = path.split(".")
+        node = nested
+        for section in sections:
+            node = node.setdefault(section, {})
+        node[field] = value
+    return nested
+
+
+def record(csvs: list[str], presets: list[str], out: Path, seed: int, changes: dict | None = None) -> dict:
     done = json.loads(out.read_text()) if out.exists() else {}
+    configs = {preset: get_preset(preset).replace(**changes) if changes else None for preset in presets}
     for csv in csvs:
         dataset = PairsCsv(csv)
         for index in range(len(dataset)):
@@ -36,7 +61,8 @@ def record(csvs: list[str], presets: list[str], out: Path, seed: int) -> dict:
                 key = _key(csv, pair.case_id, preset)
                 if key in done:
                     continue
-                result = bufferx.register(load_cloud(pair.source), load_cloud(pair.target), preset=preset, seed=seed)
+                result = bufferx.register(load_cloud(pair.source), load_cloud(pair.target), preset=preset,
+                                          config=configs[preset], seed=seed)
                 rte, rre = registration_errors(result.T_target_source, pair.T_target_source_gt)
                 right = is_success(rte, rre, pair.thresholds)
                 done[key] = {"T": result.T_target_source.tolist(), "success": bool(result.success),
@@ -81,6 +107,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--compare", type=Path)
     parser.add_argument("--tolerance", type=float, default=1e-6)
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                        help="change the presets' configuration (repeatable)")
     args = parser.parse_args()
     # a key names a CSV by its folder (``_key``): two CSVs in folders of one name (runs/moved/seed0,
     # runs/tilted10/seed0) would share keys, and the second would be skipped as recorded; record them apart
@@ -89,7 +117,7 @@ def main() -> None:
     if shared:
         parser.error(f"the --csv files in folders named {shared} would share their keys: pass them in separate runs "
                      "(separate --out files)")
-    after = record(args.csv, args.presets.split(","), args.out, args.seed)
+    after = record(args.csv, args.presets.split(","), args.out, args.seed, overrides(args.set))
     if args.compare:
         compare(after, json.loads(args.compare.read_text()), args.tolerance)
 
