@@ -3,7 +3,7 @@
     python benchmarks/pose_snapshot.py --csv ../shared/data/pairs.csv --csv runs/synth_test/pairs.csv \
         --presets default,lite --out runs/snapshot-before.json
     python benchmarks/pose_snapshot.py ... --out runs/snapshot-after.json --compare runs/snapshot-before.json
-    python benchmarks/pose_snapshot.py ... --set network.precision=int8 --out runs/snapshot-int8.json
+    python benchmarks/pose_snapshot.py ... --set early_exit.cascade=false --out runs/snapshot-no-cascade.json
 
 ``--set SECTION.FIELD=VALUE`` (repeatable) changes the presets' configuration (the value read as JSON where it
 parses, else as a string); the keys stay the presets' names, so such a run compares with a plain one.
@@ -32,7 +32,7 @@ def _key(csv: str, case: str, preset: str) -> str:
 
 
 def overrides(settings: list[str]) -> dict:
-    """["network.precision=int8", ...] -> {"network": {"precision": "int8"}} (values as JSON where they parse)."""
+    """["early_exit.cascade=false", ...] -> {"early_exit": {"cascade": False}} (values as JSON where they parse)."""
     nested: dict = {}
     for setting in settings:
         path, sep, raw = setting.partition("=")

@@ -29,6 +29,7 @@ import numpy as np
 
 from bufferx.config import get_preset
 from bufferx.datasets import PairsCsv, load_cloud
+from bufferx.matching import mutual_nearest_neighbours
 from bufferx.nn import onnx_runtime
 from bufferx.pipeline import BufferX
 
@@ -89,11 +90,8 @@ def quantize(float_model: Path, out: Path, features: np.ndarray) -> list[str]:
 
 
 def mutual_matches(a: np.ndarray, b: np.ndarray) -> set[tuple[int, int]]:
-    from scipy.spatial import cKDTree
-
-    ab, ba = cKDTree(b).query(a)[1], cKDTree(a).query(b)[1]
-    rows = np.where(ba[ab] == np.arange(len(a)))[0]
-    return set(zip(rows.tolist(), ab[rows].tolist()))
+    """The pipeline's mutual nearest neighbours of descriptors a (M, 32) and b (K, 32), as a set of index pairs."""
+    return set(map(tuple, mutual_nearest_neighbours(a, b).tolist()))
 
 
 def main() -> None:
