@@ -7,8 +7,9 @@ the steps' own evidence would keep at the same precision.
 compact screen, ``cascade`` true, and the full networks' first scale of an early exit), its evidence, the
 confidence the shipped model gave it, whether it stopped there and whether its pose (before the verification) is
 right. For each kind of step and preset this prints how many steps there are and how many are right, what the
-shipped rule kept (right / wrong), what the shipped model would keep at its own success threshold (the screens
-are kept only at ``early_exit.cascade_min_confidence``, above it), and what a logistic model of the same features, fitted on the calibration
+shipped rule kept (right / wrong; records collected with ``early_exit.cascade_min_confidence`` set kept their
+screens only above it), what the shipped model would keep at its own success threshold (the shipped rule, which
+sets no bar), and what a logistic model of the same features, fitted on the calibration
 split's steps of that kind (both presets, cross-validated by case as ``bufferx calibrate`` does), keeps at the
 lowest threshold whose in-sample and cross-validated precision reach ``--precision`` and at the lowest with no
 wrong step kept in-sample or cross-validated, on the calibration and the held-out split (a step whose distinct
