@@ -75,6 +75,39 @@ def test_encoder_agrees_with_torch_float32(name, networks):
     np.testing.assert_allclose(maps, ref_maps.numpy(), atol=ATOL, rtol=0)
 
 
+_WORKERS_CHECK = """
+import sys
+import numpy as np
+from bufferx.nn import onnx_runtime as m
+from bufferx.nn.encoders import PatchBatch
+rng = np.random.default_rng(4)
+offsets = rng.uniform(-1, 1, (45, 512, 3))
+offsets /= np.maximum(1.0, np.linalg.norm(offsets, axis=-1, keepdims=True) * 1.001)
+batch = PatchBatch(offsets, np.zeros((45, 3)), np.repeat(np.eye(3)[None], 45, axis=0), "source")
+outputs = [m.OnnxEncoder(sys.argv[1], batch_size=4, threads=w).encode(batch) for w in (1, 2, 3)]
+assert all(np.array_equal(a, b) for out in outputs[1:] for a, b in zip(outputs[0], out)), "outputs differ"
+assert "torch" not in sys.modules
+print("same")
+"""
+
+
+@pytest.mark.parametrize("name", ["spinnet", "compact"])
+def test_encoder_output_does_not_depend_on_the_workers(name):
+    """Each batch runs on one thread, so the outputs are the same bit for bit however many batches run side by
+    side and however the windows of binned batches fall (12 batches of 4, the last one patch). Checked in a
+    fresh process, as a registration on ONNX Runtime runs: there a torch network run earlier had changed the
+    floating-point state of the threads to the last bit. A multi-threaded session agrees to float rounding."""
+    path = _onnx_files()[name]
+    done = subprocess.run([sys.executable, "-c", _WORKERS_CHECK, str(path)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "same", done.stderr[-2000:]
+    batch = synthetic_batch(m=45, seed=4)
+    one_desc, one_maps = onnx_rt.OnnxEncoder(path, batch_size=4, threads=2).encode(batch)
+    session = onnx_rt.make_session(path, threads=2)
+    desc, maps = onnx_rt.OnnxEncoder(path, batch_size=4, threads=1, session=session).encode(batch)
+    np.testing.assert_allclose(desc, one_desc, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(maps, one_maps, atol=1e-6, rtol=0)
+
+
 def test_encoder_empty_batch():
     encoder = onnx_rt.OnnxEncoder(_onnx_files()["spinnet"], threads=1)
     desc, maps = encoder.encode(PatchBatch(np.zeros((0, 512, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)), "target"))

@@ -105,13 +105,15 @@ def worker_count() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def side_by_side(work: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
-    """``[work(item) for item in items]``, the items side by side on up to ``worker_count()`` threads; the first
-    item's exception is the one raised. For work that releases the GIL: SciPy's KD-tree builds and queries and
-    NumPy's large reductions (the input stage's checks of the two clouds take 0.65-0.8x the time on two cores);
-    the bootstrap's NumPy steps and the verification of a pose and its rival (many small KD-tree queries)
-    gained nothing so, and numba's parallel kernels are not made for concurrent launches."""
-    workers = min(len(items), worker_count())
+def side_by_side(work: Callable[[Any], Any], items: Sequence[Any], workers: int | None = None) -> list[Any]:
+    """``[work(item) for item in items]``, the items side by side on up to ``workers`` threads (None:
+    ``worker_count()``); the first item's exception is the one raised. For work that releases the GIL: SciPy's
+    KD-tree builds and queries, NumPy's large reductions (the input stage's checks of the two clouds take
+    0.65-0.8x the time on two cores) and ONNX Runtime's single-threaded runs of an encoder's batches
+    (``nn.onnx_runtime.OnnxEncoder``); the bootstrap's NumPy steps and the verification of a pose and its rival
+    (many small KD-tree queries) gained nothing so, and numba's parallel kernels are not made for concurrent
+    launches."""
+    workers = min(len(items), worker_count() if workers is None else max(1, int(workers)))
     if workers <= 1:
         return [work(item) for item in items]
     with ThreadPoolExecutor(max_workers=workers) as pool:

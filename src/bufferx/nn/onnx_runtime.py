@@ -98,7 +98,14 @@ class OnnxEncoder:
     equivariant maps (M, 32, 7, 20) float32 numpy).
 
     path: ``spinnet.onnx`` or ``compact.onnx`` (None: the shipped Mini-SpinNet). batch_size: patches per
-    ``session.run`` (as ``NetworkConfig.batch_size``). threads: ORT intra-op threads (``make_session``).
+    ``session.run`` (as ``NetworkConfig.batch_size``). threads: how many batches run side by side, each on one
+    thread (None: ``threads.worker_count()`` at each call, which a registration sets).
+
+    Why batches side by side on single-threaded runs rather than one run on all threads: ORT splits each
+    operator of these small graphs across its threads and waits at every one, and going back and forth between
+    numba's threads and ORT's costs too; the encoders took 0.74-1.0 of the time so (docs/ALGORITHM.md section
+    4.4), and a batch's output no longer depends on the thread count. The session is thread-safe: one serves
+    every run.
     """
 
     def __init__(self, path: str | Path | None = None, batch_size: int = 128, threads: int | None = None,
@@ -107,7 +114,8 @@ class OnnxEncoder:
 
         self.path = Path(path) if path is not None else SHIPPED_ONNX["spinnet"]
         self.batch_size = int(batch_size)
-        self.session = session if session is not None else make_session(self.path, threads)
+        self.threads = None if threads is None else max(1, int(threads))
+        self.session = session if session is not None else make_session(self.path, 1)
         meta = _metadata(self.session)
         if meta.get("format") != FORMAT_NAME or "point_weight" not in meta:
             raise WeightsError(f"ONNX model '{self.path}' is not a bufferx encoder export (scripts/export_onnx.py)")
@@ -127,18 +135,22 @@ class OnnxEncoder:
 
     def encode(self, batch: "PatchBatch") -> tuple[np.ndarray, np.ndarray]:
         from ..patches import spherical_point_features_array
+        from ..threads import side_by_side, worker_count
 
-        descriptors, maps = [], []
-        for start in range(0, len(batch.offsets), self.batch_size):
-            features = spherical_point_features_array(batch.offsets[start : start + self.batch_size],
-                                                      self.point_weight, self.point_bias)
-            desc, eqv = self.from_point_features(features)
-            descriptors.append(desc)
-            maps.append(eqv)
-        if not descriptors:
+        workers = self.threads if self.threads is not None else worker_count()
+        starts = list(range(0, len(batch.offsets), self.batch_size))
+        outputs: list[tuple[np.ndarray, np.ndarray]] = []
+        # a few batches per worker at a time: the binned features of all patches at once could be large
+        window = max(1, 4 * workers)
+        for first in range(0, len(starts), window):
+            # the binning on this thread (numba's own threads; its kernels are not launched concurrently)
+            features = [spherical_point_features_array(batch.offsets[s : s + self.batch_size], self.point_weight,
+                                                       self.point_bias) for s in starts[first : first + window]]
+            outputs += side_by_side(self.from_point_features, features, workers)
+        if not outputs:
             return (np.zeros((0, DESCRIPTOR_DIM), np.float32),
                     np.zeros((0, DESCRIPTOR_DIM, NUM_POLAR, NUM_AZIMUTH), np.float32))
-        return np.concatenate(descriptors), np.concatenate(maps)
+        return np.concatenate([d for d, _ in outputs]), np.concatenate([m for _, m in outputs])
 
 
 def wrap_bins(index: np.ndarray, bins: int = NUM_AZIMUTH) -> np.ndarray:
