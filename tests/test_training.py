@@ -110,6 +110,7 @@ def test_train_further_from_the_shipped_weights_on_chosen_kinds(tmp_path):
     from bufferx.training.trainer import TrainConfig, Trainer
 
     assert _parse_kinds("object, cad,object") == ("object", "cad", "object")
+    assert _parse_kinds("low_overlap,object") == ("low_overlap", "object")  # the test sets' kind trains too
     assert _parse_kinds(None) is None
     with pytest.raises(ConfigError, match="unknown kind.*teapot.*choose from"):
         _parse_kinds("object,teapot")

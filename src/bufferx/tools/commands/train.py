@@ -15,12 +15,12 @@ def _parse_kinds(text: str | None) -> tuple[str, ...] | None:
     if not text:
         return None
     from ...errors import ConfigError
-    from ...synth.pairs import PAIR_KINDS
+    from ...synth.pairs import SET_KINDS
 
     kinds = tuple(k.strip() for k in text.split(",") if k.strip())
-    unknown = [k for k in kinds if k not in PAIR_KINDS]
+    unknown = [k for k in kinds if k not in SET_KINDS]
     if unknown or not kinds:
-        raise ConfigError(f"--kinds: unknown kind(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(PAIR_KINDS)}")
+        raise ConfigError(f"--kinds: unknown kind(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(SET_KINDS)}")
     return kinds
 
 
@@ -48,7 +48,7 @@ def train_command(
                              "package's) or a weights file; a checkpoint in --workdir still wins"),
     lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate at step 0 (lower to train further from --init)"),
     kinds: Optional[str] = typer.Option(
-        None, "--kinds", help="simulated kinds to cycle, comma-separated, repeats allowed (object,cad,rgbd,...: "
+        None, "--kinds", help="simulated kinds to cycle, comma-separated, repeats allowed (object,cad,low_overlap,...: "
                               "object and cad twice as often); default every kind once"),
 ) -> None:
     """Train Mini-SpinNet and CostNet on simulated scans (no real data) and write weights."""
