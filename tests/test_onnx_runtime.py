@@ -95,8 +95,9 @@ print("same")
 def test_encoder_output_does_not_depend_on_the_workers(name):
     """Each batch runs on one thread, so the outputs are the same bit for bit however many batches run side by
     side and however the windows of binned batches fall (12 batches of 4, the last one patch). Checked in a
-    fresh process, as a registration on ONNX Runtime runs: there a torch network run earlier had changed the
-    floating-point state of the threads to the last bit. A multi-threaded session agrees to float rounding."""
+    fresh process without torch, as a registration on ONNX Runtime runs: in this test process a torch network
+    run earlier can change the last bit on one thread and not another. A multi-threaded session agrees to float
+    rounding."""
     path = _onnx_files()[name]
     done = subprocess.run([sys.executable, "-c", _WORKERS_CHECK, str(path)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and done.stdout.strip() == "same", done.stderr[-2000:]
