@@ -44,7 +44,11 @@ def recorded_features(csv: Path, pairs: int) -> list[np.ndarray]:
 
     def recording_encode(self, batch):
         calls.append([])
-        return encode(self, batch)
+        workers, self.threads = self.threads, 1  # one batch at a time: recorded in patch order
+        try:
+            return encode(self, batch)
+        finally:
+            self.threads = workers
 
     def recording_batch(self, features):
         if self.network == "spinnet":
@@ -111,8 +115,11 @@ def main() -> None:
     kept = quantize(onnx_runtime.SHIPPED_ONNX["spinnet"], model, calibration)
     print(f"{model}: {model.stat().st_size:,} bytes; float32 convolutions: {', '.join(kept)}")
 
-    exact = onnx_runtime.OnnxEncoder(onnx_runtime.SHIPPED_ONNX["spinnet"], threads=2)
-    int8 = onnx_runtime.OnnxEncoder(model, threads=2)
+    # one batch on a two-threaded session each: the setting of the timings (the pipeline's encoders run batches
+    # side by side on single-threaded runs instead, nn.onnx_runtime.OnnxEncoder)
+    exact = onnx_runtime.OnnxEncoder(onnx_runtime.SHIPPED_ONNX["spinnet"], threads=1,
+                                     session=onnx_runtime.make_session(onnx_runtime.SHIPPED_ONNX["spinnet"], 2))
+    int8 = onnx_runtime.OnnxEncoder(model, threads=1, session=onnx_runtime.make_session(model, 2))
     batch = calibration[:128]
     times: dict[str, list[float]] = {"float32": [], "int8": []}
     for _ in range(args.repeats):
