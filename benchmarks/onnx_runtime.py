@@ -16,8 +16,8 @@ yaw index on those matches.
 
 Speed: median of ``--repeats`` of ``encode`` on the 1,500 source patches (binning + network; the
 binning is the same numba kernel for both) and of the network alone on precomputed point features,
-torch and ORT interleaved, at each thread count (torch.set_num_threads and numba for torch; the ORT
-session's intra_op_num_threads and numba for ORT). ORT has no switch that caps its kernels' ISA (its
+torch and ORT interleaved, at each thread count (torch.set_num_threads and numba for torch; for ORT numba and
+that many single-threaded runs of the batches side by side, as ``OnnxEncoder`` runs them). ORT has no switch that caps its kernels' ISA (its
 MLAS kernels pick AVX-512 / AVX2 from cpuid); the AVX2 run caps torch only.
 
 Measured (AMD EPYC, AVX-512 + AVX512-BF16, 2 shared cores, torch 2.13.0, onnxruntime 1.32.0; 1 thread,
@@ -94,6 +94,7 @@ def run(onnx_dir: Path, threads_list: list[int], repeats: int, num_keypoints: in
     from bufferx.nn.onnx_runtime import OnnxCostNetYaw, OnnxEncoder, make_session
     from bufferx.nn.weights import load_compact, load_networks
     from bufferx.patches import spherical_point_features_array
+    from bufferx.threads import side_by_side
 
     cpu = torch.device("cpu")
     patches = build_patches(num_keypoints)
@@ -175,9 +176,9 @@ def run(onnx_dir: Path, threads_list: list[int], repeats: int, num_keypoints: in
                 del runs["torch_bf16"]
 
             def network_only(label):
-                if label == "ort_f32":
-                    return lambda: [ort_enc.from_point_features(features[k:k + batch_size])
-                                    for k in range(0, len(features), batch_size)]
+                if label == "ort_f32":  # as its encode runs them: the batches side by side, one thread each
+                    chunks = [features[k:k + batch_size] for k in range(0, len(features), batch_size)]
+                    return lambda: side_by_side(ort_enc.from_point_features, chunks, threads)
                 net = torch_nets[(name, label.split("_")[1].replace("f32", "float32").replace("bf16", "bfloat16"))]
 
                 def call():
