@@ -9,6 +9,7 @@ from bufferx import patch_radii
 from bufferx.bootstrap import (
     ground_flatness,
     ground_normal_direction,
+    first_assumption,
     retry_estimate,
     tilt_deg,
     CloudShape,
@@ -334,6 +335,22 @@ def test_level_scan_pair_is_gravity_and_a_tilted_source_is_lrf_with_a_note():
     # a pinned mode is kept
     pinned = run_bootstrap(source @ tilt.T, target, replace(cfg, gravity_aligned=True), np.random.default_rng(0))
     assert pinned.mode == "gravity" and not any("up directions" in n for n in pinned.notes)
+
+
+def test_the_retry_of_a_pair_solved_in_gravity_mode_as_given_is_the_same_estimate_in_lrf_mode():
+    source, target = scan_like(0), scan_like(1)
+    cfg = BootstrapConfig(radius_queries=100, tilt_rule="lrf")
+    est = run_bootstrap(source @ _axis_rotation([0, 0, 1], 40.0).T, target, cfg, np.random.default_rng(0))
+    assert est.mode == "gravity" and est.levelling is None and est.region is None
+    again, what = retry_estimate(est, cfg, np.random.default_rng(0))
+    assert what == "the clouds in LRF mode" and again.mode == "lrf"
+    assert again.radii == est.radii and again.voxel_size == est.voxel_size
+    assert again.source_down is est.source_down and again.target_down is est.target_down
+    assert any("solved again in LRF mode" in n for n in again.notes)
+    assert first_assumption(est) == "gravity mode"
+    # a mode the user pinned is no assumption to drop: no retry
+    pinned = run_bootstrap(source, target, replace(cfg, gravity_aligned=True), np.random.default_rng(0))
+    assert pinned.mode == "gravity" and retry_estimate(pinned, cfg, np.random.default_rng(0)) == (None, "")
 
 
 def test_a_tilted_scan_is_levelled_by_its_own_up_and_solved_in_gravity_mode():

@@ -297,6 +297,24 @@ def test_overlap_region_draws_the_far_keypoints_near_its_viewpoint_and_a_failed_
     assert reach_in_region < 25.0 < 60.0 < reach_whole
 
 
+def test_a_pose_from_gravity_mode_not_judged_a_success_is_solved_again_in_lrf_mode():
+    source, target = ring_scan((0.0, 0.0), 30.0, 1, per_ring=600), ring_scan((1.0, 0.5), 30.0, 2, per_ring=600)
+    config = BufferXConfig().replace(keypoints={"num_keypoints": 200}, scales=("middle",),
+                                     overlap_pass={"enabled": False})
+    stages: list[str] = []
+    result = BufferX(config, encoder=RandomRecorder(), yaw=CorrelationYaw()).register(source, target, seed=0,
+                                                                                     progress=stages.append)
+    assert not result.success and stages.count("bootstrap") == 2
+    # nothing matches right, so the first, more confident pose is kept; the note names both tries
+    assert result.mode == "gravity"
+    assert any("the pose from gravity mode" in note and "on the clouds in LRF mode" in note for note in result.notes)
+    # a mode the user pinned stays: no second try
+    pinned = BufferX(config.replace(bootstrap={"gravity_aligned": True}), encoder=RandomRecorder(),
+                     yaw=CorrelationYaw())
+    again = pinned.register(source, target, seed=0)
+    assert again.mode == "gravity" and not any("solved again" in note for note in again.notes)
+
+
 class FrameRecorder(RandomRecorder):
     """RandomRecorder that also keeps each batch's local frames."""
 

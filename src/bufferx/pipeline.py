@@ -171,14 +171,15 @@ class BufferX:
         attempt = self._register_from(boot, prepared, models, seed, run)
         if not attempt.result.success:
             # the overlap region assumes the scans were taken together, the levelling that the lowest points are
-            # ground: when the pose is not judged right, solve once more without that assumption
+            # ground, gravity mode that the ups are right: when the pose is not judged right, solve once more
+            # without that assumption
             with run.timed("retry"):  # the whole second try; its stages are also under their own names
                 with run.stage("bootstrap"):
                     fallback, what = bootstrap_stage.retry_estimate(boot, cfg.bootstrap, rng)
                 screen = self._screen_models() or models  # the compact network when there is one: ~1.1-1.4x, not 2x
                 retry = self._second_attempt(fallback, prepared, screen, seed, run) if fallback is not None else None
             if retry is not None:
-                first = "the levelled clouds" if boot.levelling is not None else "the overlap region"
+                first = bootstrap_stage.first_assumption(boot)
                 attempt = overlap_pass.more_confident(attempt, retry, f"the pose from {first}", f"on {what}")
         if not attempt.result.success and cfg.overlap_pass.enabled:  # keypoints only where its poses overlap
             with run.timed("overlap pass"):

@@ -17,7 +17,7 @@ from .estimate import BootstrapEstimate
 from .gravity import (choose_mode, estimate_up, ground_flatness, ground_normal_direction, levelling_motion, tilt_deg,
                       up_disagreement_deg)
 from .radii import pair_radii, radius_cap
-from .retry import retry_estimate, whole_clouds
+from .retry import first_assumption, in_lrf_mode, retry_estimate, whole_clouds
 from .shape import CloudShape, Mode, Role, analyse_shape, voxel_size_from_shape
 from .stage import run_bootstrap
 from .viewpoint import OverlapRegion, estimate_viewpoint, overlap_region
@@ -32,8 +32,10 @@ __all__ = [
     "choose_mode",
     "estimate_up",
     "estimate_viewpoint",
+    "first_assumption",
     "ground_flatness",
     "ground_normal_direction",
+    "in_lrf_mode",
     "levelling_motion",
     "overlap_region",
     "pair_radii",
