@@ -9,7 +9,8 @@
 parses, else as a string); the keys stay the presets' names, so such a run compares with a plain one.
 
 Each registration is written as soon as it ends (the file is rewritten atomically), so a killed run
-resumes where it stopped. The comparison prints, per pair and preset, the largest absolute difference
+resumes where it stopped. Each is also scored right up to symmetry (``right_sym``, as ``bufferx benchmark``'s
+``success_sym``); a file written without that field gets it from its poses, without registering again. The comparison prints, per pair and preset, the largest absolute difference
 of the 4 x 4 pose, whether success and the ground-truth verdict changed, and the totals.
 """
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 import bufferx
 from bufferx.config import get_preset
 from bufferx.datasets import PairsCsv, load_cloud
-from bufferx.bench.metrics import is_success, registration_errors
+from bufferx.bench.metrics import fits_alike, is_success, registration_errors
 from bufferx.io import atomic_write
 
 
@@ -57,16 +58,23 @@ def record(csvs: list[str], presets: list[str], out: Path, seed: int, changes: d
         dataset = PairsCsv(csv)
         for index in range(len(dataset)):
             pair = dataset[index]
+            clouds = None
             for preset in presets:
                 key = _key(csv, pair.case_id, preset)
-                if key in done:
+                if key in done and "right_sym" in done[key]:
                     continue
-                result = bufferx.register(load_cloud(pair.source), load_cloud(pair.target), preset=preset,
-                                          config=configs[preset], seed=seed)
+                clouds = clouds or (load_cloud(pair.source), load_cloud(pair.target))
+                if key in done:  # a file written before the field: scored from its pose, nothing registered
+                    done[key]["right_sym"] = _right_sym(done[key]["right"], clouds, np.asarray(done[key]["T"]),
+                                                        pair.T_target_source_gt)
+                    atomic_write(out, json.dumps(done, indent=1))
+                    continue
+                result = bufferx.register(*clouds, preset=preset, config=configs[preset], seed=seed)
                 rte, rre = registration_errors(result.T_target_source, pair.T_target_source_gt)
                 right = is_success(rte, rre, pair.thresholds)
                 done[key] = {"T": result.T_target_source.tolist(), "success": bool(result.success),
                              "right": bool(right), "confidence": float(result.confidence),
+                             "right_sym": _right_sym(right, clouds, result.T_target_source, pair.T_target_source_gt),
                              "seconds": float(result.timings["total"]),
                              # the overlap pass's part of them (docs/ALGORITHM.md section 1.8; 0 when it did not run)
                              "overlap_pass_seconds": float(result.timings.get("overlap pass", 0.0)),
@@ -74,7 +82,19 @@ def record(csvs: list[str], presets: list[str], out: Path, seed: int, changes: d
                              "cascade_kept": any(step.cascade and step.exited for step in result.trace)}
                 atomic_write(out, json.dumps(done, indent=1))
                 print(f"{key}: right={right} success={result.success} conf={result.confidence:.3f}", flush=True)
+    for preset in presets:
+        runs = [v for k, v in done.items() if k.endswith("/" + preset)]
+        print(f"{preset}: right {sum(v['right'] for v in runs)} / {len(runs)}, right up to symmetry "
+              f"{sum(bool(v.get('right_sym')) for v in runs)}, flagged {sum(v['success'] for v in runs)}, "
+              f"wrong flagged {sum(v['success'] and not v['right'] for v in runs)}")
     return done
+
+
+def _right_sym(right: bool, clouds: tuple, T: np.ndarray, T_gt: np.ndarray) -> bool | None:
+    """Right up to symmetry, as ``bufferx benchmark`` scores it (``success_sym``): strictly right, or fitting the
+    target as closely as the truth (``metrics.fits_alike``); None when the truth lands no point."""
+    fit = fits_alike(*clouds, T, T_gt)
+    return None if fit is None else bool(right or fit.alike)
 
 
 def compare(after: dict, before: dict, tolerance: float) -> None:
