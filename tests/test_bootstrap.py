@@ -9,7 +9,6 @@ from bufferx import patch_radii
 from bufferx.bootstrap import (
     ground_flatness,
     ground_normal_direction,
-    first_assumption,
     retry_estimate,
     tilt_deg,
     CloudShape,
@@ -342,15 +341,15 @@ def test_the_retry_of_a_pair_solved_in_gravity_mode_as_given_is_the_same_estimat
     cfg = BootstrapConfig(radius_queries=100, tilt_rule="lrf")
     est = run_bootstrap(source @ _axis_rotation([0, 0, 1], 40.0).T, target, cfg, np.random.default_rng(0))
     assert est.mode == "gravity" and est.levelling is None and est.region is None
-    again, what = retry_estimate(est, cfg, np.random.default_rng(0))
-    assert what == "the clouds in LRF mode" and again.mode == "lrf"
+    plan = retry_estimate(est, cfg, np.random.default_rng(0))
+    again = plan.estimate
+    assert (plan.dropped, plan.instead) == ("gravity mode", "the clouds in LRF mode") and again.mode == "lrf"
     assert again.radii == est.radii and again.voxel_size == est.voxel_size
     assert again.source_down is est.source_down and again.target_down is est.target_down
     assert any("solved again in LRF mode" in n for n in again.notes)
-    assert first_assumption(est) == "gravity mode"
     # a mode the user pinned is no assumption to drop: no retry
     pinned = run_bootstrap(source, target, replace(cfg, gravity_aligned=True), np.random.default_rng(0))
-    assert pinned.mode == "gravity" and retry_estimate(pinned, cfg, np.random.default_rng(0)) == (None, "")
+    assert pinned.mode == "gravity" and retry_estimate(pinned, cfg, np.random.default_rng(0)) is None
 
 
 def test_a_tilted_scan_is_levelled_by_its_own_up_and_solved_in_gravity_mode():
@@ -377,8 +376,10 @@ def test_a_tilted_scan_is_levelled_by_its_own_up_and_solved_in_gravity_mode():
         composed = est.to_working_frame(T_levelled)
         assert np.allclose(composed, np.linalg.inv(est.levelling["target"]) @ T_levelled @ est.levelling["source"])
         # the retry bootstraps the clouds as given: LRF mode, what tilt_rule="lrf" gives with the same draws
-        again, what = retry_estimate(est, cfg, np.random.default_rng(0))
-        assert what == "the clouds as given" and again.mode == "lrf" and again.levelling is None
+        plan = retry_estimate(est, cfg, np.random.default_rng(0))
+        again = plan.estimate
+        assert (plan.dropped, plan.instead) == ("the levelled clouds", "the clouds as given")
+        assert again.mode == "lrf" and again.levelling is None
         lrf = run_bootstrap(tilted_source, target, replace(cfg, tilt_rule="lrf"), np.random.default_rng(0), origin)
         assert lrf.mode == "lrf" and np.array_equal(lrf.source_down, again.source_down) and lrf.radii == again.radii
     # past level_max_tilt_deg, or without a flat ground, the pair stays in LRF mode

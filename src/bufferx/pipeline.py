@@ -175,12 +175,12 @@ class BufferX:
             # without that assumption
             with run.timed("retry"):  # the whole second try; its stages are also under their own names
                 with run.stage("bootstrap"):
-                    fallback, what = bootstrap_stage.retry_estimate(boot, cfg.bootstrap, rng)
+                    plan = bootstrap_stage.retry_estimate(boot, cfg.bootstrap, rng)
                 screen = self._screen_models() or models  # the compact network when there is one: ~1.1-1.4x, not 2x
-                retry = self._second_attempt(fallback, prepared, screen, seed, run) if fallback is not None else None
+                retry = self._second_attempt(plan.estimate, prepared, screen, seed, run) if plan is not None else None
             if retry is not None:
-                first = bootstrap_stage.first_assumption(boot)
-                attempt = overlap_pass.more_confident(attempt, retry, f"the pose from {first}", f"on {what}")
+                attempt = overlap_pass.more_confident(attempt, retry, f"the pose from {plan.dropped}",
+                                                      f"on {plan.instead}")
         if not attempt.result.success and cfg.overlap_pass.enabled:  # keypoints only where its poses overlap
             with run.timed("overlap pass"):
                 solve = functools.partial(self._second_attempt, attempt.boot, prepared, models, seed, run)

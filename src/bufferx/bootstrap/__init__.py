@@ -17,7 +17,7 @@ from .estimate import BootstrapEstimate
 from .gravity import (choose_mode, estimate_up, ground_flatness, ground_normal_direction, levelling_motion, tilt_deg,
                       up_disagreement_deg)
 from .radii import pair_radii, radius_cap
-from .retry import first_assumption, in_lrf_mode, retry_estimate, whole_clouds
+from .retry import Retry, in_lrf_mode, retry_estimate, whole_clouds
 from .shape import CloudShape, Mode, Role, analyse_shape, voxel_size_from_shape
 from .stage import run_bootstrap
 from .viewpoint import OverlapRegion, estimate_viewpoint, overlap_region
@@ -27,12 +27,12 @@ __all__ = [
     "CloudShape",
     "Mode",
     "OverlapRegion",
+    "Retry",
     "Role",
     "analyse_shape",
     "choose_mode",
     "estimate_up",
     "estimate_viewpoint",
-    "first_assumption",
     "ground_flatness",
     "ground_normal_direction",
     "in_lrf_mode",

@@ -3,6 +3,7 @@ the bootstrap without the assumption the first one made (levelling, the overlap 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -12,30 +13,31 @@ from .radii import pair_radii
 from .stage import run_bootstrap
 
 
-def retry_estimate(boot: BootstrapEstimate, cfg: BootstrapConfig, rng: np.random.Generator
-                   ) -> tuple[BootstrapEstimate | None, str]:
-    """What to solve when ``boot``'s pose is not judged a success -> (estimate or None, what it is, for a note):
-    the unlevelled pair (LRF mode) after a levelled one, the whole clouds after an overlap region, the same clouds
-    in LRF mode after gravity mode the mode test chose (two ups that agree can both be wrong: a tilted handheld
-    scanner in a room whose floor is a small share of its points)."""
+@dataclass(frozen=True, eq=False)
+class Retry:
+    """The second try ``retry_estimate`` gives: the estimate to solve, the first try's assumption it drops and
+    what it solves instead, both in words for the result's note ("the pose from the levelled clouds ... on the
+    clouds as given")."""
+
+    estimate: BootstrapEstimate
+    dropped: str
+    instead: str
+
+
+def retry_estimate(boot: BootstrapEstimate, cfg: BootstrapConfig, rng: np.random.Generator) -> Retry | None:
+    """What to solve when ``boot``'s pose is not judged a success, or None: the unlevelled pair (LRF mode) after a
+    levelled one, the whole clouds after an overlap region, the same clouds in LRF mode after gravity mode the mode
+    test chose (two ups that agree can both be wrong: a tilted handheld scanner in a room whose floor is a small
+    share of its points)."""
     if boot.unlevelled is not None:
         source, target, sensor_origin = boot.unlevelled
-        return run_bootstrap(source, target, dataclasses.replace(cfg, tilt_rule="lrf"), rng, sensor_origin), \
-            "the clouds as given"
+        return Retry(run_bootstrap(source, target, dataclasses.replace(cfg, tilt_rule="lrf"), rng, sensor_origin),
+                     "the levelled clouds", "the clouds as given")
     if boot.region is not None:
-        return whole_clouds(boot, cfg, rng), "the whole clouds"
+        return Retry(whole_clouds(boot, cfg, rng), "the overlap region", "the whole clouds")
     if boot.mode == "gravity" and boot.estimated["mode"]:
-        return in_lrf_mode(boot), "the clouds in LRF mode"
-    return None, ""
-
-
-def first_assumption(boot: BootstrapEstimate) -> str:
-    """What ``retry_estimate`` drops from ``boot``, in words for the result's note."""
-    if boot.levelling is not None:
-        return "the levelled clouds"
-    if boot.region is not None:
-        return "the overlap region"
-    return "gravity mode"
+        return Retry(in_lrf_mode(boot), "gravity mode", "the clouds in LRF mode")
+    return None
 
 
 def in_lrf_mode(boot: BootstrapEstimate) -> BootstrapEstimate:
