@@ -10,8 +10,9 @@ parses, else as a string); the keys stay the presets' names, so such a run compa
 
 Each registration is written as soon as it ends (the file is rewritten atomically), so a killed run
 resumes where it stopped. Each is also scored right up to symmetry (``right_sym``, as ``bufferx benchmark``'s
-``success_sym``); a file written without that field gets it from its poses, without registering again. The comparison prints, per pair and preset, the largest absolute difference
-of the 4 x 4 pose, whether success and the ground-truth verdict changed, and the totals.
+``success_sym``); a file written without that field gets it from its poses, without registering again. The
+comparison prints, per pair and preset, the largest absolute difference of the 4 x 4 pose, whether success and
+the ground-truth verdict changed, and the totals.
 """
 from __future__ import annotations
 

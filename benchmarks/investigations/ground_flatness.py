@@ -100,11 +100,15 @@ def main() -> None:
             flat = [ground_flatness(down, boot.up[role], cfg.bootstrap.up_lowest_share)
                     for role, down in (("source", boot.source_down), ("target", boot.target_down))]
             cells = ""
-            disc_like = sum(shape.is_disc_like(bootstrap_cfg.sphericity_threshold) for shape in boot.shapes.values())
+            if variants:  # the shipped estimate's start, once per cloud for every tolerance
+                disc_like = sum(shape.is_disc_like(bootstrap_cfg.sphericity_threshold)
+                                for shape in boot.shapes.values())
+                downs = (boot.source_down, boot.target_down)
+                starts = [up_start(down, boot.shapes[role], bootstrap_cfg, ups_decide(disc_like, bootstrap_cfg))
+                          for role, down in zip(("source", "target"), downs)]
             for tolerance, variant in zip(args.plane_voxels, variants):
-                ups = [dominant_plane_up(down, up_start(down, boot.shapes[role], bootstrap_cfg, ups_decide(disc_like, bootstrap_cfg)),
-                                         boot.voxel_size, tolerance, cfg.bootstrap.up_lowest_share)
-                       for role, down in (("source", boot.source_down), ("target", boot.target_down))]
+                ups = [dominant_plane_up(down, start, boot.voxel_size, tolerance, cfg.bootstrap.up_lowest_share)
+                       for down, start in zip(downs, starts)]
                 errors[variant].append(angle_deg(R @ ups[0], ups[1]))
                 cells += f" {errors[variant][-1]:.1f} |"
             print(f"| {pair.case_id} | {boot.mode} | {tilt_deg(up_s):.1f} / {tilt_deg(up_t):.1f} | "

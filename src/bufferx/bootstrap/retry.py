@@ -3,7 +3,6 @@ the bootstrap without the assumption the first one made (levelling, the overlap 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -13,7 +12,7 @@ from .radii import pair_radii
 from .stage import run_bootstrap
 
 
-@dataclass(frozen=True, eq=False)
+@dataclasses.dataclass(frozen=True, eq=False)
 class Retry:
     """The second try ``retry_estimate`` gives: the estimate to solve, the first try's assumption it drops and
     what it solves instead, both in words for the result's note ("the pose from the levelled clouds ... on the
